@@ -18,14 +18,14 @@ from .cache import simulate as simulate_cache
 from .hardware import FURY_X, PRESETS, RX_480, CacheConfig, DramConfig, GpuConfig, LdsConfig, load_hardware
 from .program import If, Instr, Kind, Loop, Op, Program, Seq, Space
 from .replay import ReplayError, ReplayResult, replay
-from .simulate import SimulationResult, simulate, simulate_trace
+from .simulate import SimulationResult, Simulator, simulate, simulate_trace
 from .timing import Calibration, TimingEstimate, load_calibration
 from .trace import Events, Trace, TraceFormatError, read_meta, read_trace, write_trace
 
 __all__ = [
     "CacheConfig", "CacheResult", "CacheState", "CacheStats", "Calibration", "DramConfig", "Events", "FURY_X",
     "GpuConfig", "If", "Instr", "Kind", "LdsConfig", "Loop", "NO_LINE", "Op", "PRESETS", "Program", "RX_480",
-    "ReplayError", "ReplayResult", "Seq", "SimulationResult", "Space", "TimingEstimate", "Trace",
+    "ReplayError", "ReplayResult", "Seq", "SimulationResult", "Simulator", "Space", "TimingEstimate", "Trace",
     "TraceFormatError", "load_calibration", "load_hardware", "next_level_requests", "read_meta", "read_trace",
     "replay", "simulate", "simulate_cache", "simulate_trace", "write_trace",
 ]

@@ -150,9 +150,95 @@ class SimulationResult:
         return "\n".join(out)
 
 
+class Simulator:
+    """A simulation fed chunk by chunk: memory is bounded by the chunk, not by the trace.
+
+    Feed the trace's lanes in dispatch order as consecutive chunks, each
+    renumbered from lane 0 (as :meth:`Events.lanes` cuts them); every chunk but
+    the last must hold a whole number of :attr:`lanes_per_chunk` lanes (whole
+    dispatch rounds). The statistics are exactly those of one :func:`simulate`
+    of the whole trace.
+
+    Args:
+        program: the variant's declared program.
+        gpu: hardware description.
+        calibration: the timing constant; default: the shipped calibration.
+        seed: seed of random replacement, if configured.
+
+    Raises:
+        ValueError: the kernel cannot run on this GPU (no wave fits a CU).
+    """
+
+    def __init__(self, program: Program, gpu: GpuConfig = FURY_X, *, calibration: Calibration | None = None,
+                 seed: int = 0):
+        if gpu.wave_size > 64:
+            raise ValueError(f"wave size {gpu.wave_size} exceeds the replay's 64-lane masks")
+        occ = gpu.occupancy(program.vgprs_per_lane, program.lds_bytes_per_wave * program.waves_per_workgroup,
+                            program.waves_per_workgroup)
+        if occ < 1:
+            raise ValueError(f"{program.name} does not fit a CU of {gpu.name}: {program.vgprs_per_lane} VGPRs and "
+                             f"{program.lds_bytes_per_wave} B of LDS per wave leave room for no wave")
+        self.program, self.gpu, self.occupancy = program, gpu, occ
+        self.calibration = calibration if calibration is not None else load_calibration()
+        self._mem = MemorySystem(gpu, program, occ, seed=seed)
+        self._n_lanes = self._n_events = self._n_k = self._active = self._loops = 0
+        self._by_pc_n = np.zeros(64, np.int64)
+        self._by_pc_l = np.zeros(64, np.int64)
+        self._d_lanes = np.zeros(256, np.int64)
+        self._d_instr = np.zeros(256, np.int64)
+        self._closed = False
+
+    @property
+    def lanes_per_chunk(self) -> int:
+        """Lanes of one dispatch round: every chunk but the last holds a multiple of them."""
+        return self._mem.waves_per_round * self.gpu.wave_size
+
+    @property
+    def n_lanes(self) -> int:
+        """Lanes fed so far."""
+        return self._n_lanes
+
+    def feed(self, ev: Events) -> None:
+        """Simulate the next chunk of lanes (renumbered from 0)."""
+        if self._closed:
+            raise ValueError(f"a chunk of {self.lanes_per_chunk:,}-lane multiples must precede a partial one; "
+                             "no chunk may follow a partial chunk")
+        if ev.n_lanes % self.lanes_per_chunk:
+            self._closed = True
+        # pcs index 64-bit masks natively: reject any beyond them here; the replay
+        # reports any other pc the program does not declare, naming lane and event
+        if len(ev) and int(ev.pc.max()) >= MAX_PCS:
+            ev.check_program(self.program)
+        gpu, program = self.gpu, self.program
+        rep = replay(program, ev, gpu.wave_size)
+        req = coalesce(program, ev, rep, gpu.l1.line_bytes)
+        lds = lds_conflicts(program, ev, rep, gpu.lds.banks, gpu.lds.bank_bytes, gpu.wave_size // 2)
+        self._mem.process(rep, req, lds)
+        self._n_lanes += ev.n_lanes
+        self._n_events += len(ev)
+        self._n_k += rep.n_winstr
+        self._active += rep.n_events
+        self._loops += int(rep.loop_iterations.sum())
+        self._by_pc_n += np.bincount(rep.winstr_pc, minlength=64)
+        self._by_pc_l += np.bincount(rep.winstr_pc, weights=rep.winstr_active, minlength=64).astype(np.int64)
+        dl, di = rep.depth_counts(ev)
+        self._d_lanes += dl
+        self._d_instr += di
+
+    def result(self) -> SimulationResult:
+        """Close the run (dirty L2 lines written back) and estimate its time."""
+        totals = self._mem.finish()
+        timing = estimate(self.gpu, totals, self.occupancy, self._n_lanes, self.calibration)
+        by_pc = {int(pc): (int(self._by_pc_n[pc]), int(self._by_pc_l[pc])) for pc in np.flatnonzero(self._by_pc_n)}
+        return SimulationResult(program=self.program, gpu=self.gpu, n_lanes=self._n_lanes, n_events=self._n_events,
+                                occupancy=self.occupancy, wave_instructions=self._n_k, active_lanes=self._active,
+                                by_pc=by_pc, depth_lane_events=self._d_lanes, depth_instructions=self._d_instr,
+                                loop_iterations=self._loops, memory=totals, timing=timing)
+
+
 def simulate(program: Program, events: Events, gpu: GpuConfig = FURY_X, *, calibration: Calibration | None = None,
              chunk_lanes: int = DEFAULT_CHUNK_LANES, seed: int = 0, progress=None) -> SimulationResult:
-    """Simulate ``events`` of ``program`` on ``gpu``.
+    """Simulate ``events`` of ``program`` on ``gpu`` (a :class:`Simulator` fed in chunks).
 
     Args:
         program: the variant's declared program.
@@ -167,49 +253,14 @@ def simulate(program: Program, events: Events, gpu: GpuConfig = FURY_X, *, calib
         ReplayError: the trace does not follow the program.
         ValueError: the kernel cannot run on this GPU (no wave fits a CU).
     """
-    # pcs index 64-bit masks natively: reject any beyond them here; the replay
-    # reports any other pc the program does not declare, naming lane and event
-    if len(events) and int(events.pc.max()) >= MAX_PCS:
-        events.check_program(program)
-    if gpu.wave_size > 64:
-        raise ValueError(f"wave size {gpu.wave_size} exceeds the replay's 64-lane masks")
-    occ = gpu.occupancy(program.vgprs_per_lane, program.lds_bytes_per_wave * program.waves_per_workgroup,
-                        program.waves_per_workgroup)
-    if occ < 1:
-        raise ValueError(f"{program.name} does not fit a CU of {gpu.name}: {program.vgprs_per_lane} VGPRs and "
-                         f"{program.lds_bytes_per_wave} B of LDS per wave leave room for no wave")
-    calibration = calibration if calibration is not None else load_calibration()
-    mem = MemorySystem(gpu, program, occ, seed=seed)
-    lanes_per_round = mem.waves_per_round * gpu.wave_size
-    step = max(1, chunk_lanes // lanes_per_round) * lanes_per_round
-    n_k = active = loops = 0
-    by_pc_n = np.zeros(64, np.int64)
-    by_pc_l = np.zeros(64, np.int64)
-    d_lanes = np.zeros(256, np.int64)
-    d_instr = np.zeros(256, np.int64)
+    sim = Simulator(program, gpu, calibration=calibration, seed=seed)
+    step = max(1, chunk_lanes // sim.lanes_per_chunk) * sim.lanes_per_chunk
     for lo in range(0, events.n_lanes, step):
         hi = min(lo + step, events.n_lanes)
-        ev = events.lanes(lo, hi)
-        rep = replay(program, ev, gpu.wave_size)
-        req = coalesce(program, ev, rep, gpu.l1.line_bytes)
-        lds = lds_conflicts(program, ev, rep, gpu.lds.banks, gpu.lds.bank_bytes, gpu.wave_size // 2)
-        mem.process(rep, req, lds)
-        n_k += rep.n_winstr
-        active += rep.n_events
-        loops += int(rep.loop_iterations.sum())
-        by_pc_n += np.bincount(rep.winstr_pc, minlength=64)
-        by_pc_l += np.bincount(rep.winstr_pc, weights=rep.winstr_active, minlength=64).astype(np.int64)
-        dl, di = rep.depth_counts(ev)
-        d_lanes += dl
-        d_instr += di
+        sim.feed(events.lanes(lo, hi))
         if progress is not None:
             progress(hi - lo)
-    totals = mem.finish()
-    timing = estimate(gpu, totals, occ, events.n_lanes, calibration)
-    by_pc = {int(pc): (int(by_pc_n[pc]), int(by_pc_l[pc])) for pc in np.flatnonzero(by_pc_n)}
-    return SimulationResult(program=program, gpu=gpu, n_lanes=events.n_lanes, n_events=len(events), occupancy=occ,
-                            wave_instructions=n_k, active_lanes=active, by_pc=by_pc, depth_lane_events=d_lanes,
-                            depth_instructions=d_instr, loop_iterations=loops, memory=totals, timing=timing)
+    return sim.result()
 
 
 def simulate_trace(trace: Trace, gpu: GpuConfig = FURY_X, **kwargs) -> SimulationResult:

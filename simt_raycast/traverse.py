@@ -42,25 +42,63 @@ class StackOverflowError(RuntimeError):
 
 @dataclass(frozen=True)
 class Variant:
-    """A traversal variant: its name, the names of the measurements it models, and its parameters."""
+    """A traversal variant: its name, the names of the measurements it models, and its parameters.
+
+    Attributes:
+        name: the project's name (``stack-lds``, ...).
+        placement: where the variant's stack lives (``lds``, ``global``, ``scratch``) or ``""``.
+        description: one line for listings.
+        aliases: the Fury X measurement names it answers to.
+        family: which runner traces it (see :func:`register_variant`); ``"stack"`` is this module's.
+    """
 
     name: str
     placement: str
     description: str
     aliases: tuple = ()
+    family: str = "stack"
 
 
-VARIANTS = {
-    v.name: v for v in (
-        Variant("stack-lds", "lds", "single ray per lane, stack in LDS (its size bounds occupancy)",
-                ("singular_localStack",)),
-        Variant("stack-global", "global", "single ray per lane, stack in global memory",
-                ("singular_globalStack",)),
-        Variant("stack-scratch", "scratch",
-                "single ray per lane, stack in scratch (private memory indexed dynamically)",
-                ("singular_privateStack", "singular_scratchStack")),
-    )
-}
+#: Every registered variant by name, in registry order (the order of tables and ``--variants all``).
+VARIANTS: dict = {}
+
+#: family -> the function that runs its variants: ``runner(variant, accel, rays, **run_kwargs)``
+#: taking the keyword arguments of :func:`run` and returning a :class:`TraversalResult`.
+_RUNNERS: dict = {}
+
+
+def register_variant(variant: Variant, runner=None) -> Variant:
+    """Add ``variant`` to :data:`VARIANTS` (at the end: registry order is table order).
+
+    Args:
+        variant: the variant; its name and aliases must be new.
+        runner: the run function of its family, given with the family's first variant.
+
+    Raises:
+        ValueError: a name or alias is taken, or the family has no runner.
+    """
+    taken = set(VARIANTS) | {a for v in VARIANTS.values() for a in v.aliases}
+    clash = ({variant.name} | set(variant.aliases)) & taken
+    if clash:
+        raise ValueError(f"variant {variant.name}: name or alias already registered: {sorted(clash)}")
+    if runner is not None:
+        _RUNNERS.setdefault(variant.family, runner)
+    if variant.family != "stack" and variant.family not in _RUNNERS:
+        raise ValueError(f"variant {variant.name}: family {variant.family!r} has no runner")
+    VARIANTS[variant.name] = variant
+    return variant
+
+
+for _v in (
+    Variant("stack-lds", "lds", "single ray per lane, stack in LDS (its size bounds occupancy)",
+            ("singular_localStack",)),
+    Variant("stack-global", "global", "single ray per lane, stack in global memory",
+            ("singular_globalStack",)),
+    Variant("stack-scratch", "scratch",
+            "single ray per lane, stack in scratch (private memory indexed dynamically)",
+            ("singular_privateStack", "singular_scratchStack")),
+):
+    register_variant(_v)
 
 
 def get_variant(name: str) -> Variant:
@@ -70,7 +108,7 @@ def get_variant(name: str) -> Variant:
     for v in VARIANTS.values():
         if name in v.aliases:
             return v
-    known = sorted(VARIANTS) + sorted(a for v in VARIANTS.values() for a in v.aliases)
+    known = list(VARIANTS) + [a for v in VARIANTS.values() for a in v.aliases]
     raise ValueError(f"unknown traversal variant {name!r}; known: {', '.join(known)}")
 
 
@@ -268,7 +306,8 @@ def _empty_buffers():
 
 def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_events: bool = True,
         stack_entries: int = 64, lds_layout: str = "interleaved", threads: int = 2, chunk_rays: int = 16384,
-        events_per_ray_hint: int = 160, allow_overflow: bool = False, progress=None) -> TraversalResult:
+        events_per_ray_hint: int = 160, allow_overflow: bool = False, progress=None,
+        lanes: tuple | None = None, **params) -> TraversalResult:
     """Trace ``rays`` through ``accel`` with a traversal variant.
 
     Args:
@@ -285,20 +324,35 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
         events_per_ray_hint: initial trace buffer size per ray.
         allow_overflow: return overflowed rays as invalid instead of raising.
         progress: called with the number of rays finished after each chunk.
+        lanes: ``(lo, hi)``: trace only rays ``lo <= i < hi`` as those lanes of the
+            dispatch of the whole ray set (the same addresses and stack slabs as a
+            whole run); the result holds their hits and counters, and events
+            renumbered from 0 as :meth:`Events.lanes` would cut them from the whole
+            run's trace. ``lo`` must start a wavefront. Streaming drivers trace a
+            large ray set this way, one slice at a time, in bounded memory.
+        params: parameters of other families' variants (passed to their runner).
 
     Raises:
         StackOverflowError: a ray overflowed the stack and ``allow_overflow`` is False.
     """
     v = get_variant(variant)
+    if v.family != "stack":
+        return _RUNNERS[v.family](v, accel, rays, traced=traced, keep_events=keep_events,
+                                  stack_entries=stack_entries, lds_layout=lds_layout, threads=threads,
+                                  chunk_rays=chunk_rays, events_per_ray_hint=events_per_ray_hint,
+                                  allow_overflow=allow_overflow, progress=progress, lanes=lanes, **params)
+    if params:
+        raise TypeError(f"run() of {v.name}: unexpected parameters {sorted(params)}")
     if not 1 <= stack_entries <= st.MAX_STACK_ENTRIES:
         raise ValueError(f"stack_entries must be in 1..{st.MAX_STACK_ENTRIES}, got {stack_entries}")
     if lds_layout not in ("interleaved", "contiguous"):
         raise ValueError(f"lds_layout must be 'interleaved' or 'contiguous', got {lds_layout!r}")
     if threads not in (1, 2):
         raise ValueError(f"threads must be 1 or 2, got {threads}")
-    n = len(rays)
+    lane0, lane1 = _lane_range(lanes, len(rays))
+    n = lane1 - lane0
     prog = st.program(v.placement, stack_entries, v.name)
-    amap = address_map_for(accel, n, v.placement, stack_entries)
+    amap = address_map_for(accel, len(rays), v.placement, stack_entries)
     ap = st.AddressParams()
     ap.ray_base = wp.uint64(amap.base("rays"))
     ap.hit_base = wp.uint64(amap.base("hits"))
@@ -310,10 +364,10 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
     ap.stack_entries = stack_entries
 
     dev = kernels.DEVICE
-    r_o = wp.array(np.ascontiguousarray(rays.origins, np.float32), dtype=wp.vec3, device=dev)
-    r_d = wp.array(np.ascontiguousarray(rays.directions, np.float32), dtype=wp.vec3, device=dev)
-    r_tmin = wp.array(np.ascontiguousarray(rays.tmin, np.float32), dtype=wp.float32, device=dev)
-    r_tmax = wp.array(np.ascontiguousarray(rays.tmax, np.float32), dtype=wp.float32, device=dev)
+    r_o = wp.array(np.ascontiguousarray(rays.origins[lane0:lane1], np.float32), dtype=wp.vec3, device=dev)
+    r_d = wp.array(np.ascontiguousarray(rays.directions[lane0:lane1], np.float32), dtype=wp.vec3, device=dev)
+    r_tmin = wp.array(np.ascontiguousarray(rays.tmin[lane0:lane1], np.float32), dtype=wp.float32, device=dev)
+    r_tmax = wp.array(np.ascontiguousarray(rays.tmax[lane0:lane1], np.float32), dtype=wp.float32, device=dev)
     outs = {k: np.empty(n, dtype=np.float32 if k == "t" else np.int32)
             for k in ("tri", "t", "status", "nodes", "tris", "max_sp")}
     out_wp = {k: wp.array(a, dtype=wp.float32 if k == "t" else wp.int32, device=dev, copy=False)
@@ -360,7 +414,7 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
         lo_.tri, lo_.t, lo_.status = out_wp["tri"][lo:hi], out_wp["t"][lo:hi], out_wp["status"][lo:hi]
         lo_.nodes, lo_.tris, lo_.max_sp = out_wp["nodes"][lo:hi], out_wp["tris"][lo:hi], out_wp["max_sp"][lo:hi]
         if not traced:
-            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lo, _empty_buffers(), lo_],
+            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo, _empty_buffers(), lo_],
                       device=dev)
             return
         if keep:
@@ -373,7 +427,7 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
         want = (hi - lo) * events_per_ray_hint
         while True:
             store.reserve(want)
-            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lo, store.buffers(), lo_],
+            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo, store.buffers(), lo_],
                       device=dev)
             used = store.written()
             if store.used + used <= store.capacity:
@@ -410,13 +464,13 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
         raise errors[0]
     events = None
     if keep:
-        events = _finish(result, side, placed, n)
+        events = _finish(result, side, placed, n, lane0)
     seconds = time.perf_counter() - t0
 
     status = outs["status"]
     n_over = int(np.count_nonzero(status == st.STATUS_OVERFLOW))
     if n_over and not allow_overflow:
-        first = int(np.argmax(status == st.STATUS_OVERFLOW))
+        first = lane0 + int(np.argmax(status == st.STATUS_OVERFLOW))
         raise StackOverflowError(f"{n_over} of {n} rays overflowed the {stack_entries}-entry traversal stack "
                                  f"(first: ray {first}); use more stack entries (at most {st.MAX_STACK_ENTRIES})")
     hits = Hits(tri=outs["tri"], t=outs["t"])
@@ -427,7 +481,19 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
                                    "placement": v.placement, "wave_size": WAVE})
 
 
-def _finish(result: _EventStore, side, placed: dict, n: int) -> Events:
+def _lane_range(lanes, n_rays: int) -> tuple[int, int]:
+    """``lanes`` of :func:`run` checked: ``(lo, hi)`` with ``lo`` at a wavefront start."""
+    if lanes is None:
+        return 0, n_rays
+    lo, hi = (int(x) for x in lanes)
+    if not 0 <= lo <= hi <= n_rays:
+        raise ValueError(f"lanes {lo}:{hi} is outside the ray set's 0:{n_rays}")
+    if lo % WAVE:
+        raise ValueError(f"lanes must start at a wavefront ({WAVE} lanes), got {lo}")
+    return lo, hi
+
+
+def _finish(result: _EventStore, side, placed: dict, n: int, lane0: int = 0) -> Events:
     """Append worker 1's chunks, in lane order, after worker 0's events; wrap the result as Events."""
     total = result.used + sum(cnt for _, cnt in placed.values())
     result.reserve(total - result.used)
@@ -452,5 +518,7 @@ def _finish(result: _EventStore, side, placed: dict, n: int) -> Events:
         copy(fields[1:])
         helper.join()
     result.used = total
+    if lane0:
+        np.subtract(result.lane[:total], np.uint32(lane0), out=result.lane[:total])
     return Events(lane=result.lane[:total], pc=result.pc[:total], addr=result.addr[:total],
                   depth=result.depth[:total], n_lanes=n)
