@@ -170,6 +170,8 @@ class TraversalResult:
             deepest stack use (entries).
         seconds: wall time of the kernel launches and of assembling the events.
         params: the run's parameters (stack entries and layout), for metadata.
+        stats: variant-specific statistics of the run, JSON-ready (e.g. treelets
+            per wave, ray-list length by depth); saved with the trace.
     """
 
     variant: str
@@ -184,6 +186,7 @@ class TraversalResult:
     seconds: float
     n_events: int
     params: dict
+    stats: dict = field(default_factory=dict)
 
     @property
     def n_overflow(self) -> int:
