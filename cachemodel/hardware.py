@@ -69,7 +69,9 @@ __all__ = [
     "CacheConfig",
     "LdsConfig",
     "DramConfig",
+    "PipelineConfig",
     "GpuConfig",
+    "UNCERTAIN",
     "FURY_X",
     "RX_480",
     "PRESETS",
@@ -235,6 +237,28 @@ class DramConfig:
 
 
 @dataclass(frozen=True)
+class PipelineConfig:
+    """Issue and memory-pipeline parameters of the event simulation (:mod:`cachemodel.eventsim`)."""
+
+    #: Lane bytes the texture addresser (TA) of one CU processes per cycle (per 16-byte piece of each lane).
+    ta_bytes_per_cycle: int = 64
+    #: L1 misses (and written-through stores) one CU may have outstanding at the L2 at once.
+    l1_miss_limit: int = 64
+    #: Bytes of one L2 channel interleave granule (consecutive granules go to hashed slices).
+    l2_interleave_bytes: int = 256
+    #: VALU operations a memory instruction issues for its address (on its SIMD, before the access).
+    address_valu_ops: int = 1
+    #: SGPRs of one SIMD, shared by its waves (occupancy: ``sgprs_per_simd // sgprs`` waves per SIMD).
+    sgprs_per_simd: int = 800
+
+    def __post_init__(self) -> None:
+        for name in ("ta_bytes_per_cycle", "l1_miss_limit", "l2_interleave_bytes", "sgprs_per_simd"):
+            _require_int(self, name)
+        _require_int(self, "address_valu_ops", minimum=0)
+        _require_pow2(self, "l2_interleave_bytes")
+
+
+@dataclass(frozen=True)
 class GpuConfig:
     """A whole GCN-like GPU: compute resources, LDS, cache levels and DRAM."""
 
@@ -268,6 +292,9 @@ class GpuConfig:
     l2: CacheConfig
     #: Off-chip memory.
     dram: DramConfig
+    #: Issue and memory-pipeline parameters of the event simulation (optional in TOML: a file
+    #: written before they existed gets the GCN3 values of :data:`FURY_X_PIPELINE`).
+    pipeline: PipelineConfig = PipelineConfig()
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -277,7 +304,7 @@ class GpuConfig:
                      "max_workgroups_per_cu", "clock_hz"):
             _require_int(self, name)
         for name, typ in (("lds", LdsConfig), ("l1", CacheConfig), ("scalar", CacheConfig),
-                          ("l2", CacheConfig), ("dram", DramConfig)):
+                          ("l2", CacheConfig), ("dram", DramConfig), ("pipeline", PipelineConfig)):
             if not isinstance(getattr(self, name), typ):
                 raise ValueError(
                     f"GpuConfig.{name} must be a {typ.__name__}, got "
@@ -305,7 +332,7 @@ class GpuConfig:
         return self.cus // self.scalar.shared_by_cus
 
     def occupancy(self, vgprs_per_lane: int, lds_bytes_per_workgroup: int,
-                  waves_per_workgroup: int = 1) -> int:
+                  waves_per_workgroup: int = 1, sgprs_per_wave: int = 0) -> int:
         """Resident waves per CU for a kernel's resource usage, by the GCN rules.
 
         GCN allocates resources per wave and per workgroup, and a CU admits
@@ -333,6 +360,7 @@ class GpuConfig:
             vgprs_per_lane: VGPRs one lane of the kernel uses (1 to vgprs_per_simd).
             lds_bytes_per_workgroup: LDS bytes one workgroup allocates (0 if none).
             waves_per_workgroup: waves in one workgroup (workgroup size / wave_size).
+            sgprs_per_wave: SGPRs one wave uses (0: not known, no SGPR limit).
 
         Returns:
             Waves resident on one CU (a multiple of ``waves_per_workgroup``; at
@@ -363,7 +391,14 @@ class GpuConfig:
             )
         g = self.vgpr_granule
         vgprs = -(-vgprs_per_lane // g) * g
-        waves_by_vgpr = self.simds_per_cu * min(self.waves_per_simd, self.vgprs_per_simd // vgprs)
+        if isinstance(sgprs_per_wave, bool) or not isinstance(sgprs_per_wave, int) or sgprs_per_wave < 0 \
+                or sgprs_per_wave > self.pipeline.sgprs_per_simd:
+            raise ValueError(f"occupancy: sgprs_per_wave must be in 0..{self.pipeline.sgprs_per_simd}, "
+                             f"got {sgprs_per_wave!r}")
+        per_simd = min(self.waves_per_simd, self.vgprs_per_simd // vgprs)
+        if sgprs_per_wave:
+            per_simd = min(per_simd, self.pipeline.sgprs_per_simd // sgprs_per_wave)
+        waves_by_vgpr = self.simds_per_cu * per_simd
         if waves_by_vgpr < waves_per_workgroup:
             raise ValueError(
                 f"occupancy: a workgroup of {waves_per_workgroup} waves at {vgprs_per_lane} "
@@ -380,6 +415,27 @@ class GpuConfig:
         """Nested dict of plain values whose keys are the field names."""
         return dataclasses.asdict(self)
 
+    def get(self, path: str):
+        """The value of a dotted field path, e.g. ``"l2.latency_cycles"``."""
+        obj = self
+        for part in path.split("."):
+            if not hasattr(obj, part):
+                raise ValueError(f"GpuConfig has no field {path!r}")
+            obj = getattr(obj, part)
+        return obj
+
+    def with_value(self, path: str, value) -> "GpuConfig":
+        """A copy with the dotted field ``path`` set to ``value`` (validated like any configuration)."""
+        head, _, rest = path.partition(".")
+        if not hasattr(self, head) or head == "name":
+            raise ValueError(f"GpuConfig has no field {path!r}")
+        if not rest:
+            return dataclasses.replace(self, **{head: value})
+        sub = getattr(self, head)
+        if not dataclasses.is_dataclass(sub) or not hasattr(sub, rest):
+            raise ValueError(f"GpuConfig has no field {path!r}")
+        return dataclasses.replace(self, **{head: dataclasses.replace(sub, **{rest: value})})
+
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "GpuConfig":
         """Build a configuration from the nested dict :meth:`to_dict` produces.
@@ -392,7 +448,9 @@ class GpuConfig:
             ValueError: on unknown or missing keys (named) or invalid values.
         """
         nested = {"lds": LdsConfig, "l1": CacheConfig, "scalar": CacheConfig,
-                  "l2": CacheConfig, "dram": DramConfig}
+                  "l2": CacheConfig, "dram": DramConfig, "pipeline": PipelineConfig}
+        d = dict(d)
+        d.setdefault("pipeline", dataclasses.asdict(FURY_X_PIPELINE))
         kwargs = _check_keys(cls, d, "")
         for key, typ in nested.items():
             sub = kwargs[key]
@@ -449,11 +507,36 @@ def _toml_value(v: Any) -> str:
 #   [FIJI]   AMD Radeon R9 Fury X product specifications (amd.com, 2015).
 #   [P10]    AMD Radeon RX 480 product specifications (amd.com, 2016) and
 #            AMD "Polaris architecture" white paper, 2016.
+#   [TA]     AMD GCN white paper (2012), "Vector memory": 16 load/store units and a
+#            64 B/clk L1 per CU, i.e. 16 lanes of dwords (a wave64 dword load in 4
+#            clocks, a dwordx4 in 16) -- as the issue tracker's review of GCN3 cites it.
 #   [LAT]    GPU pointer-chasing microbenchmarks (Mei & Chu, "Dissecting GPU memory
 #            hierarchy through microbenchmarking", TPDS 2017, method; Chips and
 #            Cheese, "Measuring GPU Memory Latency", 2021, GCN results). GCN
 #            latencies vary with clock and access pattern: ESTIMATES.
 # ---------------------------------------------------------------------------
+
+#: Pipeline parameters of GCN3 (Fiji); see each field's source tag.
+FURY_X_PIPELINE = PipelineConfig(
+    ta_bytes_per_cycle=64,       # [TA] 16 lanes x 4 B per clock (dword 4 clk, dwordx4 16 clk per wave64)
+    # ASSUMPTION: no published figure for GCN3's outstanding L1 misses per CU; 64 (one
+    # per lane of a wave) is flagged as uncertain and varied by the sensitivity run.
+    l1_miss_limit=64,
+    # ASSUMPTION after [OCL] (memory channels interleaved at 256 B on GCN), with an
+    # xor hash of the higher address bits (the real hash is undocumented).
+    l2_interleave_bytes=256,
+    # ASSUMPTION: one v_add/v_mad for the address of a memory instruction.
+    address_valu_ops=1,
+    sgprs_per_simd=800,          # [ISA3][LLVM] 800 SGPRs per SIMD on GFX8 (80 SGPRs -> 10 waves)
+)
+
+#: The constants whose values are estimates or assumptions: the sensitivity run varies them
+#: (dotted field paths of GpuConfig).
+UNCERTAIN = (
+    "lds.latency_cycles", "l1.latency_cycles", "scalar.latency_cycles", "l2.latency_cycles",
+    "dram.latency_cycles", "pipeline.l1_miss_limit", "pipeline.ta_bytes_per_cycle",
+    "pipeline.l2_interleave_bytes", "pipeline.address_valu_ops",
+)
 
 FURY_X = GpuConfig(
     name="fury-x",
@@ -518,6 +601,7 @@ FURY_X = GpuConfig(
         bandwidth_bytes_per_s=512_000_000_000,  # [FIJI] 4096-bit HBM at 1 Gb/s per pin = 512 GB/s
         latency_cycles=400,      # [LAT] ESTIMATE: DRAM latency ~350-500 cycles on GCN
     ),
+    pipeline=FURY_X_PIPELINE,
 )
 
 RX_480 = GpuConfig(
@@ -581,6 +665,7 @@ RX_480 = GpuConfig(
         bandwidth_bytes_per_s=256_000_000_000,  # [P10] 256-bit GDDR5 at 8 Gb/s = 256 GB/s
         latency_cycles=450,      # [LAT] ESTIMATE: GDDR5 slightly slower than HBM in cycles at a higher clock
     ),
+    pipeline=FURY_X_PIPELINE,    # GCN4 keeps GCN3's CU and TA (sources as Fury X)
 )
 
 #: Presets by the names :func:`load_hardware` accepts.

@@ -195,6 +195,10 @@ class MemoryTotals:
     lds_conflict_cycles: int = 0
     lds_active_halves: int = 0
     latency_hist: dict = field(default_factory=dict)
+    #: L2 lines allocated by a write miss (byte-masked, no DRAM read), reported apart from read fills.
+    l2_write_allocations: int = 0
+    #: L2 read fills of lines present but only partly written (DRAM reads of the rest of the line).
+    l2_partial_fills: int = 0
 
 
 class MemorySystem:

@@ -70,6 +70,12 @@ class Instr:
         size: bytes each lane accesses (0 for markers and barriers).
         valu_ops: vector ALU instructions the wave issues with it (the work a
             marker stands for: a box test, a triangle test); feeds issue time.
+            A load's (or atomic's) VALU work uses its data, so it waits for it.
+        waits_for: pcs of the loads whose latest results this instruction
+            needs before it issues (its address or data come from them). None
+            (the default) means every load the wave issued before it, which is
+            right for a dependent chain such as a traversal loop; ``()`` means
+            none.
     """
 
     pc: int
@@ -78,9 +84,19 @@ class Instr:
     space: Space = Space.NONE
     size: int = 0
     valu_ops: int = 0
+    waits_for: tuple | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "kind", Kind(self.kind))
+        if self.waits_for is not None:
+            try:
+                waits = tuple(sorted({int(p) for p in self.waits_for}))
+            except (TypeError, ValueError):
+                raise ValueError(f"Instr {self.name}: waits_for must be a sequence of pcs, "
+                                 f"got {self.waits_for!r}") from None
+            if any(not 0 <= p < MAX_PCS for p in waits):
+                raise ValueError(f"Instr {self.name}: waits_for {waits} has a pc outside 0..{MAX_PCS - 1}")
+            object.__setattr__(self, "waits_for", waits)
         object.__setattr__(self, "space", Space(self.space))
         if not 0 <= self.pc < MAX_PCS:
             raise ValueError(f"Instr.pc: {self.pc} is outside 0..{MAX_PCS - 1}")
@@ -97,13 +113,18 @@ class Instr:
             raise ValueError(f"Instr.valu_ops: {self.valu_ops} is negative")
 
     def to_dict(self) -> dict:
-        return {"pc": self.pc, "name": self.name, "kind": self.kind.name, "space": self.space.name,
-                "size": self.size, "valu_ops": self.valu_ops}
+        d = {"pc": self.pc, "name": self.name, "kind": self.kind.name, "space": self.space.name,
+             "size": self.size, "valu_ops": self.valu_ops}
+        if self.waits_for is not None:
+            d["waits_for"] = list(self.waits_for)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Instr":
+        waits = d.get("waits_for")
         return cls(pc=int(d["pc"]), name=str(d["name"]), kind=Kind[d["kind"]], space=Space[d["space"]],
-                   size=int(d["size"]), valu_ops=int(d.get("valu_ops", 0)))
+                   size=int(d["size"]), valu_ops=int(d.get("valu_ops", 0)),
+                   waits_for=None if waits is None else tuple(waits))
 
 
 @dataclass(frozen=True)
@@ -248,6 +269,10 @@ class Program:
         vgprs_per_lane: vector registers a lane of the kernel uses (occupancy).
         lds_bytes_per_wave: LDS the kernel allocates per wavefront (occupancy).
         waves_per_workgroup: wavefronts that share one LDS allocation.
+        sgprs_per_wave: scalar registers a wave uses (occupancy; 0 = unknown,
+            no SGPR limit), e.g. the compiler's NumSgprs.
+        scratch_bytes_per_lane: private (scratch) memory a lane uses, e.g. the
+            compiler's ScratchSize (0 = none or unknown); informational.
     """
 
     name: str
@@ -256,6 +281,8 @@ class Program:
     vgprs_per_lane: int = 64
     lds_bytes_per_wave: int = 0
     waves_per_workgroup: int = 1
+    sgprs_per_wave: int = 0
+    scratch_bytes_per_lane: int = 0
     _by_pc: dict = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -273,6 +300,13 @@ class Program:
         if self.vgprs_per_lane < 1 or self.lds_bytes_per_wave < 0 or self.waves_per_workgroup < 1:
             raise ValueError(f"Program {self.name}: vgprs_per_lane >= 1, lds_bytes_per_wave >= 0 "
                              "and waves_per_workgroup >= 1 are required")
+        if self.sgprs_per_wave < 0 or self.scratch_bytes_per_lane < 0:
+            raise ValueError(f"Program {self.name}: sgprs_per_wave and scratch_bytes_per_lane must be >= 0")
+        for ins in instrs:
+            for p in ins.waits_for or ():
+                if p not in by_pc or by_pc[p].kind not in (Kind.LOAD, Kind.ATOMIC):
+                    raise ValueError(f"Program {self.name}: {ins.name} waits for pc {p}, "
+                                     "which is not a load or atomic of the program")
         _check(self.body, frozenset(), set(by_pc), self.name)
 
     def instr(self, pc: int) -> Instr:
@@ -303,7 +337,8 @@ class Program:
         return {"name": self.name, "instrs": [i.to_dict() for i in self.instrs],
                 "body": _node_to_json(self.body), "vgprs_per_lane": self.vgprs_per_lane,
                 "lds_bytes_per_wave": self.lds_bytes_per_wave,
-                "waves_per_workgroup": self.waves_per_workgroup}
+                "waves_per_workgroup": self.waves_per_workgroup, "sgprs_per_wave": self.sgprs_per_wave,
+                "scratch_bytes_per_lane": self.scratch_bytes_per_lane}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Program":
@@ -311,7 +346,9 @@ class Program:
             return cls(name=str(d["name"]), instrs=tuple(Instr.from_dict(i) for i in d["instrs"]),
                        body=_node_from_json(d["body"]), vgprs_per_lane=int(d.get("vgprs_per_lane", 64)),
                        lds_bytes_per_wave=int(d.get("lds_bytes_per_wave", 0)),
-                       waves_per_workgroup=int(d.get("waves_per_workgroup", 1)))
+                       waves_per_workgroup=int(d.get("waves_per_workgroup", 1)),
+                       sgprs_per_wave=int(d.get("sgprs_per_wave", 0)),
+                       scratch_bytes_per_lane=int(d.get("scratch_bytes_per_lane", 0)))
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed program description: {exc}") from None
 

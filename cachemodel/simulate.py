@@ -1,8 +1,17 @@
 """Simulate a trace on a GPU: replay, coalescing, LDS, caches, timing; statistics and report.
 
-:func:`simulate` processes the trace in chunks of whole dispatch rounds
-(see :mod:`cachemodel.memory`), so memory stays bounded by the chunk size and
-a chunked run gives exactly the statistics of a whole one.
+Two timing models:
+
+* ``timing="event"`` (default): the per-CU event simulation of
+  :mod:`cachemodel.eventsim`, with dynamic dispatch; caches are simulated in
+  its time order. Chunks are whole workgroups.
+* ``timing="bound"``: the max-of-terms lower bound of :mod:`cachemodel.timing`
+  over the static round-robin dispatch of :mod:`cachemodel.memory`. Chunks are
+  whole dispatch rounds.
+
+:func:`simulate` processes the trace in chunks, so memory stays bounded by the
+chunk size and a chunked run gives exactly (bit for bit) the statistics of a
+whole one.
 """
 
 from __future__ import annotations
@@ -18,11 +27,19 @@ from .atomicio import atomic_write
 from .coalescer import coalesce
 from .hardware import FURY_X, GpuConfig
 from .lds import lds_conflicts
-from .memory import MemorySystem, MemoryTotals
-from .program import MAX_PCS, Program
+from .cache import CacheStats
+from .eventsim import (C_DRAM_READ_LINES, C_DRAM_WRITE_LINES, C_L1_EVICT, C_L1_FILLS, C_L1_READ_MISSES, C_L1_READS,
+                       C_L1_WRITE_MISSES, C_L1_WRITES, C_L2_EVICT, C_L2_PARTIAL, C_L2_READ_MISSES,
+                       C_L2_READS, C_L2_WALLOC, C_L2_WB, C_L2_WRITE_MISSES, C_L2_WRITES, C_SC_EVICT, C_SC_FILLS,
+                       C_SC_READ_MISSES, C_SC_READS, C_SC_WRITE_MISSES, C_SC_WRITES, EventSimulator)
+from .memory import CuTotals, MemorySystem, MemoryTotals
+from .program import MAX_PCS, Program, Space
 from .replay import replay
-from .timing import Calibration, TimingEstimate, estimate, load_calibration
+from .timing import Calibration, EventTiming, TimingEstimate, estimate, event_timing, load_calibration
 from .trace import Events, Trace
+
+#: The timing models :class:`Simulator` offers.
+TIMING_MODELS = ("event", "bound")
 
 #: Default lanes per chunk; rounded to whole dispatch rounds (at least one).
 DEFAULT_CHUNK_LANES = 1 << 18
@@ -44,7 +61,14 @@ class SimulationResult:
         depth_lane_events, depth_instructions: (256,) terms of SIMD efficiency per depth.
         loop_iterations: loop bodies run, summed over waves.
         memory: the hierarchy's counts.
-        timing: the timing estimate.
+        timing: the event model's :class:`~cachemodel.timing.EventTiming`, or the
+            bound model's :class:`~cachemodel.timing.TimingEstimate`.
+        per_wave: one numpy array per statistic, one entry per wave in dispatch
+            order: ``instructions`` (wave instructions issued), ``active_lanes``
+            (summed over them), ``l1_requests`` (vector line requests),
+            ``l1_misses`` (of those, L1 read misses) and ``cycles`` (the wave's
+            simulated residency, from dispatch to its end). Under the bound
+            model the last two are -1 (it has no per-wave time).
     """
 
     program: Program
@@ -59,7 +83,8 @@ class SimulationResult:
     depth_instructions: np.ndarray
     loop_iterations: int
     memory: MemoryTotals
-    timing: TimingEstimate
+    timing: EventTiming | TimingEstimate
+    per_wave: dict = None
 
     @property
     def simd_efficiency(self) -> float:
@@ -112,6 +137,7 @@ class SimulationResult:
                     "conflict_cycles": m.lds_conflict_cycles, "bank_conflict_rate": self.bank_conflict_rate},
             "l1": level(m.l1), "scalar": level(m.scalar), "l2": level(m.l2),
             "dram": {"read_bytes": m.dram_read_bytes, "write_bytes": m.dram_write_bytes},
+            "l2_write_allocations": m.l2_write_allocations, "l2_partial_fills": m.l2_partial_fills,
             "timing": self.timing.to_dict(),
             "mrays_per_s": self.timing.mrays_per_s, "bound": self.timing.bound,
         }
@@ -141,12 +167,17 @@ class SimulationResult:
             rows.append([name] + [f"{getattr(s, name):,}" for s in (m.l1, m.scalar, m.l2)])
         rows.append(["hit rate"] + [f"{s.hit_rate:.1%}" if s.accesses else "-" for s in (m.l1, m.scalar, m.l2)])
         out.append(_table(["", "L1 (all CUs)", "scalar", "L2"], rows))
-        out += [f"DRAM              {m.dram_read_bytes / 2**20:,.1f} MiB read, {m.dram_write_bytes / 2**20:,.1f} "
-                f"MiB written", ""]
+        out += [f"DRAM              {m.dram_read_bytes / 2**20:,.1f} MiB read (= L2 read fills, "
+                f"{m.l2_partial_fills:,} of them completing partly written lines), "
+                f"{m.dram_write_bytes / 2**20:,.1f} MiB written; L2 write allocations (no DRAM read) "
+                f"{m.l2_write_allocations:,}", ""]
+        if isinstance(t, EventTiming):
+            out += t.report_lines(self.gpu.clock_hz)
+            return "\n".join(out)
         trows = [[name, f"{cyc:,.0f}", "<- bound" if name == t.bound else ""] for name, cyc in t.terms.items()]
-        out.append(_table(["timing term", "cycles", ""], trows))
+        out.append(_table(["timing term (bound model)", "cycles", ""], trows))
         out.append(f"frame             {t.frame_seconds * 1e3:.3f} ms at {self.gpu.clock_hz / 1e6:.0f} MHz: "
-                   f"{t.mrays_per_s:.1f} Mrays/s (latency scale {t.latency_scale:.3g})")
+                   f"{t.mrays_per_s:.1f} Mrays/s (a lower bound on time, latency scale {t.latency_scale:.3g})")
         return "\n".join(out)
 
 
@@ -156,42 +187,61 @@ class Simulator:
     Feed the trace's lanes in dispatch order as consecutive chunks, each
     renumbered from lane 0 (as :meth:`Events.lanes` cuts them); every chunk but
     the last must hold a whole number of :attr:`lanes_per_chunk` lanes (whole
-    dispatch rounds). The statistics are exactly those of one :func:`simulate`
-    of the whole trace.
+    workgroups for the event model, whole dispatch rounds for the bound one).
+    The statistics are exactly those of one :func:`simulate` of the whole trace.
 
     Args:
         program: the variant's declared program.
         gpu: hardware description.
-        calibration: the timing constant; default: the shipped calibration.
-        seed: seed of random replacement, if configured.
+        calibration: the event model's fitted constant; default: the shipped calibration.
+        seed: seed of random replacement, if configured (bound model).
+        timing: ``"event"`` (the event simulation) or ``"bound"`` (max-of-terms lower bound).
 
     Raises:
-        ValueError: the kernel cannot run on this GPU (no wave fits a CU).
+        ValueError: the kernel cannot run on this GPU (no wave fits a CU), or an unknown timing model.
     """
 
     def __init__(self, program: Program, gpu: GpuConfig = FURY_X, *, calibration: Calibration | None = None,
-                 seed: int = 0):
+                 seed: int = 0, timing: str = "event"):
+        if timing not in TIMING_MODELS:
+            raise ValueError(f"unknown timing model {timing!r}; choose from {', '.join(TIMING_MODELS)}")
         if gpu.wave_size > 64:
             raise ValueError(f"wave size {gpu.wave_size} exceeds the replay's 64-lane masks")
+        if program.sgprs_per_wave > gpu.pipeline.sgprs_per_simd:
+            raise ValueError(f"{program.name} uses {program.sgprs_per_wave} SGPRs, more than a SIMD of {gpu.name} "
+                             f"has ({gpu.pipeline.sgprs_per_simd})")
         occ = gpu.occupancy(program.vgprs_per_lane, program.lds_bytes_per_wave * program.waves_per_workgroup,
-                            program.waves_per_workgroup)
+                            program.waves_per_workgroup, program.sgprs_per_wave)
         if occ < 1:
             raise ValueError(f"{program.name} does not fit a CU of {gpu.name}: {program.vgprs_per_lane} VGPRs and "
                              f"{program.lds_bytes_per_wave} B of LDS per wave leave room for no wave")
-        self.program, self.gpu, self.occupancy = program, gpu, occ
+        self.program, self.gpu, self.occupancy, self.timing = program, gpu, occ, timing
         self.calibration = calibration if calibration is not None else load_calibration()
-        self._mem = MemorySystem(gpu, program, occ, seed=seed)
+        if timing == "bound":
+            self._mem = MemorySystem(gpu, program, occ, seed=seed)
+            self._ev = None
+        else:
+            self._mem = None
+            self._ev = EventSimulator(gpu, program, occ, overhead_ops=self.calibration.overhead_ops)
+        self._is_vector = np.isin(program.table("space"), [Space.GLOBAL, Space.SCRATCH])
         self._n_lanes = self._n_events = self._n_k = self._active = self._loops = 0
         self._by_pc_n = np.zeros(64, np.int64)
         self._by_pc_l = np.zeros(64, np.int64)
         self._d_lanes = np.zeros(256, np.int64)
         self._d_instr = np.zeros(256, np.int64)
+        self._static = MemoryTotals(l1=CacheStats(), scalar=CacheStats(), l2=CacheStats(), cu=CuTotals.zeros(gpu.cus),
+                                    l2_slice_lines=np.zeros(gpu.l2.slices, np.int64),
+                                    scalar_cache_lines=np.zeros(gpu.n_scalar_caches, np.int64))
+        self._wave_instr, self._wave_active, self._wave_l1req = [], [], []
         self._closed = False
+        self._result = None
 
     @property
     def lanes_per_chunk(self) -> int:
-        """Lanes of one dispatch round: every chunk but the last holds a multiple of them."""
-        return self._mem.waves_per_round * self.gpu.wave_size
+        """Lanes every chunk but the last holds a multiple of (a workgroup; a dispatch round when bound)."""
+        if self._mem is not None:
+            return self._mem.waves_per_round * self.gpu.wave_size
+        return self.program.waves_per_workgroup * self.gpu.wave_size
 
     @property
     def n_lanes(self) -> int:
@@ -203,6 +253,8 @@ class Simulator:
         if self._closed:
             raise ValueError(f"a chunk of {self.lanes_per_chunk:,}-lane multiples must precede a partial one; "
                              "no chunk may follow a partial chunk")
+        if self._result is not None:
+            raise ValueError("this simulation has been closed by result(); start a new Simulator")
         if ev.n_lanes % self.lanes_per_chunk:
             self._closed = True
         # pcs index 64-bit masks natively: reject any beyond them here; the replay
@@ -213,7 +265,18 @@ class Simulator:
         rep = replay(program, ev, gpu.wave_size)
         req = coalesce(program, ev, rep, gpu.l1.line_bytes)
         lds = lds_conflicts(program, ev, rep, gpu.lds.banks, gpu.lds.bank_bytes, gpu.wave_size // 2)
-        self._mem.process(rep, req, lds)
+        if self._mem is not None:
+            self._mem.process(rep, req, lds)
+        else:
+            self._ev.feed(rep, req, lds)
+            t = self._static
+            t.requests += req.n_requests
+            t.request_instructions += int(req.n_instructions)
+            t.bytes_requested += int(req.bytes_requested)
+            t.lds_instructions += lds.n_instructions
+            t.lds_cycles += int(lds.cycles.sum())
+            t.lds_conflict_cycles += int(lds.conflict_cycles.sum())
+            t.lds_active_halves += int(lds.active_halves.sum())
         self._n_lanes += ev.n_lanes
         self._n_events += len(ev)
         self._n_k += rep.n_winstr
@@ -224,36 +287,109 @@ class Simulator:
         dl, di = rep.depth_counts(ev)
         self._d_lanes += dl
         self._d_instr += di
+        self._wave_instr.append(np.diff(rep.wave_winstr_start).astype(np.int64))
+        self._wave_active.append(np.bincount(rep.winstr_wave, weights=rep.winstr_active,
+                                             minlength=rep.n_waves).astype(np.int64))
+        if req.n_requests:
+            vec = self._is_vector[rep.winstr_pc[req.req_winstr]]
+            self._wave_l1req.append(np.bincount(rep.winstr_wave[req.req_winstr[vec]],
+                                                minlength=rep.n_waves).astype(np.int64))
+        else:
+            self._wave_l1req.append(np.zeros(rep.n_waves, np.int64))
 
     def result(self) -> SimulationResult:
-        """Close the run (dirty L2 lines written back) and estimate its time."""
-        totals = self._mem.finish()
-        timing = estimate(self.gpu, totals, self.occupancy, self._n_lanes, self.calibration)
+        """Close the run (the event model runs to its end; dirty L2 lines written back) and report it."""
+        if self._result is not None:
+            return self._result
+        n_waves = sum(len(x) for x in self._wave_instr)
+        per_wave = {"instructions": _cat(self._wave_instr), "active_lanes": _cat(self._wave_active),
+                    "l1_requests": _cat(self._wave_l1req)}
+        if self._mem is not None:
+            totals = self._mem.finish()
+            totals.l2_write_allocations = int(totals.l2.write_misses)
+            timing = estimate(self.gpu, totals, self.occupancy, self._n_lanes)
+            per_wave["l1_misses"] = np.full(n_waves, -1, np.int64)
+            per_wave["cycles"] = np.full(n_waves, -1.0)
+        else:
+            ev = self._ev
+            ev.finish()
+            rec = ev.records()
+            if len(rec["gid"]) != n_waves:
+                raise RuntimeError(f"event simulation ended {len(rec['gid'])} of {n_waves} waves")
+            totals = self._event_totals()
+            timing = event_timing(self.gpu, ev, self._n_lanes, self.occupancy, rec)
+            per_wave["l1_misses"] = rec["l1miss"].astype(np.int64)
+            per_wave["cycles"] = (rec["end"] - rec["start"]).astype(np.float64)
         by_pc = {int(pc): (int(self._by_pc_n[pc]), int(self._by_pc_l[pc])) for pc in np.flatnonzero(self._by_pc_n)}
-        return SimulationResult(program=self.program, gpu=self.gpu, n_lanes=self._n_lanes, n_events=self._n_events,
-                                occupancy=self.occupancy, wave_instructions=self._n_k, active_lanes=self._active,
-                                by_pc=by_pc, depth_lane_events=self._d_lanes, depth_instructions=self._d_instr,
-                                loop_iterations=self._loops, memory=totals, timing=timing)
+        self._result = SimulationResult(
+            program=self.program, gpu=self.gpu, n_lanes=self._n_lanes, n_events=self._n_events,
+            occupancy=self.occupancy, wave_instructions=self._n_k, active_lanes=self._active, by_pc=by_pc,
+            depth_lane_events=self._d_lanes, depth_instructions=self._d_instr, loop_iterations=self._loops,
+            memory=totals, timing=timing, per_wave=per_wave)
+        return self._result
+
+    def _event_totals(self) -> MemoryTotals:
+        ev, gpu, t = self._ev, self.gpu, self._static
+        c = ev.cnt
+        line = gpu.l2.line_bytes
+
+        def stats(reads, writes, read_misses, write_misses, fills, evict, wb=0):
+            misses = read_misses + write_misses
+            acc = reads + writes
+            return CacheStats(accesses=acc, hits=acc - misses, misses=misses, read_accesses=reads,
+                              write_accesses=writes, read_misses=read_misses, write_misses=write_misses,
+                              hit_lines=acc - misses, miss_lines=fills, hit_bytes=(acc - misses) * line,
+                              miss_bytes=misses * line, evictions=evict, writebacks=wb)
+
+        l1 = stats(*(int(c[i]) for i in (C_L1_READS, C_L1_WRITES, C_L1_READ_MISSES, C_L1_WRITE_MISSES, C_L1_FILLS,
+                                          C_L1_EVICT)))
+        sc = stats(*(int(c[i]) for i in (C_SC_READS, C_SC_WRITES, C_SC_READ_MISSES, C_SC_WRITE_MISSES, C_SC_FILLS,
+                                          C_SC_EVICT)))
+        dirty = int(((ev.l2_dirty != 0) & (ev.l2_tags != np.uint64(0xFFFFFFFFFFFFFFFF))).sum())
+        l2 = stats(int(c[C_L2_READS]), int(c[C_L2_WRITES]), int(c[C_L2_READ_MISSES]), int(c[C_L2_WRITE_MISSES]),
+                   int(c[C_DRAM_READ_LINES]), int(c[C_L2_EVICT]), int(c[C_L2_WB]))
+        l2 = CacheStats(**{**l2.to_dict(), "dirty_lines_at_end": dirty})
+        busy = ev.busy.reshape(gpu.cus, 5)
+        cu = CuTotals.zeros(gpu.cus)
+        cu.issue_cycles += busy[:, 0].astype(np.int64)
+        cu.lds_cycles += busy[:, 3].astype(np.int64)
+        return MemoryTotals(
+            l1=l1, scalar=sc, l2=l2, cu=cu, l2_slice_lines=ev.slice_lines.copy(),
+            scalar_cache_lines=np.zeros(gpu.n_scalar_caches, np.int64),
+            # DRAM reads are exactly the L2's read fills; writes the dirty lines written back,
+            # during the run and by the final flush
+            dram_read_bytes=int(c[C_DRAM_READ_LINES]) * line,
+            dram_write_bytes=(int(c[C_DRAM_WRITE_LINES]) + dirty) * line,
+            requests=t.requests, request_instructions=t.request_instructions, bytes_requested=t.bytes_requested,
+            lds_instructions=t.lds_instructions, lds_cycles=t.lds_cycles, lds_conflict_cycles=t.lds_conflict_cycles,
+            lds_active_halves=t.lds_active_halves, l2_write_allocations=int(c[C_L2_WALLOC]),
+            l2_partial_fills=int(c[C_L2_PARTIAL]))
+
+
+def _cat(parts):
+    return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
 def simulate(program: Program, events: Events, gpu: GpuConfig = FURY_X, *, calibration: Calibration | None = None,
-             chunk_lanes: int = DEFAULT_CHUNK_LANES, seed: int = 0, progress=None) -> SimulationResult:
+             chunk_lanes: int = DEFAULT_CHUNK_LANES, seed: int = 0, progress=None,
+             timing: str = "event") -> SimulationResult:
     """Simulate ``events`` of ``program`` on ``gpu`` (a :class:`Simulator` fed in chunks).
 
     Args:
         program: the variant's declared program.
         events: its per-lane trace.
         gpu: hardware description.
-        calibration: the timing constant; default: the shipped calibration.
-        chunk_lanes: lanes processed at once (rounded to whole dispatch rounds).
+        calibration: the event model's fitted constant; default: the shipped calibration.
+        chunk_lanes: lanes processed at once (rounded to whole chunks, see :attr:`Simulator.lanes_per_chunk`).
         seed: seed of random replacement, if configured.
         progress: called with the lanes finished after each chunk.
+        timing: ``"event"`` (default) or ``"bound"``.
 
     Raises:
         ReplayError: the trace does not follow the program.
         ValueError: the kernel cannot run on this GPU (no wave fits a CU).
     """
-    sim = Simulator(program, gpu, calibration=calibration, seed=seed)
+    sim = Simulator(program, gpu, calibration=calibration, seed=seed, timing=timing)
     step = max(1, chunk_lanes // sim.lanes_per_chunk) * sim.lanes_per_chunk
     for lo in range(0, events.n_lanes, step):
         hi = min(lo + step, events.n_lanes)

@@ -28,12 +28,18 @@ Per compute unit ``c`` (``S`` SIMDs, ``occ`` resident waves, ``W_c`` waves):
 Frame cycles ``F = max(max_c T_c, L2, scalar, DRAM)``; the term that attains
 it *bounds* the run. Frame time ``F / clock``; ``Mrays/s = rays / time / 1e6``.
 
-The one free constant is ``k`` (``latency_scale``): how much of a load's
-latency a wave really waits for, which no count in the trace determines (it
-lumps memory-level parallelism within a wave, the wave scheduler and the
-latencies' own uncertainty). It is fitted once, to the one measurement the
-project models (:func:`fit_latency_scale`), and stored with that provenance in
-``calibration.toml``; everything else is predicted.
+This max-of-terms estimate is ``--timing bound``: a quick lower bound on
+time, with no fitted constant (``k = 1``, the latency of every load fully
+exposed only along the longest chain). The default timing is the event
+simulation of :mod:`cachemodel.eventsim`; :class:`EventTiming` is its report.
+
+The event model's one fitted constant is ``overhead_ops``: VALU operations
+every wave instruction issues on top of the ones the program declares (the
+loop control, EXEC-mask and ``s_waitcnt`` instructions the trace does not
+record). It is fitted once, to the one measurement the project models
+(:func:`fit_overhead`), and stored with that provenance in
+``calibration.toml``; everything else is cited or flagged as an assumption in
+:mod:`cachemodel.hardware`.
 """
 
 from __future__ import annotations
@@ -54,26 +60,46 @@ GLOBAL_TERMS = ("l2_bandwidth", "scalar_bandwidth", "dram_bandwidth")
 
 @dataclass(frozen=True)
 class Calibration:
-    """The timing model's fitted constant and where it came from.
+    """The event model's fitted constant and where it came from.
 
     Attributes:
-        latency_scale: ``k`` of the latency term (dimensionless).
-        measured_mrays_per_s: the measurement it was fitted to.
+        overhead_ops: VALU operations every wave instruction issues beyond its
+            declared ones (>= 0; see the module docstring).
+        measured_mrays_per_s: the measurement it was fitted to (0: uncalibrated).
         source: what was measured, on what, and where it is reported.
-        fitted_on: the simulated run it was fitted with (scene, hash, rays, variant).
+        fitted_on: the simulated run it was fitted with (scene, hash, variant).
+        resolution: primary-ray resolution of the fit, ``"WxH"``.
+        order: dispatch order of the fit's primary rays (scanline, tile8, morton).
     """
 
-    latency_scale: float = 1.0
+    overhead_ops: float = 0.0
     measured_mrays_per_s: float = 0.0
     source: str = "uncalibrated"
     fitted_on: str = ""
+    resolution: str = ""
+    order: str = ""
 
     def __post_init__(self):
-        if not np.isfinite(self.latency_scale) or self.latency_scale <= 0:
-            raise ValueError(f"Calibration.latency_scale must be a positive number, got {self.latency_scale}")
+        if isinstance(self.overhead_ops, bool) or not isinstance(self.overhead_ops, (int, float)) \
+                or not np.isfinite(self.overhead_ops) or self.overhead_ops < 0:
+            raise ValueError(f"Calibration.overhead_ops must be a finite number >= 0, got {self.overhead_ops!r}")
+        m = self.measured_mrays_per_s
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not np.isfinite(m) or m < 0:
+            raise ValueError(f"Calibration.measured_mrays_per_s must be a finite number >= 0, got {m!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def check_measurement(measured_mrays_per_s) -> float:
+    """``measured_mrays_per_s`` as a float; ValueError if it is not a finite positive number."""
+    try:
+        m = float(measured_mrays_per_s)
+    except (TypeError, ValueError):
+        raise ValueError(f"the measured rate must be a number of Mrays/s, got {measured_mrays_per_s!r}") from None
+    if not np.isfinite(m) or m <= 0:
+        raise ValueError(f"the measured rate must be a finite number of Mrays/s > 0, got {measured_mrays_per_s!r}")
+    return m
 
 
 def load_calibration(path=None) -> Calibration:
@@ -81,15 +107,24 @@ def load_calibration(path=None) -> Calibration:
     if path is None:
         text = resources.files("cachemodel").joinpath("calibration.toml").read_text()
     else:
-        text = Path(path).read_text()
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ValueError(f"calibration file {path}: {exc.strerror or exc}") from None
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"calibration file {path or 'calibration.toml'}: {exc}") from None
+    if "latency_scale" in d:
+        raise ValueError(f"calibration file {path or 'calibration.toml'} fits the old max-of-terms model "
+                         "(latency_scale); run `simt-raycast calibrate` again for the event model")
     unknown = set(d) - set(Calibration.__dataclass_fields__)
     if unknown:
         raise ValueError(f"calibration file: unknown keys {sorted(unknown)}")
-    return Calibration(**d)
+    try:
+        return Calibration(**d)
+    except TypeError as exc:
+        raise ValueError(f"calibration file {path or 'calibration.toml'}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -124,9 +159,14 @@ class TimingEstimate:
 
 
 def estimate(gpu: GpuConfig, totals: MemoryTotals, occupancy: int, n_rays: int,
-             calibration: Calibration | None = None) -> TimingEstimate:
-    """The timing estimate of a simulated run (equations in the module docstring)."""
-    k = (calibration or Calibration()).latency_scale
+             latency_scale: float = 1.0) -> TimingEstimate:
+    """The max-of-terms estimate of a simulated run (equations in the module docstring).
+
+    ``latency_scale`` is ``k``; the default 1 makes the estimate a lower bound on time.
+    """
+    k = float(latency_scale)
+    if not np.isfinite(k) or k <= 0:
+        raise ValueError(f"latency_scale must be a positive number, got {latency_scale!r}")
     cu = totals.cu
     resident = np.maximum(np.minimum(occupancy, cu.waves), 1)
     per_cu = {
@@ -154,19 +194,20 @@ def estimate(gpu: GpuConfig, totals: MemoryTotals, occupancy: int, n_rays: int,
 
 def fit_latency_scale(gpu: GpuConfig, totals: MemoryTotals, occupancy: int, n_rays: int,
                       measured_mrays_per_s: float) -> float:
-    """The ``latency_scale`` at which :func:`estimate` predicts ``measured_mrays_per_s``.
+    """The ``k`` at which :func:`estimate` predicts ``measured_mrays_per_s`` (the bound model's old fit).
 
     The frame time is non-decreasing in ``k``, so a bisection over
-    ``[1e-4, 1e4]`` finds it; if even the smallest ``k`` predicts fewer Mrays/s
-    than measured (the run is bound by a bandwidth or issue term), no latency
-    scale can fit and ValueError says which term bounds it.
+    ``[1e-4, 1e4]`` finds it; ValueError if no ``k`` fits or the measurement
+    is not a finite positive number.
     """
+    measured_mrays_per_s = check_measurement(measured_mrays_per_s)
+
     def mrays(k):
-        return estimate(gpu, totals, occupancy, n_rays, Calibration(latency_scale=k)).mrays_per_s
+        return estimate(gpu, totals, occupancy, n_rays, k).mrays_per_s
 
     lo, hi = 1e-4, 1e4
     if mrays(lo) < measured_mrays_per_s:
-        est = estimate(gpu, totals, occupancy, n_rays, Calibration(latency_scale=lo))
+        est = estimate(gpu, totals, occupancy, n_rays, lo)
         raise ValueError(f"cannot fit: even without latency the run is {est.bound}-bound at "
                          f"{est.mrays_per_s:.1f} Mrays/s, slower than the measured {measured_mrays_per_s}")
     if mrays(hi) > measured_mrays_per_s:
@@ -178,3 +219,129 @@ def fit_latency_scale(gpu: GpuConfig, totals: MemoryTotals, occupancy: int, n_ra
         else:
             hi = mid
     return hi
+
+
+#: Utilisation at or above which a resource is named as what bounds a run; below it the
+#: run is latency-bound (a reporting convention, not a model constant).
+BOUND_UTILIZATION = 0.7
+
+#: Resources whose utilisation the event model reports: per-CU ones at the busiest CU.
+RESOURCES = ("simd", "ta", "l1", "lds", "scalar", "l2_slice", "dram")
+
+
+@dataclass(frozen=True)
+class EventTiming:
+    """What the event simulation measured about time: a profiler's view of one run.
+
+    Attributes:
+        frame_cycles: cycles from the first dispatch until the last wave ended.
+        frame_seconds: their duration at the GPU clock.
+        mrays_per_s: rays per second / 1e6.
+        bound: the resource that bounds the run (its utilisation is at least
+            :data:`BOUND_UTILIZATION`), or ``"latency"``.
+        causes: wave-cycles by cause (wave residency split into issue, SIMD
+            contention, waiting on vmcnt, on lgkmcnt, TA queue, LDS queue,
+            scalar queue, barrier), summed over waves.
+        vmcnt_parts: the vmcnt wait split by where the awaited loads spent
+            their time (TA, L1 queue, L1, miss queue, L2 queue, L2, DRAM queue,
+            DRAM, waiting for earlier accesses in vmcnt order).
+        utilization: resource -> busy fraction of the frame (busiest instance).
+        utilization_mean: resource -> busy fraction averaged over instances.
+        dispatch_tail_cycles: frame cycles minus the mean CU's last busy cycle.
+        empty_slot_fraction: fraction of wave-slot cycles with no wave resident.
+        waves_over_time: achieved waves per CU in :data:`TIME_BINS` equal bins of the frame.
+        mean_load_latency: cycles from a vector load's issue to its data, on average.
+        overhead_ops: the calibration constant used.
+    """
+
+    frame_cycles: float
+    frame_seconds: float
+    mrays_per_s: float
+    bound: str
+    causes: dict
+    vmcnt_parts: dict
+    utilization: dict
+    utilization_mean: dict
+    dispatch_tail_cycles: float
+    empty_slot_fraction: float
+    waves_over_time: np.ndarray
+    mean_load_latency: float
+    overhead_ops: float
+
+    def to_dict(self) -> dict:
+        return {"model": "event", "frame_cycles": float(self.frame_cycles), "frame_ms": self.frame_seconds * 1e3,
+                "mrays_per_s": self.mrays_per_s, "bound": self.bound,
+                "causes_wave_cycles": {k: float(v) for k, v in self.causes.items()},
+                "vmcnt_wait_parts": {k: float(v) for k, v in self.vmcnt_parts.items()},
+                "utilization": {k: float(v) for k, v in self.utilization.items()},
+                "utilization_mean": {k: float(v) for k, v in self.utilization_mean.items()},
+                "dispatch_tail_cycles": float(self.dispatch_tail_cycles),
+                "empty_slot_fraction": float(self.empty_slot_fraction),
+                "waves_per_cu_over_time": [float(x) for x in self.waves_over_time],
+                "mean_load_latency": float(self.mean_load_latency), "overhead_ops": self.overhead_ops}
+
+    def report_lines(self, clock_hz: float) -> list:
+        """The timing part of a text report."""
+        total = sum(self.causes.values()) or 1.0
+        out = ["cycles by cause (share of wave residency)"]
+        out += [f"  {k:<16} {v / total:6.1%}" for k, v in self.causes.items()]
+        vm = sum(self.vmcnt_parts.values())
+        if vm > 0:
+            out.append("vmcnt wait by where the awaited loads were")
+            out += [f"  {k:<16} {v / total:6.1%}" for k, v in self.vmcnt_parts.items()]
+        out.append("utilisation      " + "  ".join(f"{k} {self.utilization[k]:.0%} (mean "
+                                                  f"{self.utilization_mean[k]:.0%})" for k in RESOURCES))
+        out.append(f"dispatch tail    {self.dispatch_tail_cycles:,.0f} cycles; empty wave slots "
+                   f"{self.empty_slot_fraction:.1%}; mean vector-load latency {self.mean_load_latency:,.0f} cycles")
+        out.append("waves per CU     " + " ".join(f"{x:.1f}" for x in self.waves_over_time))
+        out.append(f"frame            {self.frame_cycles:,.0f} cycles = {self.frame_seconds * 1e3:.3f} ms at "
+                   f"{clock_hz / 1e6:.0f} MHz: {self.mrays_per_s:.1f} Mrays/s, bound: {self.bound} "
+                   f"(overhead_ops {self.overhead_ops:.3g}, fitted)")
+        return out
+
+
+#: Bins of the achieved-occupancy time series.
+TIME_BINS = 16
+
+
+def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict) -> EventTiming:
+    """Build the :class:`EventTiming` of a finished :class:`~cachemodel.eventsim.EventSimulator`."""
+    from .eventsim import CAUSES, F_END, F_LOAD_LAT, C_LOADS, C_DRAM_READ_LINES, C_DRAM_WRITE_LINES, VM_PARTS
+
+    frame = float(sim.fac[F_END])
+    seconds = frame / gpu.clock_hz
+    mrays = n_rays / seconds / 1e6 if seconds > 0 else float("inf")
+    cus = gpu.cus
+    busy = sim.busy.reshape(cus, 5)
+    f = frame if frame > 0 else 1.0
+    per_cu = {"simd": busy[:, 0] / gpu.simds_per_cu, "ta": busy[:, 1], "l1": busy[:, 2], "lds": busy[:, 3],
+              "scalar": busy[:, 4]}
+    util = {k: float(v.max(initial=0) / f) for k, v in per_cu.items()}
+    mean = {k: float(v.mean() / f) for k, v in per_cu.items()}
+    sl = sim.slice_lines * sim.slice_service
+    util["l2_slice"] = float(sl.max(initial=0) / f)
+    mean["l2_slice"] = float(sl.mean() / f)
+    dr = (sim.cnt[C_DRAM_READ_LINES] + sim.cnt[C_DRAM_WRITE_LINES]) * sim.dram_service / f
+    util["dram"] = mean["dram"] = float(dr)
+    top = max(util, key=util.get)
+    bound = top if util[top] >= BOUND_UTILIZATION else "latency"
+    start, end = records["start"], records["end"]
+    resid = float((end - start).sum())
+    slots = cus * occupancy * frame
+    edges = np.linspace(0.0, frame, TIME_BINS + 1)
+    if frame > 0 and len(start):
+        lo = np.clip(start[:, None], edges[None, :-1], edges[None, 1:])
+        hi = np.clip(end[:, None], edges[None, :-1], edges[None, 1:])
+        waves_t = (hi - lo).sum(axis=0) / (np.diff(edges) * cus)
+    else:
+        waves_t = np.zeros(TIME_BINS)
+    loads = int(sim.cnt[C_LOADS])
+    return EventTiming(
+        frame_cycles=frame, frame_seconds=seconds, mrays_per_s=mrays, bound=bound,
+        causes={k: float(v) for k, v in zip(CAUSES, sim.acc)},
+        vmcnt_parts={k: float(v) for k, v in zip(VM_PARTS, sim.vmc)},
+        utilization=util, utilization_mean=mean,
+        dispatch_tail_cycles=float(frame - sim.cu_last.mean()) if frame > 0 else 0.0,
+        empty_slot_fraction=float(1 - resid / slots) if slots > 0 else 0.0,
+        waves_over_time=waves_t, mean_load_latency=float(sim.fac[F_LOAD_LAT] / loads) if loads else 0.0,
+        overhead_ops=float(sim.cff[2]))

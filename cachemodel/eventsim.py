@@ -1,0 +1,1078 @@
+"""Per-CU event simulation of a GCN GPU running the replayed wave instructions.
+
+This is the timing model (``--timing event``, the default). It is a
+deterministic discrete-event simulation in one native Warp CPU kernel; the
+caches are simulated inside it, so the order in which requests reach each
+vector L1, scalar cache and the L2 is the order of simulated time, and cache
+statistics and time come from the same execution.
+
+Machine (numbers and their sources: :mod:`cachemodel.hardware`):
+
+* ``cus`` compute units of ``simds_per_cu`` SIMDs; a CU holds ``occupancy``
+  wave slots in blocks of one workgroup; slot ``i`` of a CU issues on SIMD
+  ``i mod simds_per_cu``. A wave64 VALU instruction keeps its SIMD busy
+  ``valu_cycles`` (4) cycles [GCN].
+* Dynamic dispatch: workgroups go, in dispatch order, to the CU blocks that
+  are free, in the order they became free (at the start: workgroup ``i`` to
+  CU ``i mod cus``); a block is free when all waves of its workgroup have
+  ended. Launch cost is not modelled.
+* A wave runs its wave instructions in order. Instruction ``k``:
+
+  1. waits for what it depends on: by default every load (and atomic) the
+     wave issued before it (the address of a traversal's next fetch comes
+     from the previous one's data); a program may declare instead, per
+     instruction, which instructions' results it needs
+     (:attr:`~cachemodel.program.Instr.waits_for`);
+  2. issues ``address_valu_ops + overhead`` VALU operations on its SIMD (the
+     address computation, and the fitted per-instruction overhead, see
+     :class:`~cachemodel.timing.Calibration`);
+  3. a GLOBAL or SCRATCH access goes through the CU's texture addresser (TA),
+     one instruction at a time, ``ceil4(size) * wave_size /
+     ta_bytes_per_cycle`` cycles (a dword load 4, a dwordx4 16 [GCN][ISA3]);
+     its line requests then enter the L1, one per cycle; a hit returns after
+     the L1 latency; a miss (and every store, the L1 being write-through)
+     takes one of the CU's ``l1_miss_limit`` miss slots, reaches its L2 slice
+     after half the L2 latency, is served in the slice's bandwidth, and an L2
+     miss in DRAM's bandwidth; LDS accesses use the CU's LDS for their
+     conflict-serialised cycles; SCALAR loads the CU group's scalar cache;
+  4. a load's own VALU work (``valu_ops``) waits for its data.
+
+* GCN3 wait rules [ISA3 sec. 4.4]: ``vmcnt`` counts vector-memory loads *and
+  stores* and decrements in issue order, so waiting for a load also waits
+  for every earlier vector access, stores included (a separate store counter
+  came only with GFX10); ``lgkmcnt`` covers LDS and scalar memory, also
+  treated in order. A store completes when the L2 acknowledges it; an atomic
+  when the L2 returns its old value; an LDS load after its LDS cycles and
+  the LDS latency, an LDS store after its cycles.
+* ``Kind.BARRIER``: the waves of a workgroup wait until every wave of it
+  still running has arrived (waves that ended count as arrived, as
+  ``s_barrier`` treats terminated waves).
+* Shared resources with queues: each L2 slice and DRAM serve lines at their
+  bandwidth in time buckets of :data:`BUCKET_CYCLES` cycles, so a request
+  arriving earlier in simulated time is never queued behind one arriving
+  later; the CU-local ones (SIMDs, TA, L1 port, LDS, scalar issue) are FIFO.
+* L2 slices: ``slice = xor-fold(addr / l2_interleave_bytes) mod slices`` (a
+  hashed interleave, :func:`l2_slice`).
+* The L2 is write-back with byte-masked lines: a write miss allocates the
+  line without reading DRAM; a later read of a line not wholly written
+  reads it from DRAM (a "partial fill"), so DRAM reads are exactly the L2's
+  read fills. A write covers its line when its lanes' bytes on that line add
+  up to the line size (contiguous, as traversal stores are).
+
+Events are pops of a binary heap of wave slots keyed by (time, slot), so the
+run is deterministic. All state lives in arrays that persist between calls:
+a chunk of the trace is simulated until a free block needs a workgroup that
+has not been fed yet, and the next call resumes exactly there, so any chunking
+gives bit-identical results (see :class:`EventSimulator`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from . import _warp  # noqa: F401  (initialises Warp quietly)
+
+#: Width of the time buckets in which L2 slices and DRAM count the lines they serve.
+BUCKET_CYCLES = 16
+#: Buckets kept per resource (a ring; the horizon must exceed any queue: 64 Ki cycles).
+BUCKET_RING = 4096
+
+NO_LINE = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
+
+# phases of a wave slot
+PH_ISSUE = wp.constant(0)
+PH_VALU = wp.constant(1)
+PH_BARRIER = wp.constant(2)
+
+# wave-cycle causes (acc)
+CAUSES = ("issue", "simd_contention", "vmcnt_wait", "lgkmcnt_wait", "ta_queue", "lds_queue",
+          "scalar_queue", "barrier")
+# the components of the loads waited for on vmcnt (vmc)
+VM_PARTS = ("ta", "l1_queue", "l1", "miss_queue", "l2_queue", "l2", "dram_queue", "dram", "vmcnt_order")
+# busy cycles of resources (busy): per CU simd, ta, l1, lds, scalar; then l2 lines, dram lines
+N_CAUSES = len(CAUSES)
+N_VM = len(VM_PARTS)
+
+# integer state (ist)
+IS_HEAP_N, IS_FIFO_HEAD, IS_FIFO_TAIL, IS_NEXT_WG, IS_N_RETIRED, IS_STARTED = range(6)
+N_IST = 8
+
+# counters (cnt)
+(C_L1_READS, C_L1_WRITES, C_L1_READ_MISSES, C_L1_WRITE_MISSES, C_L1_FILLS, C_L1_EVICT,
+ C_SC_READS, C_SC_WRITES, C_SC_READ_MISSES, C_SC_WRITE_MISSES, C_SC_FILLS, C_SC_EVICT,
+ C_L2_READS, C_L2_WRITES, C_L2_READ_MISSES, C_L2_WRITE_MISSES, C_L2_FILLS, C_L2_EVICT, C_L2_WB,
+ C_L2_WALLOC, C_L2_PARTIAL, C_DRAM_READ_LINES, C_DRAM_WRITE_LINES, C_LOADS, C_BARRIERS) = range(25)
+N_CNT = 32
+
+# float accumulators (fac): makespan, last event
+F_END, F_LOAD_LAT = range(2)
+N_FAC = 4
+
+# integer config (cfi)
+(CI_CUS, CI_OCC, CI_SIMDS, CI_WPW, CI_L1_SETS, CI_L1_WAYS, CI_SC_SETS, CI_SC_WAYS, CI_SC_SHARE,
+ CI_L2_SETS, CI_L2_WAYS, CI_SLICES, CI_IL_SHIFT, CI_MISS_LIMIT, CI_DRAM_CAP, CI_SLICE_CAP, CI_LINE_BYTES) = range(17)
+N_CFI = 20
+# float config (cff)
+(CF_VALU, CF_ADDR_OPS, CF_OVERHEAD, CF_LAT1, CF_LAT_SC, CF_LAT2, CF_LAT_MEM, CF_LAT_LDS, CF_BUCKET,
+ CF_DRAM_SERVICE, CF_SLICE_SERVICE) = range(11)
+N_CFF = 12
+
+
+def l2_slice(line: np.ndarray, line_bytes: int, interleave_bytes: int, slices: int) -> np.ndarray:
+    """The L2 slice of each line: the xor-fold of the interleave-granule index (numpy reference).
+
+    ``g = line * line_bytes // interleave_bytes``; the slice is the XOR of
+    ``g``'s successive ``log2(slices)``-bit groups, so strides of any power of
+    two spread over all slices.
+    """
+    bits = slices.bit_length() - 1
+    g = (np.asarray(line, np.uint64) << np.uint64(line_bytes.bit_length() - 1)) >> np.uint64(
+        interleave_bytes.bit_length() - 1)
+    s = np.zeros_like(g)
+    if bits == 0:
+        return s.astype(np.int64)
+    mask = np.uint64(slices - 1)
+    while np.any(g):
+        s ^= g & mask
+        g >>= np.uint64(bits)
+    return s.astype(np.int64)
+
+
+@wp.func
+def _slice_of(line: wp.uint64, line_shift: int, il_shift: int, slices: int) -> int:
+    g = (line << wp.uint64(line_shift)) >> wp.uint64(il_shift)
+    if slices == 1:
+        return 0
+    bits = int(0)
+    while (1 << bits) < slices:
+        bits += 1
+    m = wp.uint64(slices - 1)
+    s = wp.uint64(0)
+    while g != wp.uint64(0):
+        s = s ^ (g & m)
+        g = g >> wp.uint64(bits)
+    return int(s)
+
+
+@wp.func
+def _reserve(tag: wp.array(dtype=wp.int64), used: wp.array(dtype=wp.int32), base: int, t: wp.float64,
+             bucket: wp.float64, cap: int, service: wp.float64):
+    # The earliest bucket at or after t with room; the start is t, or the bucket's next
+    # free position when the request spills into a later bucket.
+    b = wp.int64(wp.floor(t / bucket))
+    while True:
+        i = base + int(b % wp.int64(4096))
+        if tag[i] != b:
+            tag[i] = b
+            used[i] = 0
+        if used[i] < cap:
+            start = wp.max(t, wp.float64(b) * bucket + wp.float64(used[i]) * service)
+            used[i] = used[i] + 1
+            return start
+        b = b + wp.int64(1)
+    return t
+
+
+@wp.func
+def _find(tags: wp.array(dtype=wp.uint64), base: int, ways: int, line: wp.uint64) -> int:
+    i = int(0)
+    while i < ways:
+        if tags[base + i] == line:
+            return i
+        i += 1
+    return -1
+
+
+@wp.func
+def _victim(tags: wp.array(dtype=wp.uint64), stamps: wp.array(dtype=wp.int64), base: int, ways: int) -> int:
+    v = int(0)
+    best = stamps[base]
+    i = int(0)
+    while i < ways:
+        if tags[base + i] == NO_LINE:
+            return i
+        if stamps[base + i] < best:
+            best = stamps[base + i]
+            v = i
+        i += 1
+    return v
+
+
+@wp.func
+def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp.float64,
+               cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
+               l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
+               l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint8),
+               l2_clock: wp.array(dtype=wp.int64),
+               sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32),
+               dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32),
+               cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64)):
+    """One line request at the L2: returns (done, slice queue, dram queue, served by dram)."""
+    line_shift = int(0)
+    while (1 << line_shift) < int(cfi[CI_LINE_BYTES]):
+        line_shift += 1
+    slices = int(cfi[CI_SLICES])
+    s = _slice_of(line, line_shift, int(cfi[CI_IL_SHIFT]), slices)
+    slice_lines[s] = slice_lines[s] + wp.int64(1)
+    bucket = cff[CF_BUCKET]
+    start = _reserve(sl_tag, sl_used, s * 4096, t_arrive, bucket, int(cfi[CI_SLICE_CAP]), cff[CF_SLICE_SERVICE])
+    l2q = start - t_arrive
+    lat2 = cff[CF_LAT2]
+    half = lat2 * wp.float64(0.5)
+    ways = int(cfi[CI_L2_WAYS])
+    sets = wp.uint64(cfi[CI_L2_SETS])
+    base = int(line % sets) * ways
+    clk = l2_clock[0] + wp.int64(1)
+    l2_clock[0] = clk
+    w = _find(l2_tags, base, ways, line)
+    needs_data = int(0)
+    if write != 0 and atomic == 0:
+        cnt[C_L2_WRITES] = cnt[C_L2_WRITES] + wp.int64(1)
+        if w < 0:
+            cnt[C_L2_WRITE_MISSES] = cnt[C_L2_WRITE_MISSES] + wp.int64(1)
+            cnt[C_L2_WALLOC] = cnt[C_L2_WALLOC] + wp.int64(1)
+    else:
+        cnt[C_L2_READS] = cnt[C_L2_READS] + wp.int64(1)
+        needs_data = 1
+        if w < 0:
+            cnt[C_L2_READ_MISSES] = cnt[C_L2_READ_MISSES] + wp.int64(1)
+        elif l2_full[base + w] == wp.uint8(0):
+            # present but only partly written: the rest of the line comes from DRAM
+            cnt[C_L2_READ_MISSES] = cnt[C_L2_READ_MISSES] + wp.int64(1)
+            cnt[C_L2_PARTIAL] = cnt[C_L2_PARTIAL] + wp.int64(1)
+    dram = int(0)
+    dq = wp.float64(0.0)
+    done = start + (lat2 - half)
+    dram_service = cff[CF_DRAM_SERVICE]
+    dcap = int(cfi[CI_DRAM_CAP])
+    if w < 0:
+        w = _victim(l2_tags, l2_stamps, base, ways)
+        if l2_tags[base + w] != NO_LINE:
+            cnt[C_L2_EVICT] = cnt[C_L2_EVICT] + wp.int64(1)
+            if l2_dirty[base + w] != wp.uint8(0):
+                cnt[C_L2_WB] = cnt[C_L2_WB] + wp.int64(1)
+                cnt[C_DRAM_WRITE_LINES] = cnt[C_DRAM_WRITE_LINES] + wp.int64(1)
+                _reserve(dr_tag, dr_used, 0, start, bucket, dcap, dram_service)
+        l2_tags[base + w] = line
+        l2_dirty[base + w] = wp.uint8(0)
+        l2_full[base + w] = wp.uint8(0)
+    if needs_data != 0 and l2_full[base + w] == wp.uint8(0):
+        cnt[C_DRAM_READ_LINES] = cnt[C_DRAM_READ_LINES] + wp.int64(1)
+        d0 = _reserve(dr_tag, dr_used, 0, start, bucket, dcap, dram_service)
+        dq = d0 - start
+        done = d0 + (cff[CF_LAT_MEM] - half)
+        dram = 1
+        l2_full[base + w] = wp.uint8(1)
+    if write != 0:
+        l2_dirty[base + w] = wp.uint8(1)
+        if full != 0:
+            l2_full[base + w] = wp.uint8(1)
+    l2_stamps[base + w] = clk
+    return done, l2q, dq, dram
+
+
+@wp.kernel(enable_backward=False, module="cachemodel_eventsim")
+def _event_kernel(
+    cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
+    # pc tables
+    pc_kind: wp.array(dtype=wp.int32), pc_space: wp.array(dtype=wp.int32), pc_valu: wp.array(dtype=wp.float64),
+    pc_ta: wp.array(dtype=wp.float64), pc_wait: wp.array(dtype=wp.uint64),
+    # the instruction store of this call
+    k_pc: wp.array(dtype=wp.int32), k_req: wp.array(dtype=wp.int64), k_lds: wp.array(dtype=wp.float64),
+    q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint8),
+    w_kstart: wp.array(dtype=wp.int64), w_kend: wp.array(dtype=wp.int64), w_gid: wp.array(dtype=wp.int64),
+    first_new: int, first_new_gid: wp.int64, n_waves_avail: wp.int64, final: int,
+    # persistent state
+    ist: wp.array(dtype=wp.int64), fac: wp.array(dtype=wp.float64),
+    heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32),
+    fifo_blk: wp.array(dtype=wp.int32), fifo_t: wp.array(dtype=wp.float64),
+    blk_alive: wp.array(dtype=wp.int32), blk_arrived: wp.array(dtype=wp.int32),
+    s_wave: wp.array(dtype=wp.int64), s_k: wp.array(dtype=wp.int64), s_phase: wp.array(dtype=wp.int32),
+    s_valu: wp.array(dtype=wp.float64), s_wait_t: wp.array(dtype=wp.float64), s_start: wp.array(dtype=wp.float64),
+    s_vm: wp.array(dtype=wp.float64), s_vml: wp.array(dtype=wp.float64), s_lg: wp.array(dtype=wp.float64),
+    s_lgl: wp.array(dtype=wp.float64), s_pc_ready: wp.array(dtype=wp.float64), s_parts: wp.array(dtype=wp.float64),
+    s_l1req: wp.array(dtype=wp.int64), s_l1miss: wp.array(dtype=wp.int64),
+    simd_free: wp.array(dtype=wp.float64), ta_free: wp.array(dtype=wp.float64), l1_free: wp.array(dtype=wp.float64),
+    lds_free: wp.array(dtype=wp.float64), sc_free: wp.array(dtype=wp.float64),
+    miss_ring: wp.array(dtype=wp.float64), miss_ptr: wp.array(dtype=wp.int32), cu_last: wp.array(dtype=wp.float64),
+    l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64), l1_clock: wp.array(dtype=wp.int64),
+    sc_tags: wp.array(dtype=wp.uint64), sc_stamps: wp.array(dtype=wp.int64), sc_clock: wp.array(dtype=wp.int64),
+    l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64), l2_dirty: wp.array(dtype=wp.uint8),
+    l2_full: wp.array(dtype=wp.uint8), l2_clock: wp.array(dtype=wp.int64),
+    sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32),
+    dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32),
+    cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64), acc: wp.array(dtype=wp.float64),
+    vmc: wp.array(dtype=wp.float64), busy: wp.array(dtype=wp.float64),
+    # per-wave records of the waves that ended in this call
+    r_gid: wp.array(dtype=wp.int64), r_start: wp.array(dtype=wp.float64), r_end: wp.array(dtype=wp.float64),
+    r_l1req: wp.array(dtype=wp.int64), r_l1miss: wp.array(dtype=wp.int64), r_n: wp.array(dtype=wp.int64),
+):
+    cus = int(cfi[CI_CUS])
+    occ = int(cfi[CI_OCC])
+    simds = int(cfi[CI_SIMDS])
+    wpw = int(cfi[CI_WPW])
+    bpc = occ / wpw
+    n_blocks = cus * bpc
+    l1_sets = wp.uint64(cfi[CI_L1_SETS])
+    l1_ways = int(cfi[CI_L1_WAYS])
+    sc_sets = wp.uint64(cfi[CI_SC_SETS])
+    sc_ways = int(cfi[CI_SC_WAYS])
+    sc_share = int(cfi[CI_SC_SHARE])
+    miss_limit = int(cfi[CI_MISS_LIMIT])
+    valu_c = cff[CF_VALU]
+    lat1 = cff[CF_LAT1]
+    lat_sc = cff[CF_LAT_SC]
+    lat2h = cff[CF_LAT2] * wp.float64(0.5)
+    lat_lds = cff[CF_LAT_LDS]
+    pre_ops = cff[CF_ADDR_OPS] + cff[CF_OVERHEAD]
+    zero = wp.float64(0.0)
+    if ist[IS_STARTED] == wp.int64(0):
+        # every block free at time 0, block-major so workgroup i goes to CU i mod cus
+        bb = int(0)
+        while bb < bpc:
+            cc = int(0)
+            while cc < cus:
+                j = int(ist[IS_FIFO_TAIL]) % n_blocks
+                fifo_blk[j] = cc * bpc + bb
+                fifo_t[j] = zero
+                ist[IS_FIFO_TAIL] = ist[IS_FIFO_TAIL] + wp.int64(1)
+                cc += 1
+            bb += 1
+        ist[IS_STARTED] = wp.int64(1)
+    n_ret = int(0)
+    while True:
+        # --- dispatch: free blocks take the next workgroups, in the order they became free
+        paused = int(0)
+        while ist[IS_FIFO_HEAD] < ist[IS_FIFO_TAIL]:
+            wg = ist[IS_NEXT_WG]
+            g0 = wg * wp.int64(wpw)
+            if g0 >= n_waves_avail:
+                if final == 0:
+                    paused = 1
+                break
+            n_w = int(wp.min(wp.int64(wpw), n_waves_avail - g0))
+            if n_w < wpw and final == 0:
+                paused = 1
+                break
+            j = int(ist[IS_FIFO_HEAD]) % n_blocks
+            blk = fifo_blk[j]
+            t0 = fifo_t[j]
+            ist[IS_FIFO_HEAD] = ist[IS_FIFO_HEAD] + wp.int64(1)
+            ist[IS_NEXT_WG] = wg + wp.int64(1)
+            blk_alive[blk] = n_w
+            blk_arrived[blk] = 0
+            cu = blk / bpc
+            i = int(0)
+            while i < n_w:
+                slot = cu * occ + (blk % bpc) * wpw + i
+                wi = first_new + int(g0 - first_new_gid) + i
+                s_wave[slot] = wp.int64(wi)
+                s_k[slot] = w_kstart[wi]
+                s_phase[slot] = PH_ISSUE
+                s_start[slot] = t0
+                s_vm[slot] = t0
+                s_vml[slot] = t0
+                s_lg[slot] = t0
+                s_lgl[slot] = t0
+                s_l1req[slot] = wp.int64(0)
+                s_l1miss[slot] = wp.int64(0)
+                p = int(0)
+                while p < 64:
+                    s_pc_ready[slot * 64 + p] = t0
+                    p += 1
+                # heap push
+                hn = int(ist[IS_HEAP_N])
+                heap_t[hn] = t0
+                heap_s[hn] = slot
+                while hn > 0:
+                    par = (hn - 1) / 2
+                    if heap_t[par] < heap_t[hn] or (heap_t[par] == heap_t[hn] and heap_s[par] < heap_s[hn]):
+                        break
+                    tt = heap_t[par]
+                    ts = heap_s[par]
+                    heap_t[par] = heap_t[hn]
+                    heap_s[par] = heap_s[hn]
+                    heap_t[hn] = tt
+                    heap_s[hn] = ts
+                    hn = par
+                ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+                i += 1
+        if paused != 0:
+            break
+        hn = int(ist[IS_HEAP_N])
+        if hn == 0:
+            break
+        # --- pop the earliest (time, slot)
+        now = heap_t[0]
+        slot = heap_s[0]
+        hn = hn - 1
+        ist[IS_HEAP_N] = wp.int64(hn)
+        if hn > 0:
+            heap_t[0] = heap_t[hn]
+            heap_s[0] = heap_s[hn]
+            i = int(0)
+            while True:
+                l = 2 * i + 1
+                if l >= hn:
+                    break
+                m = l
+                r = l + 1
+                if r < hn:
+                    if heap_t[r] < heap_t[l] or (heap_t[r] == heap_t[l] and heap_s[r] < heap_s[l]):
+                        m = r
+                if heap_t[i] < heap_t[m] or (heap_t[i] == heap_t[m] and heap_s[i] < heap_s[m]):
+                    break
+                tt = heap_t[m]
+                ts = heap_s[m]
+                heap_t[m] = heap_t[i]
+                heap_s[m] = heap_s[i]
+                heap_t[i] = tt
+                heap_s[i] = ts
+                i = m
+        cu = slot / occ
+        local = slot % occ
+        simd = cu * simds + local % simds
+        blk = cu * bpc + local / wpw
+        wi = int(s_wave[slot])
+        nxt = now
+        push = int(1)
+        if s_phase[slot] == PH_VALU:
+            # a load's own VALU work, now that its data is back
+            s0 = wp.max(now, simd_free[simd])
+            acc[1] = acc[1] + (s0 - now)
+            vc = s_valu[slot] + zero
+            simd_free[simd] = s0 + vc
+            busy[cu * 5 + 0] = busy[cu * 5 + 0] + vc
+            acc[0] = acc[0] + vc
+            nxt = s0 + vc
+            s_phase[slot] = PH_ISSUE
+        else:
+            k = s_k[slot]
+            if k >= w_kend[wi]:
+                # the wave ends
+                push = 0
+                r_gid[n_ret] = w_gid[wi]
+                r_start[n_ret] = s_start[slot]
+                r_end[n_ret] = now
+                r_l1req[n_ret] = s_l1req[slot]
+                r_l1miss[n_ret] = s_l1miss[slot]
+                n_ret += 1
+                s_wave[slot] = wp.int64(-1)
+                cu_last[cu] = wp.max(cu_last[cu], now)
+                fac[F_END] = wp.max(fac[F_END], now)
+                blk_alive[blk] = blk_alive[blk] - 1
+                if blk_alive[blk] == 0:
+                    j = int(ist[IS_FIFO_TAIL]) % n_blocks
+                    fifo_blk[j] = blk
+                    fifo_t[j] = now
+                    ist[IS_FIFO_TAIL] = ist[IS_FIFO_TAIL] + wp.int64(1)
+                elif blk_arrived[blk] > 0 and blk_arrived[blk] >= blk_alive[blk]:
+                    # the waves still running were all waiting for this one
+                    i = int(0)
+                    base_slot = cu * occ + (local / wpw) * wpw
+                    while i < wpw:
+                        o = base_slot + i
+                        if s_wave[o] >= wp.int64(0) and s_phase[o] == PH_BARRIER:
+                            acc[7] = acc[7] + (now - s_wait_t[o])
+                            s_phase[o] = PH_ISSUE
+                            hq = int(ist[IS_HEAP_N])
+                            heap_t[hq] = now
+                            heap_s[hq] = o
+                            while hq > 0:
+                                par = (hq - 1) / 2
+                                if heap_t[par] < heap_t[hq] or (heap_t[par] == heap_t[hq] and heap_s[par] < heap_s[hq]):
+                                    break
+                                tt = heap_t[par]
+                                ts = heap_s[par]
+                                heap_t[par] = heap_t[hq]
+                                heap_s[par] = heap_s[hq]
+                                heap_t[hq] = tt
+                                heap_s[hq] = ts
+                                hq = par
+                            ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+                        i += 1
+                    blk_arrived[blk] = 0
+            else:
+                pc = k_pc[k]
+                kind = pc_kind[pc]
+                space = pc_space[pc]
+                # 1. dependencies
+                dep = now
+                dep_lgkm = int(0)
+                wm = pc_wait[pc]
+                if wm == wp.uint64(0xFFFFFFFFFFFFFFFF):
+                    if s_lgl[slot] > s_vml[slot]:
+                        dep = wp.max(now, s_lgl[slot])
+                        dep_lgkm = 1
+                    else:
+                        dep = wp.max(now, s_vml[slot])
+                else:
+                    while wm != wp.uint64(0):
+                        low = wm & (wp.uint64(0) - wm)
+                        p = wp.bit_count(low - wp.uint64(1))
+                        if s_pc_ready[slot * 64 + p] > dep:
+                            dep = s_pc_ready[slot * 64 + p]
+                            dep_lgkm = 0
+                            if pc_space[p] == 2:
+                                dep_lgkm = 1
+                            if pc_space[p] == 4:
+                                dep_lgkm = 1
+                        wm = wm ^ low
+                if dep > now:
+                    if dep_lgkm != 0:
+                        acc[3] = acc[3] + (dep - now)
+                    else:
+                        w_all = dep - now
+                        acc[2] = acc[2] + w_all
+                        # split the wait over the parts of the latest load's time
+                        tot = zero
+                        q3 = int(0)
+                        while q3 < 9:
+                            tot = tot + s_parts[slot * 9 + q3]
+                            q3 += 1
+                        if tot > zero:
+                            q3 = int(0)
+                            while q3 < 9:
+                                vmc[q3] = vmc[q3] + w_all * s_parts[slot * 9 + q3] / tot
+                                q3 += 1
+                        else:
+                            vmc[8] = vmc[8] + w_all
+                    # come back when the data is there (the event order stays the time order)
+                    nxt = dep
+                else:
+                    s_k[slot] = k + wp.int64(1)
+                    if kind == 3:
+                        # barrier: s_barrier after the wave's issue slot
+                        s0 = wp.max(now, simd_free[simd])
+                        acc[1] = acc[1] + (s0 - now)
+                        cnt[C_BARRIERS] = cnt[C_BARRIERS] + wp.int64(1)
+                        blk_arrived[blk] = blk_arrived[blk] + 1
+                        if blk_arrived[blk] >= blk_alive[blk]:
+                            # the last to arrive releases the others (and itself)
+                            i = int(0)
+                            base_slot = cu * occ + (local / wpw) * wpw
+                            while i < wpw:
+                                o = base_slot + i
+                                if o != slot and s_wave[o] >= wp.int64(0) and s_phase[o] == PH_BARRIER:
+                                    acc[7] = acc[7] + (s0 - s_wait_t[o])
+                                    s_phase[o] = PH_ISSUE
+                                    hq = int(ist[IS_HEAP_N])
+                                    heap_t[hq] = s0
+                                    heap_s[hq] = o
+                                    while hq > 0:
+                                        par = (hq - 1) / 2
+                                        if heap_t[par] < heap_t[hq] or (heap_t[par] == heap_t[hq] and heap_s[par] < heap_s[hq]):
+                                            break
+                                        tt = heap_t[par]
+                                        ts = heap_s[par]
+                                        heap_t[par] = heap_t[hq]
+                                        heap_s[par] = heap_s[hq]
+                                        heap_t[hq] = tt
+                                        heap_s[hq] = ts
+                                        hq = par
+                                    ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+                                i += 1
+                            blk_arrived[blk] = 0
+                            nxt = s0
+                        else:
+                            s_phase[slot] = PH_BARRIER
+                            s_wait_t[slot] = s0
+                            push = 0
+                    else:
+                        # 2. address computation and overhead on the SIMD
+                        is_load = 0
+                        if kind == 0:
+                            is_load = 1
+                        if kind == 2:
+                            is_load = 1
+                        is_write = 0
+                        if kind == 1:
+                            is_write = 1
+                        if kind == 2:
+                            is_write = 1
+                        c = pre_ops * valu_c
+                        if is_load == 0:
+                            # a store's (or atomic-free block's) VALU work comes before it
+                            c = (pre_ops + pc_valu[pc]) * valu_c
+                        if kind == 4:
+                            c = (cff[CF_OVERHEAD] + pc_valu[pc]) * valu_c
+                        s0 = wp.max(now, simd_free[simd])
+                        acc[1] = acc[1] + (s0 - now)
+                        simd_free[simd] = s0 + c
+                        busy[cu * 5 + 0] = busy[cu * 5 + 0] + c
+                        acc[0] = acc[0] + c
+                        t = s0 + c
+                        nxt = t
+                        done = t
+                        accept = t
+                        if kind != 4 and (space == 1 or space == 3):
+                            # 3. texture addresser, then the L1 one line per cycle
+                            m0 = wp.max(t, ta_free[cu])
+                            acc[4] = acc[4] + (m0 - t)
+                            tac = pc_ta[pc]
+                            ta_free[cu] = m0 + tac
+                            busy[cu * 5 + 1] = busy[cu * 5 + 1] + tac
+                            accept = m0
+                            base_t = m0 + tac
+                            done = base_t
+                            bp0 = tac
+                            bp1 = zero
+                            bp2 = zero
+                            bp3 = zero
+                            bp4 = zero
+                            bp5 = zero
+                            bp6 = zero
+                            bp7 = zero
+                            q = k_req[k]
+                            q_end = k_req[k + wp.int64(1)]
+                            s_l1req[slot] = s_l1req[slot] + (q_end - q)
+                            while q < q_end:
+                                line = q_line[q]
+                                tq = wp.max(base_t, l1_free[cu])
+                                l1_free[cu] = tq + wp.float64(1.0)
+                                busy[cu * 5 + 2] = busy[cu * 5 + 2] + wp.float64(1.0)
+                                lbase = (cu * int(l1_sets) + int(line % l1_sets)) * l1_ways
+                                clk = l1_clock[cu] + wp.int64(1)
+                                l1_clock[cu] = clk
+                                hw = _find(l1_tags, lbase, l1_ways, line)
+                                dq = done
+                                p1 = zero
+                                p3 = zero
+                                p4 = zero
+                                p5 = zero
+                                p6 = zero
+                                p7 = zero
+                                to_l2 = int(0)
+                                if is_write != 0:
+                                    cnt[C_L1_WRITES] = cnt[C_L1_WRITES] + wp.int64(1)
+                                    if hw >= 0:
+                                        l1_stamps[lbase + hw] = clk
+                                    else:
+                                        cnt[C_L1_WRITE_MISSES] = cnt[C_L1_WRITE_MISSES] + wp.int64(1)
+                                    to_l2 = 1
+                                else:
+                                    cnt[C_L1_READS] = cnt[C_L1_READS] + wp.int64(1)
+                                    if hw >= 0:
+                                        l1_stamps[lbase + hw] = clk
+                                        dq = tq + lat1
+                                        p1 = lat1
+                                    else:
+                                        cnt[C_L1_READ_MISSES] = cnt[C_L1_READ_MISSES] + wp.int64(1)
+                                        cnt[C_L1_FILLS] = cnt[C_L1_FILLS] + wp.int64(1)
+                                        s_l1miss[slot] = s_l1miss[slot] + wp.int64(1)
+                                        v = _victim(l1_tags, l1_stamps, lbase, l1_ways)
+                                        if l1_tags[lbase + v] != NO_LINE:
+                                            cnt[C_L1_EVICT] = cnt[C_L1_EVICT] + wp.int64(1)
+                                        l1_tags[lbase + v] = line
+                                        l1_stamps[lbase + v] = clk
+                                        to_l2 = 1
+                                if to_l2 != 0:
+                                    mi = cu * miss_limit + miss_ptr[cu]
+                                    tm = wp.max(tq, miss_ring[mi])
+                                    p3 = tm - tq
+                                    atomic = int(0)
+                                    if kind == 2:
+                                        atomic = 1
+                                    d2, l2q, drq, from_dram = _l2_access(
+                                        line, is_write, atomic, int(q_full[q]), tm + lat2h,
+                                        cfi, cff, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, sl_tag, sl_used,
+                                        dr_tag, dr_used, cnt, slice_lines)
+                                    miss_ring[mi] = d2
+                                    miss_ptr[cu] = (miss_ptr[cu] + 1) % miss_limit
+                                    dq = d2
+                                    p4 = l2q
+                                    p6 = drq
+                                    if from_dram != 0:
+                                        p7 = d2 - tm - l2q - drq
+                                    else:
+                                        p5 = d2 - tm - l2q
+                                if dq > done:
+                                    done = dq
+                                    bp1 = tq - base_t
+                                    bp2 = p1
+                                    bp3 = p3
+                                    bp4 = p4
+                                    bp5 = p5
+                                    bp6 = p6
+                                    bp7 = p7
+                                q += wp.int64(1)
+                            # vmcnt: in order over loads and stores
+                            own = done
+                            chain = wp.max(s_vm[slot], done)
+                            s_vm[slot] = chain
+                            if is_load != 0:
+                                cnt[C_LOADS] = cnt[C_LOADS] + wp.int64(1)
+                                fac[F_LOAD_LAT] = fac[F_LOAD_LAT] + (own - accept)
+                                s_vml[slot] = chain
+                                s_pc_ready[slot * 64 + pc] = chain
+                                o9 = slot * 9
+                                s_parts[o9 + 0] = bp0
+                                s_parts[o9 + 1] = bp1
+                                s_parts[o9 + 2] = bp2
+                                s_parts[o9 + 3] = bp3
+                                s_parts[o9 + 4] = bp4
+                                s_parts[o9 + 5] = bp5
+                                s_parts[o9 + 6] = bp6
+                                s_parts[o9 + 7] = bp7
+                                s_parts[o9 + 8] = chain - own
+                            done = chain
+                        elif kind != 4 and space == 2:
+                            # LDS: the CU's LDS serialises the conflict cycles
+                            l0 = wp.max(t, lds_free[cu])
+                            acc[5] = acc[5] + (l0 - t)
+                            lc = k_lds[k]
+                            lds_free[cu] = l0 + lc
+                            busy[cu * 5 + 3] = busy[cu * 5 + 3] + lc
+                            accept = l0
+                            own = l0 + lc
+                            if is_load != 0:
+                                own = own + lat_lds
+                            chain = wp.max(s_lg[slot], own)
+                            s_lg[slot] = chain
+                            if is_load != 0:
+                                s_lgl[slot] = chain
+                                s_pc_ready[slot * 64 + pc] = chain
+                            done = chain
+                        elif kind != 4 and space == 4:
+                            # scalar loads: the CU group's scalar cache, one line per cycle
+                            sc0 = wp.max(t, sc_free[cu])
+                            acc[6] = acc[6] + (sc0 - t)
+                            accept = sc0
+                            q = k_req[k]
+                            q_end = k_req[k + wp.int64(1)]
+                            sc_free[cu] = sc0 + wp.float64(q_end - q)
+                            busy[cu * 5 + 4] = busy[cu * 5 + 4] + wp.float64(q_end - q)
+                            inst = cu / sc_share
+                            own = sc0
+                            tq = sc0
+                            while q < q_end:
+                                line = q_line[q]
+                                tq = tq + wp.float64(1.0)
+                                sbase = (inst * int(sc_sets) + int(line % sc_sets)) * sc_ways
+                                clk = sc_clock[inst] + wp.int64(1)
+                                sc_clock[inst] = clk
+                                hw = _find(sc_tags, sbase, sc_ways, line)
+                                dq = tq + lat_sc
+                                to_l2 = int(0)
+                                if is_write != 0:
+                                    cnt[C_SC_WRITES] = cnt[C_SC_WRITES] + wp.int64(1)
+                                    if hw >= 0:
+                                        sc_stamps[sbase + hw] = clk
+                                    else:
+                                        cnt[C_SC_WRITE_MISSES] = cnt[C_SC_WRITE_MISSES] + wp.int64(1)
+                                    to_l2 = 1
+                                else:
+                                    cnt[C_SC_READS] = cnt[C_SC_READS] + wp.int64(1)
+                                    if hw >= 0:
+                                        sc_stamps[sbase + hw] = clk
+                                    else:
+                                        cnt[C_SC_READ_MISSES] = cnt[C_SC_READ_MISSES] + wp.int64(1)
+                                        cnt[C_SC_FILLS] = cnt[C_SC_FILLS] + wp.int64(1)
+                                        v = _victim(sc_tags, sc_stamps, sbase, sc_ways)
+                                        if sc_tags[sbase + v] != NO_LINE:
+                                            cnt[C_SC_EVICT] = cnt[C_SC_EVICT] + wp.int64(1)
+                                        sc_tags[sbase + v] = line
+                                        sc_stamps[sbase + v] = clk
+                                        to_l2 = 1
+                                if to_l2 != 0:
+                                    d2, l2q, drq, from_dram = _l2_access(
+                                        line, is_write, 0, int(q_full[q]), tq + lat2h, cfi, cff, l2_tags, l2_stamps,
+                                        l2_dirty, l2_full, l2_clock, sl_tag, sl_used, dr_tag, dr_used, cnt,
+                                        slice_lines)
+                                    dq = d2
+                                own = wp.max(own, dq)
+                                q += wp.int64(1)
+                            chain = wp.max(s_lg[slot], own)
+                            s_lg[slot] = chain
+                            if is_load != 0:
+                                s_lgl[slot] = chain
+                                s_pc_ready[slot * 64 + pc] = chain
+                            done = chain
+                        if kind != 4:
+                            nxt = accept
+                            vops = pc_valu[pc]
+                            if vops > zero:
+                                if is_load != 0:
+                                    # 4. the load's own VALU work waits for its data
+                                    if done > accept:
+                                        if space == 2 or space == 4:
+                                            acc[3] = acc[3] + (done - accept)
+                                        else:
+                                            acc[2] = acc[2] + (done - accept)
+                                            tot = zero
+                                            q2 = int(0)
+                                            while q2 < 9:
+                                                tot = tot + s_parts[slot * 9 + q2]
+                                                q2 += 1
+                                            if tot > zero:
+                                                q2 = int(0)
+                                                while q2 < 9:
+                                                    vmc[q2] = vmc[q2] + (done - accept) * s_parts[slot * 9 + q2] / tot
+                                                    q2 += 1
+                                    s_phase[slot] = PH_VALU
+                                    s_valu[slot] = vops * valu_c
+                                    nxt = wp.max(done, accept)
+        if push != 0:
+            hq = int(ist[IS_HEAP_N])
+            heap_t[hq] = nxt
+            heap_s[hq] = slot
+            while hq > 0:
+                par = (hq - 1) / 2
+                if heap_t[par] < heap_t[hq] or (heap_t[par] == heap_t[hq] and heap_s[par] < heap_s[hq]):
+                    break
+                tt = heap_t[par]
+                ts = heap_s[par]
+                heap_t[par] = heap_t[hq]
+                heap_s[par] = heap_s[hq]
+                heap_t[hq] = tt
+                heap_s[hq] = ts
+                hq = par
+            ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+    r_n[0] = wp.int64(n_ret)
+
+
+def _wa(a: np.ndarray, dtype) -> wp.array:
+    return wp.array(a, dtype=dtype, device="cpu", copy=False)
+
+
+#: Mask meaning "the default dependency": every load the wave issued before.
+WAIT_DEFAULT = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+class EventSimulator:
+    """The event simulation's state, fed chunk by chunk of whole workgroups.
+
+    Args:
+        gpu: the hardware (:class:`~cachemodel.hardware.GpuConfig`).
+        program: the variant's program (kinds, spaces, VALU work, waits by pc).
+        occupancy: waves resident per CU (a multiple of the workgroup's waves).
+        overhead_ops: the fitted VALU operations every wave instruction costs on
+            top of its own (see :class:`~cachemodel.timing.Calibration`).
+
+    Each :meth:`feed` simulates until a free CU block needs a workgroup not
+    fed yet; :meth:`finish` runs the rest. The waves still running when a
+    chunk pauses keep their remaining instructions, copied to the front of the
+    next chunk's store, so memory stays bounded by a chunk plus the resident
+    waves and the result is bit-identical for any chunking.
+    """
+
+    def __init__(self, gpu, program, occupancy: int, overhead_ops: float = 0.0):
+        from .program import Kind, MAX_PCS, Space
+
+        wpw = program.waves_per_workgroup
+        if occupancy % wpw:
+            raise ValueError(f"occupancy {occupancy} is not a multiple of the workgroup's {wpw} waves")
+        if not np.isfinite(overhead_ops) or overhead_ops < 0:
+            raise ValueError(f"overhead_ops must be a finite number >= 0, got {overhead_ops}")
+        pl = gpu.pipeline
+        self.gpu, self.program, self.occupancy = gpu, program, int(occupancy)
+        cus = gpu.cus
+        line = gpu.l2.line_bytes
+        dram_bpc = gpu.dram.bandwidth_bytes_per_s / gpu.clock_hz
+        slice_bpc = gpu.l2.bytes_per_cycle / gpu.l2.slices
+        cfi = np.zeros(N_CFI, np.int64)
+        cfi[[CI_CUS, CI_OCC, CI_SIMDS, CI_WPW]] = cus, occupancy, gpu.simds_per_cu, wpw
+        cfi[[CI_L1_SETS, CI_L1_WAYS, CI_SC_SETS, CI_SC_WAYS, CI_SC_SHARE]] = (
+            gpu.l1.sets, gpu.l1.ways, gpu.scalar.sets, gpu.scalar.ways, gpu.scalar.shared_by_cus)
+        cfi[[CI_L2_SETS, CI_L2_WAYS, CI_SLICES]] = gpu.l2.sets, gpu.l2.ways, gpu.l2.slices
+        cfi[CI_IL_SHIFT] = pl.l2_interleave_bytes.bit_length() - 1
+        cfi[CI_MISS_LIMIT] = pl.l1_miss_limit
+        cfi[CI_DRAM_CAP] = max(1, int(BUCKET_CYCLES * dram_bpc // line))
+        cfi[CI_SLICE_CAP] = max(1, int(BUCKET_CYCLES * slice_bpc // line))
+        cfi[CI_LINE_BYTES] = line
+        cff = np.zeros(N_CFF, np.float64)
+        cff[[CF_VALU, CF_ADDR_OPS, CF_OVERHEAD]] = gpu.valu_cycles, pl.address_valu_ops, overhead_ops
+        cff[[CF_LAT1, CF_LAT_SC, CF_LAT2, CF_LAT_MEM, CF_LAT_LDS]] = (
+            gpu.l1.latency_cycles, gpu.scalar.latency_cycles, gpu.l2.latency_cycles, gpu.dram.latency_cycles,
+            gpu.lds.latency_cycles)
+        cff[CF_BUCKET] = BUCKET_CYCLES
+        cff[CF_DRAM_SERVICE] = BUCKET_CYCLES / cfi[CI_DRAM_CAP]
+        cff[CF_SLICE_SERVICE] = BUCKET_CYCLES / cfi[CI_SLICE_CAP]
+        self.cfi, self.cff = cfi, cff
+        self.dram_service = line / dram_bpc
+        self.slice_service = line / slice_bpc
+        # pc tables
+        kind = program.table("kind").astype(np.int32)
+        space = program.table("space").astype(np.int32)
+        size = program.table("size").astype(np.int64)
+        self.pc_kind, self.pc_space = kind, space
+        self.pc_valu = program.table("valu_ops").astype(np.float64)
+        # TA: each 16-byte piece of every lane of the wave, at ta_bytes_per_cycle
+        self.pc_ta = np.ceil(-(-size // 4) * 4 * gpu.wave_size / pl.ta_bytes_per_cycle).astype(np.float64)
+        wait = np.full(MAX_PCS, WAIT_DEFAULT, np.uint64)
+        for ins in program.instrs:
+            if ins.waits_for is not None:
+                m = 0
+                for p in ins.waits_for:
+                    m |= 1 << p
+                wait[ins.pc] = np.uint64(m)
+        self.pc_wait = wait
+        self.is_scalar = space == Space.SCALAR
+        self.is_cached = np.isin(space, [Space.GLOBAL, Space.SCRATCH, Space.SCALAR])
+        self.kind_load = kind == Kind.LOAD
+        # state
+        S = cus * occupancy
+        n_blocks = cus * (occupancy // wpw)
+        self.S = S
+        self.ist = np.zeros(N_IST, np.int64)
+        self.fac = np.zeros(N_FAC, np.float64)
+        self.heap_t = np.zeros(S, np.float64)
+        self.heap_s = np.zeros(S, np.int32)
+        self.fifo_blk = np.zeros(n_blocks, np.int32)
+        self.fifo_t = np.zeros(n_blocks, np.float64)
+        self.blk_alive = np.zeros(n_blocks, np.int32)
+        self.blk_arrived = np.zeros(n_blocks, np.int32)
+        self.s_wave = np.full(S, -1, np.int64)
+        self.s_k = np.zeros(S, np.int64)
+        self.s_phase = np.zeros(S, np.int32)
+        f = lambda n=S: np.zeros(n, np.float64)  # noqa: E731
+        self.s_valu, self.s_wait_t, self.s_start, self.s_vm, self.s_vml, self.s_lg, self.s_lgl = (f() for _ in range(7))
+        self.s_pc_ready = f(S * 64)
+        self.s_parts = f(S * N_VM)
+        self.s_l1req = np.zeros(S, np.int64)
+        self.s_l1miss = np.zeros(S, np.int64)
+        self.simd_free = f(cus * gpu.simds_per_cu)
+        self.ta_free, self.l1_free, self.lds_free, self.sc_free, self.cu_last = (f(cus) for _ in range(5))
+        self.miss_ring = f(cus * pl.l1_miss_limit)
+        self.miss_ptr = np.zeros(cus, np.int32)
+        NO = np.uint64(0xFFFFFFFFFFFFFFFF)
+        self.l1_tags = np.full(cus * gpu.l1.sets * gpu.l1.ways, NO, np.uint64)
+        self.l1_stamps = np.zeros(len(self.l1_tags), np.int64)
+        self.l1_clock = np.zeros(cus, np.int64)
+        n_sc = gpu.n_scalar_caches
+        self.sc_tags = np.full(n_sc * gpu.scalar.sets * gpu.scalar.ways, NO, np.uint64)
+        self.sc_stamps = np.zeros(len(self.sc_tags), np.int64)
+        self.sc_clock = np.zeros(n_sc, np.int64)
+        self.l2_tags = np.full(gpu.l2.sets * gpu.l2.ways, NO, np.uint64)
+        self.l2_stamps = np.zeros(len(self.l2_tags), np.int64)
+        self.l2_dirty = np.zeros(len(self.l2_tags), np.uint8)
+        self.l2_full = np.zeros(len(self.l2_tags), np.uint8)
+        self.l2_clock = np.zeros(1, np.int64)
+        self.sl_tag = np.full(gpu.l2.slices * BUCKET_RING, -1, np.int64)
+        self.sl_used = np.zeros(gpu.l2.slices * BUCKET_RING, np.int32)
+        self.dr_tag = np.full(BUCKET_RING, -1, np.int64)
+        self.dr_used = np.zeros(BUCKET_RING, np.int32)
+        self.cnt = np.zeros(N_CNT, np.int64)
+        self.slice_lines = np.zeros(gpu.l2.slices, np.int64)
+        self.acc = f(N_CAUSES)
+        self.vmc = f(N_VM)
+        self.busy = f(cus * 5)
+        # the instruction store of waves still running
+        self._store = None
+        self.n_waves_fed = 0
+        # per-wave records, in the order waves end
+        self._rec = {k: [] for k in ("gid", "start", "end", "l1req", "l1miss")}
+
+    def feed(self, rep, req, lds, final: bool = False) -> None:
+        """Add a chunk (its replay, requests and LDS cycles) and simulate as far as it allows."""
+        k_pc = rep.winstr_pc.astype(np.int32)
+        k_req = np.ascontiguousarray(req.winstr_req_start, np.int64)
+        k_lds = np.zeros(rep.n_winstr, np.float64)
+        if len(lds.lds_winstr):
+            k_lds[lds.lds_winstr] = lds.cycles
+        q_line = np.ascontiguousarray(req.req_line, np.uint64)
+        size = self.program.table("size").astype(np.int64)
+        q_size = size[rep.winstr_pc[req.req_winstr]] if req.n_requests else np.zeros(0, np.int64)
+        q_full = (req.req_lanes.astype(np.int64) * q_size >= self.gpu.l2.line_bytes).astype(np.uint8)
+        w_start = rep.wave_winstr_start[:-1].astype(np.int64)
+        w_end = rep.wave_winstr_start[1:].astype(np.int64)
+        gid = self.n_waves_fed + np.arange(rep.n_waves, dtype=np.int64)
+        # prepend the remaining instructions of the waves still running
+        live = np.flatnonzero(self.s_wave >= 0)
+        n_live = len(live)
+        if n_live:
+            st = self._store
+            lw = self.s_wave[live]
+            ks, ke = self.s_k[live], st["w_kend"][lw]
+            nk = ke - ks
+            kidx = _ranges(ks, nk)
+            qs, qe = st["k_req"][kidx], st["k_req"][kidx + 1]
+            qidx = _ranges(qs, qe - qs)
+            c_req = np.concatenate([[0], np.cumsum(qe - qs)]).astype(np.int64)
+            nq_old = int(c_req[-1])
+            k_pc = np.concatenate([st["k_pc"][kidx], k_pc])
+            k_lds = np.concatenate([st["k_lds"][kidx], k_lds])
+            k_req = np.concatenate([c_req[:-1], k_req + nq_old])
+            q_line = np.concatenate([st["q_line"][qidx], q_line])
+            q_full = np.concatenate([st["q_full"][qidx], q_full])
+            c_k = np.concatenate([[0], np.cumsum(nk)]).astype(np.int64)
+            nk_old = int(c_k[-1])
+            w_start = np.concatenate([c_k[:-1], w_start + nk_old])
+            w_end = np.concatenate([c_k[1:], w_end + nk_old])
+            gid = np.concatenate([st["w_gid"][lw], gid])
+            self.s_wave[live] = np.arange(n_live, dtype=np.int64)
+            self.s_k[live] = c_k[:-1]
+        self._store = {"k_pc": k_pc, "k_req": k_req, "k_lds": k_lds, "q_line": q_line, "q_full": q_full,
+                       "w_kend": w_end, "w_gid": gid}
+        self.n_waves_fed += rep.n_waves
+        self._run(w_start, n_live, final)
+
+    def finish(self) -> None:
+        """Simulate to the end: no more workgroups will come."""
+        if self._store is None:
+            return
+        self._run(self._w_start, self._first_new, True)
+
+    def _run(self, w_start, first_new, final):
+        st = self._store
+        self._w_start = np.ascontiguousarray(w_start, np.int64)
+        self._first_new = first_new
+        n_w = max(len(st["w_gid"]), 1)
+        out = {"gid": np.zeros(n_w, np.int64), "start": np.zeros(n_w), "end": np.zeros(n_w),
+               "l1req": np.zeros(n_w, np.int64), "l1miss": np.zeros(n_w, np.int64), "n": np.zeros(1, np.int64)}
+        k_req = st["k_req"] if len(st["k_req"]) else np.zeros(1, np.int64)
+        ensure = lambda a, dt: a if len(a) else np.zeros(1, dt)  # noqa: E731
+        first_new_gid = int(st["w_gid"][first_new]) if first_new < len(st["w_gid"]) else self.n_waves_fed
+        wp.launch(_event_kernel, dim=1, device="cpu", inputs=[
+            _wa(self.cfi, wp.int64), _wa(self.cff, wp.float64),
+            _wa(self.pc_kind, wp.int32), _wa(self.pc_space, wp.int32), _wa(self.pc_valu, wp.float64),
+            _wa(self.pc_ta, wp.float64), _wa(self.pc_wait, wp.uint64),
+            _wa(ensure(st["k_pc"], np.int32), wp.int32), _wa(k_req, wp.int64),
+            _wa(ensure(st["k_lds"], np.float64), wp.float64),
+            _wa(ensure(st["q_line"], np.uint64), wp.uint64), _wa(ensure(st["q_full"], np.uint8), wp.uint8),
+            _wa(ensure(self._w_start, np.int64), wp.int64), _wa(ensure(st["w_kend"], np.int64), wp.int64),
+            _wa(ensure(st["w_gid"], np.int64), wp.int64),
+            int(first_new), wp.int64(first_new_gid), wp.int64(self.n_waves_fed), int(bool(final)),
+            _wa(self.ist, wp.int64), _wa(self.fac, wp.float64), _wa(self.heap_t, wp.float64),
+            _wa(self.heap_s, wp.int32), _wa(self.fifo_blk, wp.int32), _wa(self.fifo_t, wp.float64),
+            _wa(self.blk_alive, wp.int32), _wa(self.blk_arrived, wp.int32),
+            _wa(self.s_wave, wp.int64), _wa(self.s_k, wp.int64), _wa(self.s_phase, wp.int32),
+            _wa(self.s_valu, wp.float64), _wa(self.s_wait_t, wp.float64), _wa(self.s_start, wp.float64),
+            _wa(self.s_vm, wp.float64), _wa(self.s_vml, wp.float64), _wa(self.s_lg, wp.float64),
+            _wa(self.s_lgl, wp.float64), _wa(self.s_pc_ready, wp.float64), _wa(self.s_parts, wp.float64),
+            _wa(self.s_l1req, wp.int64), _wa(self.s_l1miss, wp.int64),
+            _wa(self.simd_free, wp.float64), _wa(self.ta_free, wp.float64), _wa(self.l1_free, wp.float64),
+            _wa(self.lds_free, wp.float64), _wa(self.sc_free, wp.float64),
+            _wa(self.miss_ring, wp.float64), _wa(self.miss_ptr, wp.int32), _wa(self.cu_last, wp.float64),
+            _wa(self.l1_tags, wp.uint64), _wa(self.l1_stamps, wp.int64), _wa(self.l1_clock, wp.int64),
+            _wa(self.sc_tags, wp.uint64), _wa(self.sc_stamps, wp.int64), _wa(self.sc_clock, wp.int64),
+            _wa(self.l2_tags, wp.uint64), _wa(self.l2_stamps, wp.int64), _wa(self.l2_dirty, wp.uint8),
+            _wa(self.l2_full, wp.uint8), _wa(self.l2_clock, wp.int64),
+            _wa(self.sl_tag, wp.int64), _wa(self.sl_used, wp.int32), _wa(self.dr_tag, wp.int64),
+            _wa(self.dr_used, wp.int32),
+            _wa(self.cnt, wp.int64), _wa(self.slice_lines, wp.int64), _wa(self.acc, wp.float64),
+            _wa(self.vmc, wp.float64), _wa(self.busy, wp.float64),
+            _wa(out["gid"], wp.int64), _wa(out["start"], wp.float64), _wa(out["end"], wp.float64),
+            _wa(out["l1req"], wp.int64), _wa(out["l1miss"], wp.int64), _wa(out["n"], wp.int64)])
+        n = int(out["n"][0])
+        for key in self._rec:
+            self._rec[key].append(out[key][:n].copy())
+
+    def records(self) -> dict:
+        """Per-wave records by global wave id: start, end, l1 requests and misses of every ended wave."""
+        rec = {k: np.concatenate(v) if v else np.zeros(0) for k, v in self._rec.items()}
+        order = np.argsort(rec["gid"], kind="stable")
+        return {k: v[order] for k, v in rec.items()}
+
+
+def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Concatenated ``arange(s, s + c)`` for each start and count (vectorised)."""
+    counts = np.asarray(counts, np.int64)
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    ends = np.cumsum(counts)
+    idx = np.arange(total, dtype=np.int64)
+    rep_start = np.repeat(np.asarray(starts, np.int64) - (ends - counts), counts)
+    return idx + rep_start
