@@ -204,11 +204,12 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
                cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
                l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
                l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint8),
-               l2_clock: wp.array(dtype=wp.int64),
+               l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
                sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32),
                dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32),
                cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64)):
     """One line request at the L2: returns (done, slice queue, dram queue, served by dram)."""
+    zero = wp.float64(0.0)
     line_shift = int(0)
     while (1 << line_shift) < int(cfi[CI_LINE_BYTES]):
         line_shift += 1
@@ -257,6 +258,7 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
         l2_tags[base + w] = line
         l2_dirty[base + w] = wp.uint8(0)
         l2_full[base + w] = wp.uint8(0)
+        l2_ready[base + w] = zero
     if needs_data != 0 and l2_full[base + w] == wp.uint8(0):
         cnt[C_DRAM_READ_LINES] = cnt[C_DRAM_READ_LINES] + wp.int64(1)
         d0 = _reserve(dr_tag, dr_used, 0, start, bucket, dcap, dram_service)
@@ -264,6 +266,10 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
         done = d0 + (cff[CF_LAT_MEM] - half)
         dram = 1
         l2_full[base + w] = wp.uint8(1)
+        l2_ready[base + w] = done
+    elif needs_data != 0:
+        # a hit on a line whose fill is still on its way waits for the fill
+        done = wp.max(done, l2_ready[base + w])
     if write != 0:
         l2_dirty[base + w] = wp.uint8(1)
         if full != 0:
@@ -299,7 +305,8 @@ def _event_kernel(
     l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64), l1_clock: wp.array(dtype=wp.int64),
     sc_tags: wp.array(dtype=wp.uint64), sc_stamps: wp.array(dtype=wp.int64), sc_clock: wp.array(dtype=wp.int64),
     l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64), l2_dirty: wp.array(dtype=wp.uint8),
-    l2_full: wp.array(dtype=wp.uint8), l2_clock: wp.array(dtype=wp.int64),
+    l2_full: wp.array(dtype=wp.uint8), l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
+    l1_ready: wp.array(dtype=wp.float64), sc_ready: wp.array(dtype=wp.float64),
     sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32),
     dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32),
     cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64), acc: wp.array(dtype=wp.float64),
@@ -449,7 +456,16 @@ def _event_kernel(
             s_phase[slot] = PH_ISSUE
         else:
             k = s_k[slot]
-            if k >= w_kend[wi]:
+            pend = wp.max(s_vm[slot], s_lg[slot])
+            if k >= w_kend[wi] and pend > now:
+                # s_endpgm: the wave's slot is released when its accesses have completed
+                if s_vm[slot] >= s_lg[slot]:
+                    acc[2] = acc[2] + (pend - now)
+                    vmc[8] = vmc[8] + (pend - now)
+                else:
+                    acc[3] = acc[3] + (pend - now)
+                nxt = pend
+            elif k >= w_kend[wi]:
                 # the wave ends
                 push = 0
                 r_gid[n_ret] = w_gid[wi]
@@ -655,8 +671,9 @@ def _event_kernel(
                                     cnt[C_L1_READS] = cnt[C_L1_READS] + wp.int64(1)
                                     if hw >= 0:
                                         l1_stamps[lbase + hw] = clk
-                                        dq = tq + lat1
-                                        p1 = lat1
+                                        # a hit on a line still being filled waits for the fill
+                                        dq = wp.max(tq + lat1, l1_ready[lbase + hw])
+                                        p1 = dq - tq
                                     else:
                                         cnt[C_L1_READ_MISSES] = cnt[C_L1_READ_MISSES] + wp.int64(1)
                                         cnt[C_L1_FILLS] = cnt[C_L1_FILLS] + wp.int64(1)
@@ -666,6 +683,8 @@ def _event_kernel(
                                             cnt[C_L1_EVICT] = cnt[C_L1_EVICT] + wp.int64(1)
                                         l1_tags[lbase + v] = line
                                         l1_stamps[lbase + v] = clk
+                                        l1_ready[lbase + v] = tq + lat1
+                                        hw = v
                                         to_l2 = 1
                                 if to_l2 != 0:
                                     mi = cu * miss_limit + miss_ptr[cu]
@@ -676,11 +695,13 @@ def _event_kernel(
                                         atomic = 1
                                     d2, l2q, drq, from_dram = _l2_access(
                                         line, is_write, atomic, int(q_full[q]), tm + lat2h,
-                                        cfi, cff, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, sl_tag, sl_used,
+                                        cfi, cff, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_used,
                                         dr_tag, dr_used, cnt, slice_lines)
                                     miss_ring[mi] = d2
                                     miss_ptr[cu] = (miss_ptr[cu] + 1) % miss_limit
                                     dq = d2
+                                    if is_write == 0:
+                                        l1_ready[lbase + hw] = d2
                                     p4 = l2q
                                     p6 = drq
                                     if from_dram != 0:
@@ -766,6 +787,7 @@ def _event_kernel(
                                     cnt[C_SC_READS] = cnt[C_SC_READS] + wp.int64(1)
                                     if hw >= 0:
                                         sc_stamps[sbase + hw] = clk
+                                        dq = wp.max(dq, sc_ready[sbase + hw])
                                     else:
                                         cnt[C_SC_READ_MISSES] = cnt[C_SC_READ_MISSES] + wp.int64(1)
                                         cnt[C_SC_FILLS] = cnt[C_SC_FILLS] + wp.int64(1)
@@ -774,13 +796,16 @@ def _event_kernel(
                                             cnt[C_SC_EVICT] = cnt[C_SC_EVICT] + wp.int64(1)
                                         sc_tags[sbase + v] = line
                                         sc_stamps[sbase + v] = clk
+                                        hw = v
                                         to_l2 = 1
                                 if to_l2 != 0:
                                     d2, l2q, drq, from_dram = _l2_access(
                                         line, is_write, 0, int(q_full[q]), tq + lat2h, cfi, cff, l2_tags, l2_stamps,
-                                        l2_dirty, l2_full, l2_clock, sl_tag, sl_used, dr_tag, dr_used, cnt,
+                                        l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_used, dr_tag, dr_used, cnt,
                                         slice_lines)
                                     dq = d2
+                                    if is_write == 0:
+                                        sc_ready[sbase + hw] = d2
                                 own = wp.max(own, dq)
                                 q += wp.int64(1)
                             chain = wp.max(s_lg[slot], own)
@@ -949,6 +974,9 @@ class EventSimulator:
         self.l2_dirty = np.zeros(len(self.l2_tags), np.uint8)
         self.l2_full = np.zeros(len(self.l2_tags), np.uint8)
         self.l2_clock = np.zeros(1, np.int64)
+        self.l2_ready = np.zeros(len(self.l2_tags), np.float64)
+        self.l1_ready = np.zeros(len(self.l1_tags), np.float64)
+        self.sc_ready = np.zeros(len(self.sc_tags), np.float64)
         self.sl_tag = np.full(gpu.l2.slices * BUCKET_RING, -1, np.int64)
         self.sl_used = np.zeros(gpu.l2.slices * BUCKET_RING, np.int32)
         self.dr_tag = np.full(BUCKET_RING, -1, np.int64)
@@ -964,17 +992,15 @@ class EventSimulator:
         # per-wave records, in the order waves end
         self._rec = {k: [] for k in ("gid", "start", "end", "l1req", "l1miss")}
 
-    def feed(self, rep, req, lds, final: bool = False) -> None:
-        """Add a chunk (its replay, requests and LDS cycles) and simulate as far as it allows."""
+    def feed(self, rep, req, lds, events, final: bool = False) -> None:
+        """Add a chunk (its events, replay, requests and LDS cycles) and simulate as far as it allows."""
         k_pc = rep.winstr_pc.astype(np.int32)
         k_req = np.ascontiguousarray(req.winstr_req_start, np.int64)
         k_lds = np.zeros(rep.n_winstr, np.float64)
         if len(lds.lds_winstr):
             k_lds[lds.lds_winstr] = lds.cycles
         q_line = np.ascontiguousarray(req.req_line, np.uint64)
-        size = self.program.table("size").astype(np.int64)
-        q_size = size[rep.winstr_pc[req.req_winstr]] if req.n_requests else np.zeros(0, np.int64)
-        q_full = (req.req_lanes.astype(np.int64) * q_size >= self.gpu.l2.line_bytes).astype(np.uint8)
+        q_full = self._write_coverage(events, rep, req)
         w_start = rep.wave_winstr_start[:-1].astype(np.int64)
         w_end = rep.wave_winstr_start[1:].astype(np.int64)
         gid = self.n_waves_fed + np.arange(rep.n_waves, dtype=np.int64)
@@ -1007,6 +1033,56 @@ class EventSimulator:
                        "w_kend": w_end, "w_gid": gid}
         self.n_waves_fed += rep.n_waves
         self._run(w_start, n_live, final)
+
+    def _write_coverage(self, events, rep, req) -> np.ndarray:
+        """Per request: 1 where a write's lanes cover its whole line (the byte mask of GCN's L2)."""
+        full = np.zeros(req.n_requests, np.uint8)
+        if not req.n_requests:
+            return full
+        from .program import Kind
+
+        kind, size_t = self.pc_kind, self.program.table("size").astype(np.int64)
+        writes = self.is_cached & ((kind == Kind.STORE) | (kind == Kind.ATOMIC))
+        k_w = writes[rep.winstr_pc]
+        if not k_w.any():
+            return full
+        line_bytes = self.gpu.l2.line_bytes
+        if line_bytes != 64:
+            # byte masks are 64-bit words: other line sizes fall back to "never whole"
+            return full
+        counts = np.diff(rep.winstr_event_start)
+        pos_k = np.repeat(np.flatnonzero(k_w), counts[k_w])
+        pos = _ranges(rep.winstr_event_start[:-1][k_w], counts[k_w])
+        ev = rep.lane_event[pos]
+        a = events.addr[ev].astype(np.uint64)
+        sz = size_t[events.pc[ev]].astype(np.uint64)
+        ks, lines, masks = [], [], []
+        for part in (0, 1):
+            line = (a >> np.uint64(6)) + np.uint64(part)
+            lo = np.maximum(a, line << np.uint64(6)) - (line << np.uint64(6))
+            hi = np.minimum(a + sz, (line + np.uint64(1)) << np.uint64(6))
+            ok = hi > (line << np.uint64(6)) + lo
+            n = (hi - (line << np.uint64(6)) - lo)[ok]
+            lo = lo[ok]
+            m = np.where(n >= np.uint64(64), np.uint64(0xFFFFFFFFFFFFFFFF),
+                         ((np.uint64(1) << (n % np.uint64(64))) - np.uint64(1)) << lo)
+            ks.append(pos_k[ok])
+            lines.append(line[ok])
+            masks.append(m)
+        k_all, l_all, m_all = np.concatenate(ks), np.concatenate(lines), np.concatenate(masks)
+        order = np.lexsort((l_all, k_all))
+        k_all, l_all, m_all = k_all[order], l_all[order], m_all[order]
+        first = np.ones(len(k_all), bool)
+        first[1:] = (k_all[1:] != k_all[:-1]) | (l_all[1:] != l_all[:-1])
+        idx = np.flatnonzero(first)
+        group = np.bitwise_or.reduceat(m_all, idx)
+        # the requests of those instructions are the same (instruction, line) pairs
+        rq = np.flatnonzero(k_w[req.req_winstr])
+        r_order = rq[np.lexsort((req.req_line[rq], req.req_winstr[rq]))]
+        if len(r_order) != len(idx):
+            raise RuntimeError("write coverage: requests and written lines disagree")
+        full[r_order] = (group == np.uint64(0xFFFFFFFFFFFFFFFF)).astype(np.uint8)
+        return full
 
     def finish(self) -> None:
         """Simulate to the end: no more workgroups will come."""
@@ -1048,7 +1124,8 @@ class EventSimulator:
             _wa(self.l1_tags, wp.uint64), _wa(self.l1_stamps, wp.int64), _wa(self.l1_clock, wp.int64),
             _wa(self.sc_tags, wp.uint64), _wa(self.sc_stamps, wp.int64), _wa(self.sc_clock, wp.int64),
             _wa(self.l2_tags, wp.uint64), _wa(self.l2_stamps, wp.int64), _wa(self.l2_dirty, wp.uint8),
-            _wa(self.l2_full, wp.uint8), _wa(self.l2_clock, wp.int64),
+            _wa(self.l2_full, wp.uint8), _wa(self.l2_clock, wp.int64), _wa(self.l2_ready, wp.float64),
+            _wa(self.l1_ready, wp.float64), _wa(self.sc_ready, wp.float64),
             _wa(self.sl_tag, wp.int64), _wa(self.sl_used, wp.int32), _wa(self.dr_tag, wp.int64),
             _wa(self.dr_used, wp.int32),
             _wa(self.cnt, wp.int64), _wa(self.slice_lines, wp.int64), _wa(self.acc, wp.float64),

@@ -268,7 +268,7 @@ class Simulator:
         if self._mem is not None:
             self._mem.process(rep, req, lds)
         else:
-            self._ev.feed(rep, req, lds)
+            self._ev.feed(rep, req, lds, ev)
             t = self._static
             t.requests += req.n_requests
             t.request_instructions += int(req.n_instructions)

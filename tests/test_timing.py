@@ -1,0 +1,245 @@
+"""The event timing model on tiny machines, cycle counts worked out by hand.
+
+Machine of every hand-computed test (``tiny``): VALU 4 cycles an operation, one
+address operation per memory instruction, no fitted overhead; the TA takes
+64 lane bytes a cycle (a 4-byte wave64 load: 4 cycles); L1 hit 100 cycles,
+L2 hit 200 (the request reaches its slice after 100), DRAM 400; LDS 64.
+A cold load of one line (all lanes the same address) issued at ``t``:
+address op t..t+4, TA t+4..t+8, L1 lookup at t+8, DRAM data at t+408.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from cachemodel.hardware import FURY_X, CacheConfig, LdsConfig, PipelineConfig
+from cachemodel.program import If, Instr, Kind, Op, Program, Seq, Space
+from cachemodel.simulate import Simulator, simulate
+from cachemodel.timing import Calibration, check_measurement, load_calibration
+from cachemodel.trace import Events
+
+WAVE = 64
+CAL0 = Calibration()
+
+
+def tiny(cus=1, simds=1, waves_per_simd=1, miss_limit=64, **kw):
+    l1 = CacheConfig(name="L1", size_bytes=64 * 16 * 4, line_bytes=64, ways=4, latency_cycles=100)
+    l2 = CacheConfig(name="L2", size_bytes=64 * 64 * 16, line_bytes=64, ways=16, write_policy="write-back",
+                     write_allocate=True, shared_by_cus=cus, slices=1, latency_cycles=200, bytes_per_cycle=64)
+    scalar = CacheConfig(name="scalar", size_bytes=64 * 16, line_bytes=64, ways=4, shared_by_cus=cus,
+                         latency_cycles=40, bytes_per_cycle=16)
+    lds = LdsConfig(size_bytes=65536, banks=32, bank_bytes=4, alloc_granule_bytes=512, latency_cycles=64)
+    pipe = PipelineConfig(ta_bytes_per_cycle=64, l1_miss_limit=miss_limit, l2_interleave_bytes=256,
+                          address_valu_ops=1, sgprs_per_simd=800)
+    return dataclasses.replace(FURY_X, name="tiny", cus=cus, simds_per_cu=simds, waves_per_simd=waves_per_simd,
+                               l1=l1, l2=l2, scalar=scalar, lds=lds, pipeline=pipe, **kw)
+
+
+def events(waves):
+    """Events of uniform waves: each wave a list of (pc, addr) its 64 lanes all run."""
+    lane, pc, addr = [], [], []
+    for w, seq in enumerate(waves):
+        for i in range(WAVE):
+            for p, a in seq:
+                lane.append(w * WAVE + i)
+                pc.append(p)
+                addr.append(a(i) if callable(a) else a)
+    n = len(lane)
+    return Events(lane=np.array(lane, np.uint32), pc=np.array(pc, np.uint16), addr=np.array(addr, np.uint64),
+                  depth=np.zeros(n, np.uint8), n_lanes=len(waves) * WAVE)
+
+
+def prog(instrs, body, **kw):
+    return Program("t", tuple(instrs), body, vgprs_per_lane=kw.pop("vgprs", 24), **kw)
+
+
+LD = Instr(0, "LD", Kind.LOAD, Space.GLOBAL, 4)
+ALU = Instr(1, "ALU", Kind.MARKER, Space.NONE, 0, 10)
+LINE = 1 << 20
+
+
+def run(program, ev, gpu, **kw):
+    return simulate(program, ev, gpu, calibration=CAL0, **kw)
+
+
+def test_one_wave_one_load_then_an_l1_hit():
+    # LD0 cold: L1 lookup at 8, data at 408. LD1 (same line) waits for LD0 by default, issues at 408:
+    # address 408..412, TA 412..416, L1 hit at 416 + 100 = 516; the wave ends when its data is back.
+    p = prog([LD, Instr(1, "LD1", Kind.LOAD, Space.GLOBAL, 4)], Seq(Op(0), Op(1)))
+    r = run(p, events([[(0, LINE), (1, LINE)]]), tiny())
+    assert r.timing.frame_cycles == 516
+    assert r.per_wave["cycles"].tolist() == [516]
+    assert r.per_wave["l1_requests"].tolist() == [2] and r.per_wave["l1_misses"].tolist() == [1]
+    assert r.memory.l1.hits == 1 and r.memory.l2.misses == 1 and r.memory.dram_read_bytes == 64
+    assert r.timing.mrays_per_s == pytest.approx(64 / (516 / FURY_X.clock_hz) / 1e6)
+
+
+def test_two_waves_hide_each_others_latency():
+    # One wave: load (data at 408), 10 VALU ops 408..448. Two waves on one SIMD: the second's
+    # address op waits for the SIMD (4..8), TA 8..12, data at 412; VALU 408..448 and 448..488.
+    p = prog([LD, ALU], Seq(Op(0), Op(1)))
+    one = run(p, events([[(0, LINE), (1, 0)]]), tiny(waves_per_simd=2))
+    assert one.timing.frame_cycles == 448
+    two = run(p, events([[(0, LINE), (1, 0)], [(0, 2 * LINE), (1, 0)]]), tiny(waves_per_simd=2))
+    assert two.occupancy == 2
+    assert two.timing.frame_cycles == 488
+    assert two.per_wave["cycles"].tolist() == [448, 488]
+    # the same two waves one at a time: the second is dispatched when the first ends
+    serial = run(p, events([[(0, LINE), (1, 0)], [(0, 2 * LINE), (1, 0)]]), tiny(waves_per_simd=1))
+    assert serial.timing.frame_cycles == 896
+
+
+def test_a_store_delays_a_later_load_under_gcn3_vmcnt():
+    # LD X (cold, data 408); ALU waits, 408..412; ST of 64 lines: address 412..416, TA 416..420, L1 port
+    # 420..483, acks at 420+i+100+100, the last at 683; LD X again: address 416..420, TA 420..424, L1
+    # port free at 484 -> hit at 584. vmcnt is in order: the ALU after it waits for the store, to 683.
+    st = Instr(2, "ST", Kind.STORE, Space.GLOBAL, 4)
+    ld2 = Instr(3, "LD2", Kind.LOAD, Space.GLOBAL, 4)
+    alu1 = Instr(1, "ALU", Kind.MARKER, Space.NONE, 0, 1)
+    alu2 = Instr(4, "ALU2", Kind.MARKER, Space.NONE, 0, 1)
+    p = prog([LD, alu1, st, ld2, alu2], Seq(Op(0), Op(1), Op(2), Op(3), Op(4)))
+    x = 7 * LINE
+    r = run(p, events([[(0, x), (1, 0), (2, lambda i: 3 * LINE + 64 * i), (3, x), (4, 0)]]), tiny())
+    assert r.timing.frame_cycles == 687
+    assert r.timing.vmcnt_parts["vmcnt_order"] == pytest.approx(683 - 584)
+    assert r.memory.l2_write_allocations == 64 and r.memory.dram_read_bytes == 64
+
+
+def test_ta_bound_wave():
+    # Ten independent 64-byte loads of one line (waits_for=()): the TA takes 64 cycles each, the
+    # i-th TA slot 4+64i..68+64i; the last L1 hit at 644 + 100 = 744.
+    ld = Instr(0, "LD", Kind.LOAD, Space.GLOBAL, 64, waits_for=())
+    names = [dataclasses.replace(ld, pc=i, name=f"LD{i}") for i in range(10)]
+    p = prog(names, Seq(*[Op(i) for i in range(10)]))
+    r = run(p, events([[(i, LINE) for i in range(10)]]), tiny())
+    assert r.timing.frame_cycles == 744
+    assert r.timing.bound == "ta"
+    assert r.timing.utilization["ta"] == pytest.approx(640 / 744)
+
+
+def test_miss_limit_bounds_a_cu():
+    # Six independent cold loads of distinct lines, 4 cycles of TA each: L1 lookups at 8, 12, ..., 28.
+    # With two miss slots the third waits for the first's data (408) and so on: 408, 412, 808, 812,
+    # 1208, 1212. With 64 slots the last is back at 28 + 400.
+    names = [Instr(i, f"LD{i}", Kind.LOAD, Space.GLOBAL, 4, waits_for=()) for i in range(6)]
+    p = prog(names, Seq(*[Op(i) for i in range(6)]))
+    ev = events([[(i, (i + 1) * LINE) for i in range(6)]])
+    assert run(p, ev, tiny(miss_limit=2)).timing.frame_cycles == 1212
+    assert run(p, ev, tiny(miss_limit=64)).timing.frame_cycles == 428
+
+
+def test_dynamic_dispatch_refills_the_cu_that_frees_first():
+    # Two CUs, one wave each. Wave 0: three dependent cold loads, data at 408, 816, 1224. Wave 1: one
+    # load, ends at 408; wave 2 then goes to CU 1 (free), not CU 0: ends at 408 + 408 = 816.
+    ld = [Instr(i, f"LD{i}", Kind.LOAD, Space.GLOBAL, 4) for i in range(3)]
+    p = prog(ld, Seq(Op(0), If(Seq(Op(1), Op(2)))))
+    ev = events([[(0, LINE), (1, 2 * LINE), (2, 3 * LINE)], [(0, 4 * LINE)], [(0, 5 * LINE)]])
+    r = run(p, ev, tiny(cus=2))
+    assert r.per_wave["cycles"].tolist() == [1224, 408, 408]
+    assert r.timing.frame_cycles == 1224
+
+
+def test_barrier_waits_for_the_workgroup():
+    # A workgroup of two waves on one SIMD. Wave A loads (data 408) and reaches the barrier after it;
+    # wave B reaches it at 4 (the SIMD is busy 0..4) and waits 404 cycles. Then ALU 408..412, 412..416.
+    bar = Instr(1, "BAR", Kind.BARRIER)
+    alu = Instr(2, "ALU", Kind.MARKER, Space.NONE, 0, 1)
+    p = prog([LD, bar, alu], Seq(If(Op(0)), Op(1), Op(2)), waves_per_workgroup=2)
+    r = run(p, events([[(0, LINE), (1, 0), (2, 0)], [(1, 0), (2, 0)]]), tiny(waves_per_simd=2))
+    assert r.occupancy == 2
+    assert r.timing.frame_cycles == 416
+    assert r.timing.causes["barrier"] == 404
+
+
+def test_lds_scalar_and_atomic_are_charged_by_mechanism():
+    alu = Instr(1, "ALU", Kind.MARKER, Space.NONE, 0, 1)
+    # LDS load, all lanes one word: 2 half-wave cycles; data at 4 + 2 + 64 = 70, ALU 70..74
+    lds = Instr(0, "LDS", Kind.LOAD, Space.LDS, 4)
+    r = run(prog([lds, alu], Seq(Op(0), Op(1)), lds_bytes_per_wave=256), events([[(0, 0), (1, 0)]]), tiny())
+    assert r.timing.frame_cycles == 74 and r.timing.causes["lgkmcnt_wait"] == 66
+    # scalar load: scalar cache at 5, miss to L2 (arrives 105), DRAM: data at 405; ALU 405..409
+    sc = Instr(0, "SLD", Kind.LOAD, Space.SCALAR, 4)
+    r = run(prog([sc, alu], Seq(Op(0), Op(1))), events([[(0, LINE), (1, 0)]]), tiny())
+    assert r.timing.frame_cycles == 409 and r.memory.scalar.misses == 1
+    # atomic: executed at the L2, which reads the line from DRAM: old value back at 408, ALU 408..412
+    at = Instr(0, "ATOM", Kind.ATOMIC, Space.GLOBAL, 4)
+    r = run(prog([at, alu], Seq(Op(0), Op(1))), events([[(0, LINE), (1, 0)]]), tiny())
+    assert r.timing.frame_cycles == 412 and r.memory.dram_read_bytes == 64 and r.memory.dram_write_bytes == 64
+
+
+def test_partial_line_writes_and_dram_reads_agree():
+    # A 4-byte store allocates its L2 line without DRAM (byte-masked); a later load of the line
+    # must read the rest from DRAM: DRAM reads = L2 read fills, write allocations reported apart.
+    st = Instr(0, "ST", Kind.STORE, Space.GLOBAL, 4)
+    ld = Instr(1, "LD", Kind.LOAD, Space.GLOBAL, 4)
+    p = prog([st, ld], Seq(Op(0), Op(1)))
+    r = run(p, events([[(0, LINE), (1, LINE)]]), tiny())
+    m = r.memory
+    assert m.l2_write_allocations == 1 and m.l2_partial_fills == 1
+    assert m.dram_read_bytes == m.l2.miss_lines * 64 == 64
+    # a store covering its whole line (16 lanes x 4 bytes): the load then hits without DRAM
+    r = run(p, events([[(0, lambda i: LINE + 4 * (i % 16)), (1, LINE)]]), tiny())
+    assert r.memory.l2_partial_fills == 0 and r.memory.dram_read_bytes == 0
+
+
+def test_chunking_and_determinism_on_bumpy(tmp_path):
+    from simt_raycast import load_scene, run as trace
+    from simt_raycast.rays import make_rays
+    from simt_raycast.traverse import build_accel
+
+    scene = load_scene("bumpy")
+    accel = build_accel(scene)
+    rays = make_rays(scene, "bounce1", 64, 48, order="tile8")
+    for variant in ("stack-lds", "stack-global"):
+        res = trace(variant, accel, rays)
+        whole = simulate(res.program, res.events, calibration=CAL0)
+        again = simulate(res.program, res.events, calibration=CAL0)
+        assert whole.to_dict() == again.to_dict()
+        for chunk in (64, 64 * 5, 64 * 33):
+            part = simulate(res.program, res.events, calibration=CAL0, chunk_lanes=chunk)
+            assert part.to_dict() == whole.to_dict()
+            for k, v in whole.per_wave.items():
+                assert np.array_equal(part.per_wave[k], v), k
+        n_waves = -(-len(rays) // WAVE)
+        assert all(len(v) == n_waves for v in whole.per_wave.values())
+        assert whole.per_wave["instructions"].sum() == whole.wave_instructions
+        assert whole.per_wave["active_lanes"].sum() == whole.active_lanes
+        assert whole.per_wave["l1_requests"].sum() == whole.memory.l1.accesses
+        assert whole.per_wave["l1_misses"].sum() == whole.memory.l1.read_misses
+        assert (whole.per_wave["cycles"] > 0).all()
+        assert whole.timing.frame_cycles >= whole.per_wave["cycles"].max()
+        d = whole.to_dict()
+        for key in ("mrays_per_s", "bound", "simd_efficiency", "simd_efficiency_by_depth", "lines_per_request",
+                    "occupancy_waves_per_cu"):
+            assert key in d
+        assert d["l1"]["hit_rate"] is not None and d["l2"]["hit_rate"] is not None
+        # causes add up to the waves' residency
+        assert sum(whole.timing.causes.values()) == pytest.approx(whole.per_wave["cycles"].sum(), rel=1e-9)
+
+
+def test_lanes_per_chunk_is_a_workgroup_and_bound_model_is_kept():
+    p = prog([LD, ALU], Seq(Op(0), Op(1)), waves_per_workgroup=2)
+    sim = Simulator(p, tiny(waves_per_simd=2), calibration=CAL0)
+    assert sim.lanes_per_chunk == 128
+    ev = events([[(0, LINE), (1, 0)]] * 4)
+    b = simulate(p, ev, tiny(waves_per_simd=2), calibration=CAL0, timing="bound")
+    assert b.timing.bound in b.timing.terms and b.timing.latency_scale == 1.0
+    with pytest.raises(ValueError, match="timing model"):
+        Simulator(p, tiny(), timing="formula")
+
+
+def test_measurement_and_calibration_validation(tmp_path):
+    for bad in (float("nan"), float("inf"), 0, -3.0, "fast"):
+        with pytest.raises(ValueError, match="measured rate"):
+            check_measurement(bad)
+    assert check_measurement("53.8") == 53.8
+    with pytest.raises(ValueError, match="overhead_ops"):
+        Calibration(overhead_ops=math.nan)
+    old = tmp_path / "old.toml"
+    old.write_text("latency_scale = 7.4\n")
+    with pytest.raises(ValueError, match="calibrate"):
+        load_calibration(old)
+    cal = load_calibration()
+    assert cal.overhead_ops >= 0 and cal.resolution and cal.order
