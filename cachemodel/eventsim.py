@@ -111,7 +111,8 @@ N_FAC = 4
 
 # integer config (cfi)
 (CI_CUS, CI_OCC, CI_SIMDS, CI_WPW, CI_L1_SETS, CI_L1_WAYS, CI_SC_SETS, CI_SC_WAYS, CI_SC_SHARE,
- CI_L2_SETS, CI_L2_WAYS, CI_SLICES, CI_IL_SHIFT, CI_MISS_LIMIT, CI_DRAM_CAP, CI_SLICE_CAP, CI_LINE_BYTES) = range(17)
+ CI_L2_SETS, CI_L2_WAYS, CI_SLICES, CI_IL_SHIFT, CI_MISS_LIMIT, CI_DRAM_CAP, CI_SLICE_CAP, CI_LINE_BYTES,
+ CI_SLICE_BITS) = range(18)
 N_CFI = 20
 # float config (cff)
 (CF_VALU, CF_ADDR_OPS, CF_OVERHEAD, CF_LAT1, CF_LAT_SC, CF_LAT2, CF_LAT_MEM, CF_LAT_LDS, CF_BUCKET,
@@ -140,13 +141,11 @@ def l2_slice(line: np.ndarray, line_bytes: int, interleave_bytes: int, slices: i
 
 
 @wp.func
-def _slice_of(line: wp.uint64, line_shift: int, il_shift: int, slices: int) -> int:
-    g = (line << wp.uint64(line_shift)) >> wp.uint64(il_shift)
+def _slice_of(line: wp.uint64, g_shift: int, bits: int, slices: int) -> int:
+    # g_shift = log2(interleave / line): the granule of a line
+    g = line >> wp.uint64(g_shift)
     if slices == 1:
         return 0
-    bits = int(0)
-    while (1 << bits) < slices:
-        bits += 1
     m = wp.uint64(slices - 1)
     s = wp.uint64(0)
     while g != wp.uint64(0):
@@ -156,21 +155,31 @@ def _slice_of(line: wp.uint64, line_shift: int, il_shift: int, slices: int) -> i
 
 
 @wp.func
-def _reserve(tag: wp.array(dtype=wp.int64), used: wp.array(dtype=wp.int32), base: int, t: wp.float64,
-             bucket: wp.float64, cap: int, service: wp.float64):
-    # The earliest bucket at or after t with room; the start is t, or the bucket's next
-    # free position when the request spills into a later bucket.
-    b = wp.int64(wp.floor(t / bucket))
+def _reserve(tag: wp.array(dtype=wp.int64), used: wp.array(dtype=wp.int32), front: wp.array(dtype=wp.int64),
+             r: int, t: wp.float64, bucket: wp.float64, cap: int, service: wp.float64):
+    # The earliest bucket at or after t with room; the start is t, or the bucket's next free
+    # position when the request spills into a later bucket. A spill past a full bucket jumps
+    # to the resource's spill frontier (the buckets up to it filled in order), so a long
+    # queue costs one step, not one per bucket.
+    base = r * 4096
+    b = wp.int64(wp.floor(t * (wp.float64(1.0) / bucket)))
+    first = int(1)
     while True:
-        i = base + int(b % wp.int64(4096))
+        i = base + int(b & wp.int64(4095))
         if tag[i] != b:
             tag[i] = b
             used[i] = 0
         if used[i] < cap:
             start = wp.max(t, wp.float64(b) * bucket + wp.float64(used[i]) * service)
             used[i] = used[i] + 1
+            if first == 0:
+                front[r] = b
             return start
-        b = b + wp.int64(1)
+        if first != 0:
+            b = wp.max(b + wp.int64(1), front[r])
+            first = 0
+        else:
+            b = b + wp.int64(1)
     return t
 
 
@@ -205,25 +214,21 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
                l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
                l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint8),
                l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
-               sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32),
-               dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32),
+               sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32), sl_front: wp.array(dtype=wp.int64),
+               dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32), dr_front: wp.array(dtype=wp.int64),
                cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64)):
     """One line request at the L2: returns (done, slice queue, dram queue, served by dram)."""
     zero = wp.float64(0.0)
-    line_shift = int(0)
-    while (1 << line_shift) < int(cfi[CI_LINE_BYTES]):
-        line_shift += 1
     slices = int(cfi[CI_SLICES])
-    s = _slice_of(line, line_shift, int(cfi[CI_IL_SHIFT]), slices)
+    s = _slice_of(line, int(cfi[CI_IL_SHIFT]), int(cfi[CI_SLICE_BITS]), slices)
     slice_lines[s] = slice_lines[s] + wp.int64(1)
     bucket = cff[CF_BUCKET]
-    start = _reserve(sl_tag, sl_used, s * 4096, t_arrive, bucket, int(cfi[CI_SLICE_CAP]), cff[CF_SLICE_SERVICE])
+    start = _reserve(sl_tag, sl_used, sl_front, s, t_arrive, bucket, int(cfi[CI_SLICE_CAP]), cff[CF_SLICE_SERVICE])
     l2q = start - t_arrive
     lat2 = cff[CF_LAT2]
     half = lat2 * wp.float64(0.5)
     ways = int(cfi[CI_L2_WAYS])
-    sets = wp.uint64(cfi[CI_L2_SETS])
-    base = int(line % sets) * ways
+    base = int(line & wp.uint64(cfi[CI_L2_SETS] - wp.int64(1))) * ways
     clk = l2_clock[0] + wp.int64(1)
     l2_clock[0] = clk
     w = _find(l2_tags, base, ways, line)
@@ -254,14 +259,14 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
             if l2_dirty[base + w] != wp.uint8(0):
                 cnt[C_L2_WB] = cnt[C_L2_WB] + wp.int64(1)
                 cnt[C_DRAM_WRITE_LINES] = cnt[C_DRAM_WRITE_LINES] + wp.int64(1)
-                _reserve(dr_tag, dr_used, 0, start, bucket, dcap, dram_service)
+                _reserve(dr_tag, dr_used, dr_front, 0, start, bucket, dcap, dram_service)
         l2_tags[base + w] = line
         l2_dirty[base + w] = wp.uint8(0)
         l2_full[base + w] = wp.uint8(0)
         l2_ready[base + w] = zero
     if needs_data != 0 and l2_full[base + w] == wp.uint8(0):
         cnt[C_DRAM_READ_LINES] = cnt[C_DRAM_READ_LINES] + wp.int64(1)
-        d0 = _reserve(dr_tag, dr_used, 0, start, bucket, dcap, dram_service)
+        d0 = _reserve(dr_tag, dr_used, dr_front, 0, start, bucket, dcap, dram_service)
         dq = d0 - start
         done = d0 + (cff[CF_LAT_MEM] - half)
         dram = 1
@@ -307,8 +312,8 @@ def _event_kernel(
     l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64), l2_dirty: wp.array(dtype=wp.uint8),
     l2_full: wp.array(dtype=wp.uint8), l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
     l1_ready: wp.array(dtype=wp.float64), sc_ready: wp.array(dtype=wp.float64),
-    sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32),
-    dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32),
+    sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32), sl_front: wp.array(dtype=wp.int64),
+    dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32), dr_front: wp.array(dtype=wp.int64),
     cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64), acc: wp.array(dtype=wp.float64),
     vmc: wp.array(dtype=wp.float64), busy: wp.array(dtype=wp.float64),
     # per-wave records of the waves that ended in this call
@@ -323,8 +328,10 @@ def _event_kernel(
     n_blocks = cus * bpc
     l1_sets = wp.uint64(cfi[CI_L1_SETS])
     l1_ways = int(cfi[CI_L1_WAYS])
+    l1_mask = l1_sets - wp.uint64(1)
     sc_sets = wp.uint64(cfi[CI_SC_SETS])
     sc_ways = int(cfi[CI_SC_WAYS])
+    sc_mask = sc_sets - wp.uint64(1)
     sc_share = int(cfi[CI_SC_SHARE])
     miss_limit = int(cfi[CI_MISS_LIMIT])
     valu_c = cff[CF_VALU]
@@ -648,7 +655,7 @@ def _event_kernel(
                                 tq = wp.max(base_t, l1_free[cu])
                                 l1_free[cu] = tq + wp.float64(1.0)
                                 busy[cu * 5 + 2] = busy[cu * 5 + 2] + wp.float64(1.0)
-                                lbase = (cu * int(l1_sets) + int(line % l1_sets)) * l1_ways
+                                lbase = (cu * int(l1_sets) + int(line & l1_mask)) * l1_ways
                                 clk = l1_clock[cu] + wp.int64(1)
                                 l1_clock[cu] = clk
                                 hw = _find(l1_tags, lbase, l1_ways, line)
@@ -696,9 +703,12 @@ def _event_kernel(
                                     d2, l2q, drq, from_dram = _l2_access(
                                         line, is_write, atomic, int(q_full[q]), tm + lat2h,
                                         cfi, cff, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_used,
-                                        dr_tag, dr_used, cnt, slice_lines)
+                                        sl_front, dr_tag, dr_used, dr_front, cnt, slice_lines)
                                     miss_ring[mi] = d2
-                                    miss_ptr[cu] = (miss_ptr[cu] + 1) % miss_limit
+                                    mp = miss_ptr[cu] + 1
+                                    if mp == miss_limit:
+                                        mp = 0
+                                    miss_ptr[cu] = mp
                                     dq = d2
                                     if is_write == 0:
                                         l1_ready[lbase + hw] = d2
@@ -770,7 +780,7 @@ def _event_kernel(
                             while q < q_end:
                                 line = q_line[q]
                                 tq = tq + wp.float64(1.0)
-                                sbase = (inst * int(sc_sets) + int(line % sc_sets)) * sc_ways
+                                sbase = (inst * int(sc_sets) + int(line & sc_mask)) * sc_ways
                                 clk = sc_clock[inst] + wp.int64(1)
                                 sc_clock[inst] = clk
                                 hw = _find(sc_tags, sbase, sc_ways, line)
@@ -801,7 +811,7 @@ def _event_kernel(
                                 if to_l2 != 0:
                                     d2, l2q, drq, from_dram = _l2_access(
                                         line, is_write, 0, int(q_full[q]), tq + lat2h, cfi, cff, l2_tags, l2_stamps,
-                                        l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_used, dr_tag, dr_used, cnt,
+                                        l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_used, sl_front, dr_tag, dr_used, dr_front, cnt,
                                         slice_lines)
                                     dq = d2
                                     if is_write == 0:
@@ -901,7 +911,13 @@ class EventSimulator:
         cfi[[CI_L1_SETS, CI_L1_WAYS, CI_SC_SETS, CI_SC_WAYS, CI_SC_SHARE]] = (
             gpu.l1.sets, gpu.l1.ways, gpu.scalar.sets, gpu.scalar.ways, gpu.scalar.shared_by_cus)
         cfi[[CI_L2_SETS, CI_L2_WAYS, CI_SLICES]] = gpu.l2.sets, gpu.l2.ways, gpu.l2.slices
-        cfi[CI_IL_SHIFT] = pl.l2_interleave_bytes.bit_length() - 1
+        if pl.l2_interleave_bytes < line:
+            raise ValueError(f"pipeline.l2_interleave_bytes ({pl.l2_interleave_bytes}) must be at least a line "
+                             f"({line} B)")
+        if gpu.l2.slices & (gpu.l2.slices - 1):
+            raise ValueError(f"the event model needs a power-of-two number of L2 slices, got {gpu.l2.slices}")
+        cfi[CI_IL_SHIFT] = (pl.l2_interleave_bytes // line).bit_length() - 1
+        cfi[CI_SLICE_BITS] = gpu.l2.slices.bit_length() - 1
         cfi[CI_MISS_LIMIT] = pl.l1_miss_limit
         cfi[CI_DRAM_CAP] = max(1, int(BUCKET_CYCLES * dram_bpc // line))
         cfi[CI_SLICE_CAP] = max(1, int(BUCKET_CYCLES * slice_bpc // line))
@@ -981,6 +997,8 @@ class EventSimulator:
         self.sl_used = np.zeros(gpu.l2.slices * BUCKET_RING, np.int32)
         self.dr_tag = np.full(BUCKET_RING, -1, np.int64)
         self.dr_used = np.zeros(BUCKET_RING, np.int32)
+        self.sl_front = np.zeros(gpu.l2.slices, np.int64)
+        self.dr_front = np.zeros(1, np.int64)
         self.cnt = np.zeros(N_CNT, np.int64)
         self.slice_lines = np.zeros(gpu.l2.slices, np.int64)
         self.acc = f(N_CAUSES)
@@ -1126,8 +1144,8 @@ class EventSimulator:
             _wa(self.l2_tags, wp.uint64), _wa(self.l2_stamps, wp.int64), _wa(self.l2_dirty, wp.uint8),
             _wa(self.l2_full, wp.uint8), _wa(self.l2_clock, wp.int64), _wa(self.l2_ready, wp.float64),
             _wa(self.l1_ready, wp.float64), _wa(self.sc_ready, wp.float64),
-            _wa(self.sl_tag, wp.int64), _wa(self.sl_used, wp.int32), _wa(self.dr_tag, wp.int64),
-            _wa(self.dr_used, wp.int32),
+            _wa(self.sl_tag, wp.int64), _wa(self.sl_used, wp.int32), _wa(self.sl_front, wp.int64),
+            _wa(self.dr_tag, wp.int64), _wa(self.dr_used, wp.int32), _wa(self.dr_front, wp.int64),
             _wa(self.cnt, wp.int64), _wa(self.slice_lines, wp.int64), _wa(self.acc, wp.float64),
             _wa(self.vmc, wp.float64), _wa(self.busy, wp.float64),
             _wa(out["gid"], wp.int64), _wa(out["start"], wp.float64), _wa(out["end"], wp.float64),

@@ -345,3 +345,62 @@ def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict
         empty_slot_fraction=float(1 - resid / slots) if slots > 0 else 0.0,
         waves_over_time=waves_t, mean_load_latency=float(sim.fac[F_LOAD_LAT] / loads) if loads else 0.0,
         overhead_ops=float(sim.cff[2]))
+
+
+def fit_overhead(program, events, gpu: GpuConfig, measured_mrays_per_s: float, *, rel_tol: float = 1e-4,
+                 max_ops: float = 4096.0, **simulate_kw) -> tuple:
+    """The ``overhead_ops`` at which the event model predicts ``measured_mrays_per_s`` for this run.
+
+    More overhead means more issue cycles per wave instruction, so the rate
+    falls as it grows; a bisection brackets the measurement (the event
+    simulation is deterministic but, through the caches' order, not strictly
+    monotone, so the result is the bracket end whose rate is nearer).
+
+    Args:
+        program, events: the run the measurement was taken of (its trace).
+        gpu: the hardware.
+        measured_mrays_per_s: the measured rate (finite, > 0).
+        rel_tol: stop when the bracket is this narrow relative to its upper end.
+        max_ops: the largest overhead tried.
+        **simulate_kw: passed to :func:`~cachemodel.simulate.simulate`.
+
+    Returns:
+        ``(overhead_ops, predicted Mrays/s at it, Mrays/s with no overhead)``.
+
+    Raises:
+        ValueError: a bad measurement, or none in reach: even without overhead
+            the model is slower than measured (it then names what bounds the
+            run), or ``max_ops`` is still faster.
+    """
+    from .simulate import simulate
+
+    measured = check_measurement(measured_mrays_per_s)
+
+    def rate(x):
+        r = simulate(program, events, gpu, calibration=Calibration(overhead_ops=float(x)), **simulate_kw)
+        return r.timing.mrays_per_s, r.timing.bound
+
+    r0, bound0 = rate(0.0)
+    if r0 < measured:
+        raise ValueError(f"cannot fit: with no overhead the model already predicts {r0:.1f} Mrays/s "
+                         f"({bound0}-bound), slower than the measured {measured}")
+    lo, r_lo = 0.0, r0
+    hi = 1.0
+    r_hi, _ = rate(hi)
+    while r_hi > measured:
+        lo, r_lo = hi, r_hi
+        hi *= 2
+        if hi > max_ops:
+            raise ValueError(f"cannot fit: even {max_ops:g} overhead operations per instruction predict "
+                             f"{r_hi:.1f} Mrays/s, faster than the measured {measured}")
+        r_hi, _ = rate(hi)
+    while hi - lo > rel_tol * hi:
+        mid = 0.5 * (lo + hi)
+        r_mid, _ = rate(mid)
+        if r_mid > measured:
+            lo, r_lo = mid, r_mid
+        else:
+            hi, r_hi = mid, r_mid
+    if abs(r_lo - measured) <= abs(r_hi - measured):
+        return lo, r_lo, r0
+    return hi, r_hi, r0

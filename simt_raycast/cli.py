@@ -87,8 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", formatter_class=fmt,
                        help="replay a trace file on a GPU model: SIMD efficiency, caches, timing")
-    p.add_argument("trace", help="trace file written by trace-dump")
+    p.add_argument("trace", nargs="+", help="trace file(s) written by trace-dump")
     _add_hw_args(p)
+    g = p.add_argument_group("timing")
+    g.add_argument("--timing", choices=("event", "bound"), default="event",
+                   help="event: per-CU event simulation; bound: the quick max-of-terms lower bound on time")
+    g.add_argument("--sensitivity", action="store_true",
+                   help="re-estimate with each uncertain constant at 0.5x and 2x: range of Mrays/s and, for "
+                        "several traces, whether their order changes")
     g = p.add_argument_group("output")
     g.add_argument("--json", metavar="OUT", help="also write the statistics as JSON")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -111,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", formatter_class=fmt,
                        help="fit the timing model's latency scale to the Fury X measurement")
     p.add_argument("--scene", default="sponza", help="scene of the measurement")
-    p.add_argument("--resolution", type=_resolution, default=(1024, 768), help="primary ray resolution WxH")
+    p.add_argument("--resolution", type=_resolution, default=(512, 384), help="primary ray resolution WxH")
+    p.add_argument("--order", choices=ORDERS, default="tile8", help="dispatch order of the primary rays")
     p.add_argument("--variant", default="stack-lds", help="variant of the measurement")
     p.add_argument("--measured", type=float, default=53.8, help="measured Mrays/s")
     p.add_argument("--source", default="AMD Radeon R9 Fury X, singular_localStack kernel, primary rays of "
@@ -215,25 +222,50 @@ def _gpu_and_calibration(args):
 
 
 def cmd_simulate(args) -> int:
+    from cachemodel.sensitivity import sensitivity
     from cachemodel.simulate import simulate, write_json
     from cachemodel.trace import read_trace
 
     gpu, cal = _gpu_and_calibration(args)
-    trace = read_trace(args.trace)
-    with _progress(trace.n_lanes, "simulate", args.no_progress) as bar:
-        res = simulate(trace.program, trace.events, gpu, calibration=cal, chunk_lanes=args.chunk_lanes,
-                       progress=bar.update)
-    meta = trace.meta
-    scene = meta.get("scene", {}).get("name", "?")
-    rays = meta.get("rays", {}).get("kind", "?")
-    print(f"trace        {args.trace}: scene {scene}, {rays} rays")
-    print(res.report())
-    if args.json:
+    traces = [(path, read_trace(path)) for path in args.trace]
+    results = []
+    for path, trace in traces:
+        with _progress(trace.n_lanes, "simulate", args.no_progress) as bar:
+            res = simulate(trace.program, trace.events, gpu, calibration=cal, chunk_lanes=args.chunk_lanes,
+                           progress=bar.update, timing=args.timing)
+        meta = trace.meta
+        scene = meta.get("scene", {}).get("name", "?")
+        rays = meta.get("rays", {}).get("kind", "?")
+        print(f"trace        {path}: scene {scene}, {rays} rays")
+        print(res.report())
         data = res.to_dict()
-        data["trace"] = {"path": str(args.trace), "scene": meta.get("scene"), "rays": meta.get("rays")}
-        write_json(args.json, data)
+        data["trace"] = {"path": str(path), "scene": meta.get("scene"), "rays": meta.get("rays")}
+        results.append(data)
+    sens = None
+    if args.sensitivity:
+        labels = _trace_labels(args.trace, [t for _, t in traces])
+        with _progress(None, "sensitivity", args.no_progress) as bar:
+            sens = sensitivity([(lab, t.program, t.events) for lab, (_, t) in zip(labels, traces)], gpu, cal,
+                               timing=args.timing, chunk_lanes=args.chunk_lanes, progress=lambda _: bar.update(1))
+        print()
+        print(sens.report())
+    if args.json:
+        out = results[0] if len(results) == 1 else {"runs": results}
+        if sens is not None:
+            out = {**out, "sensitivity": sens.to_dict()}
+        write_json(args.json, out)
         print(f"written      {args.json}")
     return 0
+
+
+def _trace_labels(paths, traces) -> list:
+    """Short unique labels for traces: the variant, made unique with the file name where needed."""
+    from pathlib import Path
+
+    names = [t.program.name for t in traces]
+    if len(set(names)) == len(names):
+        return names
+    return [f"{n} ({Path(p).name})" for n, p in zip(names, paths)]
 
 
 def cmd_run(args) -> int:
@@ -270,34 +302,35 @@ def cmd_calibrate(args) -> int:
 
     from cachemodel.atomicio import atomic_write
     from cachemodel.hardware import load_hardware
-    from cachemodel.simulate import simulate
-    from cachemodel.timing import Calibration, fit_latency_scale
+    from cachemodel.timing import check_measurement, fit_overhead
 
     from .catalogue import load_scene
     from .rays import make_rays
     from .traverse import build_accel, get_variant, run
 
+    measured = check_measurement(args.measured)
     gpu = load_hardware(args.hw)
     variant = get_variant(args.variant).name
     scene = load_scene(args.scene)
     accel = build_accel(scene)
     w, h = args.resolution
-    rays = make_rays(scene, "primary", w, h)
+    rays = make_rays(scene, "primary", w, h, order=args.order)
     with _progress(len(rays), "trace", args.no_progress) as bar:
         res = run(variant, accel, rays, progress=bar.update)
-    sim = simulate(res.program, res.events, gpu, calibration=Calibration())
-    k = fit_latency_scale(gpu, sim.memory, sim.occupancy, len(rays), args.measured)
-    fitted = (f"{scene.name} sha256 {scene.sha256[:16]}, {w}x{h} scanline primary rays, {variant} "
-              f"({res.params['stack_entries']} entries, {res.params['lds_layout']}), {gpu.name}, "
+    overhead, predicted, uncalibrated = fit_overhead(res.program, res.events, gpu, measured)
+    fitted = (f"{scene.name} sha256 {scene.sha256[:16]}, {w}x{h} {args.order} primary rays, {variant} "
+              f"({res.params['stack_entries']} entries, {res.params['lds_layout']}), {gpu.name}, event model, "
               f"simt-raycast {__import__('simt_raycast').__version__}")
-    text = (f"# Written by `simt-raycast calibrate`: the timing model's one fitted constant.\n"
-            f"latency_scale = {k!r}\nmeasured_mrays_per_s = {args.measured!r}\n"
-            f"source = {_toml_str(args.source)}\nfitted_on = {_toml_str(fitted)}\n")
+    text = (f"# Written by `simt-raycast calibrate`: the event timing model's one fitted constant\n"
+            f"# (VALU operations every wave instruction issues beyond those its program declares).\n"
+            f"overhead_ops = {overhead!r}\nmeasured_mrays_per_s = {measured!r}\n"
+            f"source = {_toml_str(args.source)}\nfitted_on = {_toml_str(fitted)}\n"
+            f"resolution = \"{w}x{h}\"\norder = \"{args.order}\"\n")
     out = Path(args.out)
     with atomic_write(out, "w") as f:
         f.write(text)
-    print(f"uncalibrated {sim.timing.mrays_per_s:.1f} Mrays/s ({sim.timing.bound}-bound); "
-          f"latency_scale {k:.4g} reproduces {args.measured} Mrays/s")
+    print(f"uncalibrated {uncalibrated:.1f} Mrays/s; overhead_ops {overhead:.4g} predicts {predicted:.2f} "
+          f"(measured {measured}) on {w}x{h} {args.order} primary rays")
     print(f"written      {out}")
     return 0
 

@@ -119,15 +119,20 @@ def test_calibrate_fits_the_measurement(tmp_path, capsys):
     import simt_raycast as sr
 
     out = tmp_path / "cal.toml"
-    assert main(["calibrate", "--scene", "bumpy", "--resolution", "32x32", "--measured", "20",
+    assert main(["calibrate", "--scene", "bumpy", "--resolution", "32x32", "--order", "scanline", "--measured", "20",
                  "--out", str(out), "--no-progress"]) == 0
     cal = load_calibration(out)
-    assert cal.measured_mrays_per_s == 20 and "bumpy" in cal.fitted_on and cal.latency_scale > 0
+    assert cal.measured_mrays_per_s == 20 and "bumpy" in cal.fitted_on and cal.overhead_ops > 0
+    assert cal.resolution == "32x32" and cal.order == "scanline"
     # the fitted constant reproduces the measurement on the same run
     scene = sr.load_scene("bumpy")
-    rays = sr.make_rays(scene, "primary", 32, 32)
+    rays = sr.make_rays(scene, "primary", 32, 32, order="scanline")
     res = sr.run("stack-lds", sr.build_accel(scene), rays)
-    assert simulate(res.program, res.events, calibration=cal).timing.mrays_per_s == pytest.approx(20, rel=1e-6)
+    assert simulate(res.program, res.events, calibration=cal).timing.mrays_per_s == pytest.approx(20, rel=1e-2)
+    for bad in ("nan", "inf", "0", "-1"):
+        assert main(["calibrate", "--scene", "bumpy", "--resolution", "8x8", "--measured", bad,
+                     "--out", str(out), "--no-progress"]) == 2
+        assert "measured rate" in capsys.readouterr().err
 
 
 def test_shipped_calibration_has_provenance():

@@ -1,4 +1,9 @@
-"""The memory hierarchy and timing on tiny configurations worked out by hand."""
+"""The memory hierarchy and the bound timing model on tiny configurations worked out by hand.
+
+These tests pin the static round-robin dispatch of :mod:`cachemodel.memory` and
+the max-of-terms estimate (``timing="bound"``); the event model has its own
+hand-computed tests in ``test_timing.py``.
+"""
 
 import dataclasses
 
@@ -7,11 +12,15 @@ import pytest
 
 from cachemodel.hardware import FURY_X, CacheConfig
 from cachemodel.program import If, Kind, Loop, Op, Program, Seq, Space, instrs
-from cachemodel.simulate import simulate
+from cachemodel.simulate import simulate as _simulate
 from cachemodel.timing import Calibration, estimate, fit_latency_scale
 from cachemodel.trace import Events
 
 WAVE = 64
+
+
+def simulate(*args, **kw):
+    return _simulate(*args, timing="bound", **kw)
 
 
 def tiny_gpu(cus=1, waves_per_simd=1, simds=1, l1_sets=1, l1_ways=1, **kw):
@@ -165,7 +174,7 @@ def test_timing_bound_and_equations():
     assert t.mrays_per_s == pytest.approx(ev.n_lanes / (t.frame_cycles / gpu.clock_hz) / 1e6)
     # doubling the latency scale doubles a latency-bound frame
     assert t.bound == "latency"
-    t2 = estimate(gpu, res.memory, res.occupancy, ev.n_lanes, Calibration(latency_scale=2.0))
+    t2 = estimate(gpu, res.memory, res.occupancy, ev.n_lanes, 2.0)
     assert t2.frame_cycles == pytest.approx(2 * t.frame_cycles)
 
 
@@ -174,7 +183,7 @@ def test_fit_latency_scale_reproduces_the_measurement():
     res = simulate(program(), ev, FURY_X, calibration=Calibration())
     target = res.timing.mrays_per_s / 3.0
     k = fit_latency_scale(FURY_X, res.memory, res.occupancy, ev.n_lanes, target)
-    est = estimate(FURY_X, res.memory, res.occupancy, ev.n_lanes, Calibration(latency_scale=k))
+    est = estimate(FURY_X, res.memory, res.occupancy, ev.n_lanes, k)
     assert est.mrays_per_s == pytest.approx(target, rel=1e-6)
     with pytest.raises(ValueError, match="cannot fit"):
         fit_latency_scale(FURY_X, res.memory, res.occupancy, ev.n_lanes, 1e12)

@@ -1,0 +1,168 @@
+"""Which conclusions survive the model's uncertainty: re-estimate runs with each uncertain constant varied.
+
+Every constant listed in :data:`cachemodel.hardware.UNCERTAIN` (the latencies
+and pipeline parameters the presets flag as estimates or assumptions) and the
+fitted ``overhead_ops`` of the calibration is set, one at a time, to
+``factor`` times its value (0.5x and 2x by default), and every run is
+simulated again. The report gives, per run, the range of Mrays/s over all
+variations, and, for a set of runs, whether their order by Mrays/s changes
+and under which variation; a pairwise table says which comparisons (``a`` is
+faster than ``b``) hold under every variation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+
+from .hardware import FURY_X, UNCERTAIN, GpuConfig
+from .timing import Calibration, load_calibration
+
+#: The calibration's fitted constant, varied like the hardware constants.
+CALIBRATION_CONSTANT = "calibration.overhead_ops"
+
+#: Default factors.
+FACTORS = (0.5, 2.0)
+
+
+@dataclass(frozen=True)
+class Sensitivity:
+    """Mrays/s of each run under each variation.
+
+    Attributes:
+        labels: the runs, in the order given.
+        baseline: label -> Mrays/s with every constant at its value.
+        varied: (constant, factor) -> {label: Mrays/s}.
+        values: constant -> its baseline value.
+    """
+
+    labels: tuple
+    baseline: dict
+    varied: dict
+    values: dict
+
+    def range(self, label: str) -> tuple:
+        """(lowest, highest) Mrays/s of a run over the baseline and all variations."""
+        xs = [self.baseline[label]] + [v[label] for v in self.varied.values()]
+        return min(xs), max(xs)
+
+    def order(self, rates: dict | None = None) -> list:
+        """Labels from fastest to slowest (ties keep the given order)."""
+        rates = self.baseline if rates is None else rates
+        return sorted(self.labels, key=lambda lab: -rates[lab])
+
+    def order_changes(self) -> list:
+        """``(constant, factor, order)`` for every variation whose order of runs differs from the baseline's."""
+        base = self.order()
+        return [(c, f, self.order(v)) for (c, f), v in self.varied.items() if self.order(v) != base]
+
+    def robust_pairs(self) -> dict:
+        """``(a, b)`` -> True when ``a`` is faster than ``b`` at the baseline and under every variation."""
+        out = {}
+        for a, b in itertools.permutations(self.labels, 2):
+            if self.baseline[a] > self.baseline[b]:
+                out[(a, b)] = all(v[a] > v[b] for v in self.varied.values())
+        return out
+
+    def to_dict(self) -> dict:
+        return {"baseline_mrays_per_s": dict(self.baseline),
+                "constants": {c: {"value": self.values[c],
+                                  **{f"x{f:g}": self.varied[(c, f)] for (cc, f) in self.varied if cc == c}}
+                              for c in self.values},
+                "range_mrays_per_s": {lab: list(self.range(lab)) for lab in self.labels},
+                "order": self.order(),
+                "order_changes": [{"constant": c, "factor": f, "order": o} for c, f, o in self.order_changes()],
+                "robust_pairs": [{"faster": a, "slower": b, "robust": r} for (a, b), r in self.robust_pairs().items()]}
+
+    def report(self) -> str:
+        """A readable table: Mrays/s per variation and run, the ranges, and what changes the order."""
+        labels = list(self.labels)
+        w = max([len(c) for c in self.values] + [24])
+        head = f"{'constant':<{w}} {'value':>9} {'factor':>6}  " + "  ".join(f"{lab:>14}" for lab in labels)
+        lines = ["sensitivity (Mrays/s)", head, "-" * len(head),
+                 f"{'baseline':<{w}} {'':>9} {'':>6}  " + "  ".join(f"{self.baseline[lab]:14.1f}" for lab in labels)]
+        for (c, f), v in self.varied.items():
+            lines.append(f"{c:<{w}} {self.values[c]:9.4g} {f:6g}  " + "  ".join(f"{v[lab]:14.1f}" for lab in labels))
+        lines.append(f"{'range':<{w}} {'':>9} {'':>6}  " + "  ".join(
+            f"{'%.1f-%.1f' % self.range(lab):>14}" for lab in labels))
+        if len(labels) > 1:
+            changes = self.order_changes()
+            lines.append(f"order            {' > '.join(self.order())}")
+            if changes:
+                lines += [f"  changes under {c} x{f:g}: {' > '.join(o)}" for c, f, o in changes]
+            else:
+                lines.append("  unchanged under every variation")
+            for (a, b), robust in self.robust_pairs().items():
+                lines.append(f"  {a} faster than {b}: {'holds under every variation' if robust else 'NOT robust'}")
+        return "\n".join(lines)
+
+
+def vary(gpu: GpuConfig, calibration: Calibration, constant: str, factor: float):
+    """``(gpu, calibration)`` with one constant scaled by ``factor`` (integers rounded, kept valid)."""
+    if constant == CALIBRATION_CONSTANT:
+        return gpu, dataclasses.replace(calibration, overhead_ops=calibration.overhead_ops * factor)
+    value = gpu.get(constant)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{constant} is not a numeric constant")
+    new = int(round(value * factor))
+    if constant.endswith("interleave_bytes"):
+        new = max(gpu.l2.line_bytes, 1 << max(0, round(new).bit_length() - 1))
+    elif not constant.endswith("address_valu_ops"):
+        new = max(new, 1)
+    return gpu.with_value(constant, new), calibration
+
+
+def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, *,
+                constants=None, factors=FACTORS, timing: str = "event", progress=None, **simulate_kw) -> Sensitivity:
+    """Simulate each run with each uncertain constant at each factor (see the module docstring).
+
+    Args:
+        runs: ``(label, program, events)`` triples (e.g. several variants on one ray set).
+        gpu: hardware description of the baseline.
+        calibration: the baseline calibration; default: the shipped one.
+        constants: dotted GpuConfig paths (and :data:`CALIBRATION_CONSTANT`) to vary; default:
+            :data:`~cachemodel.hardware.UNCERTAIN` and the calibration constant.
+        factors: the multipliers applied to each constant.
+        timing: the timing model (``"event"`` or ``"bound"``).
+        progress: called with a short description before each simulation.
+        **simulate_kw: passed to :func:`~cachemodel.simulate.simulate` (e.g. ``chunk_lanes``).
+
+    Returns:
+        The :class:`Sensitivity` of the runs.
+
+    Raises:
+        ValueError: no runs, duplicate labels, a factor that is not positive, or an unknown constant.
+    """
+    from .simulate import simulate
+
+    runs = list(runs)
+    if not runs:
+        raise ValueError("sensitivity needs at least one run")
+    labels = tuple(str(r[0]) for r in runs)
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"sensitivity: run labels must be unique, got {labels}")
+    for f in factors:
+        if not f > 0:
+            raise ValueError(f"sensitivity: factors must be positive, got {f}")
+    cal = calibration if calibration is not None else load_calibration()
+    constants = tuple(constants) if constants is not None else UNCERTAIN + (CALIBRATION_CONSTANT,)
+    values = {}
+    for c in constants:
+        values[c] = cal.overhead_ops if c == CALIBRATION_CONSTANT else gpu.get(c)
+
+    def rates(g, k, what):
+        out = {}
+        for label, program, events in runs:
+            if progress is not None:
+                progress(f"{what}: {label}")
+            out[label] = simulate(program, events, g, calibration=k, timing=timing, **simulate_kw).timing.mrays_per_s
+        return out
+
+    baseline = rates(gpu, cal, "baseline")
+    varied = {}
+    for c in constants:
+        for f in factors:
+            g, k = vary(gpu, cal, c, f)
+            varied[(c, float(f))] = rates(g, k, f"{c} x{f:g}")
+    return Sensitivity(labels=labels, baseline=baseline, varied=varied, values=values)
