@@ -3,8 +3,10 @@
 Run ``python bench/bench_simulate.py [--scene sponza] [--resolution 512x384]``.
 
 1. The whole model (replay, coalescing, LDS banks, L1 x 64 + scalar + L2,
-   timing) on the traces of the LDS-stack variant, primary and bounce-1 rays,
-   on one core: lane-events per second, best of ``--repeats`` after a warm-up.
+   timing) on the traces of the three stack variants, primary and bounce-1
+   rays in 8x8-tile order, on one core: lane-events per second, best of
+   ``--repeats`` after a warm-up, for the event model (the default) and the
+   bound model, with the peak resident memory of the process.
 2. The cache hierarchy alone against pycachesim on the same request stream:
    the L1 requests of that trace in the model's GPU-wide issue order, loads
    only (pycachesim and this model write-allocate differently), fed to 64
@@ -19,6 +21,7 @@ Falls back to the built-in ``interior`` scene when the scene folder is absent.
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 import time
 
@@ -38,7 +41,7 @@ from simt_raycast.traverse import build_accel, run
 
 def issue_order_loads(program, events, gpu):
     """The L1 load requests of the trace's first dispatch rounds, in issue order: (line, cu, instr)."""
-    occ = gpu.occupancy(program.vgprs_per_lane, program.lds_bytes_per_wave, 1)
+    occ = gpu.occupancy(program.vgprs_per_lane, program.lds_bytes_per_wave, 1, program.sgprs_per_wave)
     mem = MemorySystem(gpu, program, occ)
     rep = replay(program, events)
     req = coalesce(program, events, rep, gpu.l1.line_bytes)
@@ -101,16 +104,22 @@ def main(argv=None) -> int:
     scene = load_scene(name)
     acc = build_accel(scene)
     gpu = FURY_X
-    print(f"{scene.name}, {w}x{h}, stack-lds, {gpu.name}, one core\n")
-    print("| rays | rays | lane-events | simulate s | M lane-events/s |")
-    print("|---|---:|---:|---:|---:|")
+    print(f"{scene.name}, {w}x{h} tile8, {gpu.name}, one core\n")
+    print("| rays | variant | timing | rays | lane-events | simulate s | M lane-events/s | Mrays/s (model) |")
+    print("|---|---|---|---:|---:|---:|---:|---:|")
     traces = {}
     for kind in ("primary", "bounce1"):
-        rays = make_rays(scene, kind, w, h)
-        res = run("stack-lds", acc, rays)
-        traces[kind] = res
-        _, dt = best_of(lambda: simulate(res.program, res.events, gpu), args.repeats)
-        print(f"| {kind} | {len(rays):,} | {len(res.events):,} | {dt:.2f} | {len(res.events) / dt / 1e6:.1f} |")
+        rays = make_rays(scene, kind, w, h, order="tile8")
+        for variant in ("stack-lds", "stack-global", "stack-scratch"):
+            res = run(variant, acc, rays)
+            if variant == "stack-lds":
+                traces[kind] = res
+            for timing in ("event", "bound"):
+                out, dt = best_of(lambda: simulate(res.program, res.events, gpu, timing=timing), args.repeats)
+                print(f"| {kind} | {variant} | {timing} | {len(rays):,} | {len(res.events):,} | {dt:.2f} | "
+                      f"{len(res.events) / dt / 1e6:.1f} | {out.timing.mrays_per_s:.1f} |", flush=True)
+            del res
+    print(f"\npeak resident memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:,.0f} MiB")
 
     print("\n| stream | requests | cachemodel M req/s | pycachesim M req/s | speedup | counts |")
     print("|---|---:|---:|---:|---:|---|")

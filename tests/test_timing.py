@@ -243,3 +243,83 @@ def test_measurement_and_calibration_validation(tmp_path):
         load_calibration(old)
     cal = load_calibration()
     assert cal.overhead_ops >= 0 and cal.resolution and cal.order
+
+
+def test_l2_slices_follow_the_hashed_interleave():
+    from cachemodel.eventsim import l2_slice
+
+    # 64 lanes store to a per-lane stack 256 B apart (the global stack's stride): with line-interleaved
+    # slices (line mod 16) only 4 of the 16 slices would see them; the hash spreads them evenly.
+    st = Instr(0, "ST", Kind.STORE, Space.GLOBAL, 4)
+    p = prog([st], Op(0))
+    ev = events([[(0, lambda i: (1 << 24) + 256 * i)]])
+    r = run(p, ev, FURY_X)
+    lines = ((1 << 24) + 256 * np.arange(64)) // 64
+    expect = np.bincount(l2_slice(lines, 64, 256, 16), minlength=16)
+    assert r.memory.l2_slice_lines.tolist() == expect.tolist()
+    assert expect.min() == expect.max() == 4
+    assert len(set((lines % 16).tolist())) == 4
+
+
+def test_declared_waits_replace_the_default_dependency():
+    # LD1 declares it needs nothing: it issues while LD0 is in flight (data 408 and 412), so the
+    # wave ends at 412 instead of 408 + 408.
+    ld1 = Instr(1, "LD1", Kind.LOAD, Space.GLOBAL, 4, waits_for=())
+    p = prog([LD, ld1], Seq(Op(0), Op(1)))
+    ev = events([[(0, LINE), (1, 2 * LINE)]])
+    assert run(p, ev, tiny()).timing.frame_cycles == 412
+    p = prog([LD, Instr(1, "LD1", Kind.LOAD, Space.GLOBAL, 4)], Seq(Op(0), Op(1)))
+    assert run(p, ev, tiny()).timing.frame_cycles == 816
+    # the declaration survives a trace file's program description
+    assert Program.from_dict(prog([LD, ld1], Seq(Op(0), Op(1))).to_dict()).instr(1).waits_for == ()
+    with pytest.raises(ValueError, match="not a load"):
+        prog([LD, Instr(1, "X", Kind.LOAD, Space.GLOBAL, 4, waits_for=(5,))], Seq(Op(0), Op(1)))
+
+
+def test_sgprs_and_scratch_bytes_travel_with_the_program():
+    p = prog([LD], Op(0), sgprs_per_wave=100, scratch_bytes_per_lane=260, vgprs=24)
+    q = Program.from_dict(p.to_dict())
+    assert (q.sgprs_per_wave, q.scratch_bytes_per_lane) == (100, 260)
+    assert Program.from_dict({k: v for k, v in p.to_dict().items()
+                              if k not in ("sgprs_per_wave", "scratch_bytes_per_lane")}).sgprs_per_wave == 0
+    # 100 SGPRs: 8 waves a SIMD on GCN3 (800 SGPRs), so 32 per CU
+    assert Simulator(p, FURY_X, calibration=CAL0).occupancy == 32
+
+
+def test_overhead_slows_every_instruction_and_the_fit_finds_it():
+    from cachemodel.timing import fit_overhead
+
+    p = prog([LD, ALU], Seq(Op(0), Op(1)))
+    ev = events([[(0, LINE), (1, 0)]])
+    # overhead 2.5 ops: address (1+2.5) ops 0..14, TA 14..18, data at 418; ALU (10+2.5) ops: 418..468
+    r = simulate(p, ev, tiny(), calibration=Calibration(overhead_ops=2.5))
+    assert r.timing.frame_cycles == 468
+    target = run(p, ev, tiny()).timing.mrays_per_s / 1.1
+    x, predicted, r0 = fit_overhead(p, ev, tiny(), target)
+    assert x > 0 and predicted == pytest.approx(target, rel=1e-3) and r0 > target
+    with pytest.raises(ValueError, match="cannot fit"):
+        fit_overhead(p, ev, tiny(), r0 * 2)
+    with pytest.raises(ValueError, match="measured rate"):
+        fit_overhead(p, ev, tiny(), float("nan"))
+
+
+def test_sensitivity_ranges_and_order():
+    from cachemodel.sensitivity import CALIBRATION_CONSTANT, sensitivity
+
+    p = prog([LD, ALU], Seq(Op(0), Op(1)))
+    memory_bound = events([[(0, LINE), (1, 0)]])
+    alu = Instr(0, "LD", Kind.LOAD, Space.GLOBAL, 4, valu_ops=200)
+    compute_bound = events([[(0, LINE), (1, 0)]])
+    runs = [("mem", p, memory_bound), ("alu", prog([alu, ALU], Seq(Op(0), Op(1))), compute_bound)]
+    s = sensitivity(runs, tiny(), CAL0, constants=("dram.latency_cycles", CALIBRATION_CONSTANT))
+    # doubling the DRAM latency: the memory-bound run goes from 448 to 848 cycles
+    assert s.varied[("dram.latency_cycles", 2.0)]["mem"] == pytest.approx(s.baseline["mem"] * 448 / 848)
+    lo, hi = s.range("mem")
+    assert lo <= s.baseline["mem"] <= hi and lo < hi
+    assert s.order() == ["mem", "alu"]
+    assert s.robust_pairs() == {("mem", "alu"): True}
+    d = s.to_dict()
+    assert d["order"] == ["mem", "alu"] and "dram.latency_cycles" in d["constants"]
+    assert "holds under every variation" in s.report()
+    with pytest.raises(ValueError, match="unique"):
+        sensitivity([runs[0], runs[0]], tiny(), CAL0)
