@@ -23,9 +23,11 @@ Machine (numbers and their sources: :mod:`cachemodel.hardware`):
      from the previous one's data); a program may declare instead, per
      instruction, which instructions' results it needs
      (:attr:`~cachemodel.program.Instr.waits_for`);
-  2. issues ``address_valu_ops + overhead`` VALU operations on its SIMD (the
-     address computation, and the fitted per-instruction overhead, see
-     :class:`~cachemodel.timing.Calibration`);
+  2. issues ``address_valu_ops + overhead`` operations, one a turn of 4
+     cycles (the address computation, and the fitted per-instruction overhead,
+     see :class:`~cachemodel.timing.Calibration`); the address op and the VALU
+     share of the overhead keep the SIMD busy, the rest (scalar and branch
+     instructions) only the wave;
   3. a GLOBAL or SCRATCH access goes through the CU's texture addresser (TA),
      one instruction at a time, ``ceil4(size) * wave_size /
      ta_bytes_per_cycle`` cycles (a dword load 4, a dwordx4 16 [GCN][ISA3]);
@@ -116,7 +118,7 @@ N_FAC = 4
 N_CFI = 20
 # float config (cff)
 (CF_VALU, CF_ADDR_OPS, CF_OVERHEAD, CF_LAT1, CF_LAT_SC, CF_LAT2, CF_LAT_MEM, CF_LAT_LDS, CF_BUCKET,
- CF_DRAM_SERVICE, CF_SLICE_SERVICE) = range(11)
+ CF_DRAM_SERVICE, CF_SLICE_SERVICE, CF_SHARE) = range(12)
 N_CFF = 12
 
 
@@ -339,7 +341,6 @@ def _event_kernel(
     lat_sc = cff[CF_LAT_SC]
     lat2h = cff[CF_LAT2] * wp.float64(0.5)
     lat_lds = cff[CF_LAT_LDS]
-    pre_ops = cff[CF_ADDR_OPS] + cff[CF_OVERHEAD]
     zero = wp.float64(0.0)
     if ist[IS_STARTED] == wp.int64(0):
         # every block free at time 0, block-major so workgroup i goes to CU i mod cus
@@ -614,16 +615,20 @@ def _event_kernel(
                             is_write = 1
                         if kind == 2:
                             is_write = 1
-                        c = pre_ops * valu_c
-                        if is_load == 0:
-                            # a store's (or atomic-free block's) VALU work comes before it
-                            c = (pre_ops + pc_valu[pc]) * valu_c
+                        # the wave issues its operations one a turn (c cycles of its time); of the
+                        # overhead only the VALU share keeps the SIMD from other waves (cs)
+                        own_ops = cff[CF_ADDR_OPS]
                         if kind == 4:
-                            c = (cff[CF_OVERHEAD] + pc_valu[pc]) * valu_c
+                            own_ops = pc_valu[pc]
+                        elif is_load == 0:
+                            # a store's VALU work (its data) comes before it
+                            own_ops = own_ops + pc_valu[pc]
+                        c = (own_ops + cff[CF_OVERHEAD]) * valu_c
+                        cs = (own_ops + cff[CF_OVERHEAD] * cff[CF_SHARE]) * valu_c
                         s0 = wp.max(now, simd_free[simd])
                         acc[1] = acc[1] + (s0 - now)
-                        simd_free[simd] = s0 + c
-                        busy[cu * 5 + 0] = busy[cu * 5 + 0] + c
+                        simd_free[simd] = s0 + cs
+                        busy[cu * 5 + 0] = busy[cu * 5 + 0] + cs
                         acc[0] = acc[0] + c
                         t = s0 + c
                         nxt = t
@@ -882,8 +887,11 @@ class EventSimulator:
         gpu: the hardware (:class:`~cachemodel.hardware.GpuConfig`).
         program: the variant's program (kinds, spaces, VALU work, waits by pc).
         occupancy: waves resident per CU (a multiple of the workgroup's waves).
-        overhead_ops: the fitted VALU operations every wave instruction costs on
+        overhead_ops: the fitted operations every wave instruction issues on
             top of its own (see :class:`~cachemodel.timing.Calibration`).
+        overhead_simd_share: the share of them that are VALU operations and so
+            keep the SIMD from other waves (the rest, scalar and branch
+            instructions, only take the wave's own issue turns).
 
     Each :meth:`feed` simulates until a free CU block needs a workgroup not
     fed yet; :meth:`finish` runs the rest. The waves still running when a
@@ -892,7 +900,7 @@ class EventSimulator:
     waves and the result is bit-identical for any chunking.
     """
 
-    def __init__(self, gpu, program, occupancy: int, overhead_ops: float = 0.0):
+    def __init__(self, gpu, program, occupancy: int, overhead_ops: float = 0.0, overhead_simd_share: float = 0.5):
         from .program import Kind, MAX_PCS, Space
 
         wpw = program.waves_per_workgroup
@@ -900,6 +908,8 @@ class EventSimulator:
             raise ValueError(f"occupancy {occupancy} is not a multiple of the workgroup's {wpw} waves")
         if not np.isfinite(overhead_ops) or overhead_ops < 0:
             raise ValueError(f"overhead_ops must be a finite number >= 0, got {overhead_ops}")
+        if not 0 <= overhead_simd_share <= 1:
+            raise ValueError(f"overhead_simd_share must be in 0..1, got {overhead_simd_share}")
         pl = gpu.pipeline
         self.gpu, self.program, self.occupancy = gpu, program, int(occupancy)
         cus = gpu.cus
@@ -928,6 +938,7 @@ class EventSimulator:
             gpu.l1.latency_cycles, gpu.scalar.latency_cycles, gpu.l2.latency_cycles, gpu.dram.latency_cycles,
             gpu.lds.latency_cycles)
         cff[CF_BUCKET] = BUCKET_CYCLES
+        cff[CF_SHARE] = overhead_simd_share
         cff[CF_DRAM_SERVICE] = BUCKET_CYCLES / cfi[CI_DRAM_CAP]
         cff[CF_SLICE_SERVICE] = BUCKET_CYCLES / cfi[CI_SLICE_CAP]
         self.cfi, self.cff = cfi, cff

@@ -1,8 +1,9 @@
 """Which conclusions survive the model's uncertainty: re-estimate runs with each uncertain constant varied.
 
 Every constant listed in :data:`cachemodel.hardware.UNCERTAIN` (the latencies
-and pipeline parameters the presets flag as estimates or assumptions) and the
-fitted ``overhead_ops`` of the calibration is set, one at a time, to
+and pipeline parameters the presets flag as estimates or assumptions), the
+fitted ``overhead_ops`` of the calibration and its assumed VALU share
+``overhead_simd_share`` (capped at 1) is set, one at a time, to
 ``factor`` times its value (0.5x and 2x by default), and every run is
 simulated again. The report gives, per run, the range of Mrays/s over all
 variations, and, for a set of runs, whether their order by Mrays/s changes
@@ -21,6 +22,8 @@ from .timing import Calibration, load_calibration
 
 #: The calibration's fitted constant, varied like the hardware constants.
 CALIBRATION_CONSTANT = "calibration.overhead_ops"
+#: The calibration's assumed VALU share of the overhead (capped at 1 when doubled).
+SHARE_CONSTANT = "calibration.overhead_simd_share"
 
 #: Default factors.
 FACTORS = (0.5, 2.0)
@@ -102,6 +105,9 @@ def vary(gpu: GpuConfig, calibration: Calibration, constant: str, factor: float)
     """``(gpu, calibration)`` with one constant scaled by ``factor`` (integers rounded, kept valid)."""
     if constant == CALIBRATION_CONSTANT:
         return gpu, dataclasses.replace(calibration, overhead_ops=calibration.overhead_ops * factor)
+    if constant == SHARE_CONSTANT:
+        return gpu, dataclasses.replace(calibration,
+                                        overhead_simd_share=min(1.0, calibration.overhead_simd_share * factor))
     value = gpu.get(constant)
     if isinstance(value, bool) or not isinstance(value, int):
         raise ValueError(f"{constant} is not a numeric constant")
@@ -146,10 +152,11 @@ def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None =
         if not f > 0:
             raise ValueError(f"sensitivity: factors must be positive, got {f}")
     cal = calibration if calibration is not None else load_calibration()
-    constants = tuple(constants) if constants is not None else UNCERTAIN + (CALIBRATION_CONSTANT,)
+    constants = tuple(constants) if constants is not None else UNCERTAIN + (CALIBRATION_CONSTANT, SHARE_CONSTANT)
     values = {}
     for c in constants:
-        values[c] = cal.overhead_ops if c == CALIBRATION_CONSTANT else gpu.get(c)
+        values[c] = (cal.overhead_ops if c == CALIBRATION_CONSTANT else
+                     cal.overhead_simd_share if c == SHARE_CONSTANT else gpu.get(c))
 
     def rates(g, k, what):
         out = {}

@@ -222,7 +222,8 @@ class Simulator:
             self._ev = None
         else:
             self._mem = None
-            self._ev = EventSimulator(gpu, program, occ, overhead_ops=self.calibration.overhead_ops)
+            self._ev = EventSimulator(gpu, program, occ, overhead_ops=self.calibration.overhead_ops,
+                                      overhead_simd_share=self.calibration.overhead_simd_share)
         self._is_vector = np.isin(program.table("space"), [Space.GLOBAL, Space.SCRATCH])
         self._n_lanes = self._n_events = self._n_k = self._active = self._loops = 0
         self._by_pc_n = np.zeros(64, np.int64)

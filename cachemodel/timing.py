@@ -70,6 +70,13 @@ class Calibration:
         fitted_on: the simulated run it was fitted with (scene, hash, variant).
         resolution: primary-ray resolution of the fit, ``"WxH"``.
         order: dispatch order of the fit's primary rays (scanline, tile8, morton).
+        overhead_simd_share: ASSUMPTION, not fitted: the share of the overhead
+            operations that are VALU instructions, which keep the SIMD from
+            other waves; the rest (SALU, branches, ``s_waitcnt``) take only the
+            wave's own issue turns (a GCN wave issues at most one instruction
+            a 4-cycle turn, of any type). 0.5 is a neutral guess between a
+            kernel whose extra instructions are all scalar and one whose are
+            all vector; the sensitivity run varies it.
     """
 
     overhead_ops: float = 0.0
@@ -78,11 +85,15 @@ class Calibration:
     fitted_on: str = ""
     resolution: str = ""
     order: str = ""
+    overhead_simd_share: float = 0.5
 
     def __post_init__(self):
         if isinstance(self.overhead_ops, bool) or not isinstance(self.overhead_ops, (int, float)) \
                 or not np.isfinite(self.overhead_ops) or self.overhead_ops < 0:
             raise ValueError(f"Calibration.overhead_ops must be a finite number >= 0, got {self.overhead_ops!r}")
+        sh = self.overhead_simd_share
+        if isinstance(sh, bool) or not isinstance(sh, (int, float)) or not 0 <= sh <= 1:
+            raise ValueError(f"Calibration.overhead_simd_share must be a number in 0..1, got {sh!r}")
         m = self.measured_mrays_per_s
         if isinstance(m, bool) or not isinstance(m, (int, float)) or not np.isfinite(m) or m < 0:
             raise ValueError(f"Calibration.measured_mrays_per_s must be a finite number >= 0, got {m!r}")
@@ -348,7 +359,7 @@ def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict
 
 
 def fit_overhead(program, events, gpu: GpuConfig, measured_mrays_per_s: float, *, rel_tol: float = 1e-4,
-                 max_ops: float = 4096.0, **simulate_kw) -> tuple:
+                 max_ops: float = 4096.0, overhead_simd_share: float = 0.5, **simulate_kw) -> tuple:
     """The ``overhead_ops`` at which the event model predicts ``measured_mrays_per_s`` for this run.
 
     More overhead means more issue cycles per wave instruction, so the rate
@@ -362,6 +373,7 @@ def fit_overhead(program, events, gpu: GpuConfig, measured_mrays_per_s: float, *
         measured_mrays_per_s: the measured rate (finite, > 0).
         rel_tol: stop when the bracket is this narrow relative to its upper end.
         max_ops: the largest overhead tried.
+        overhead_simd_share: the assumed VALU share of the overhead (see :class:`Calibration`).
         **simulate_kw: passed to :func:`~cachemodel.simulate.simulate`.
 
     Returns:
@@ -377,7 +389,8 @@ def fit_overhead(program, events, gpu: GpuConfig, measured_mrays_per_s: float, *
     measured = check_measurement(measured_mrays_per_s)
 
     def rate(x):
-        r = simulate(program, events, gpu, calibration=Calibration(overhead_ops=float(x)), **simulate_kw)
+        cal = Calibration(overhead_ops=float(x), overhead_simd_share=overhead_simd_share)
+        r = simulate(program, events, gpu, calibration=cal, **simulate_kw)
         return r.timing.mrays_per_s, r.timing.bound
 
     r0, bound0 = rate(0.0)

@@ -325,7 +325,9 @@ def cmd_calibrate(args) -> int:
             f"# (VALU operations every wave instruction issues beyond those its program declares).\n"
             f"overhead_ops = {overhead!r}\nmeasured_mrays_per_s = {measured!r}\n"
             f"source = {_toml_str(args.source)}\nfitted_on = {_toml_str(fitted)}\n"
-            f"resolution = \"{w}x{h}\"\norder = \"{args.order}\"\n")
+            f"resolution = \"{w}x{h}\"\norder = \"{args.order}\"\n"
+            f"# ASSUMPTION, not fitted: the VALU share of the overhead (the rest only takes the wave's turns)\n"
+            f"overhead_simd_share = 0.5\n")
     out = Path(args.out)
     with atomic_write(out, "w") as f:
         f.write(text)
