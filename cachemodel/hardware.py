@@ -52,9 +52,24 @@ table per nested configuration::
     bandwidth_bytes_per_s = 512000000000
     latency_cycles = 400
 
+    [pipeline]
+    ta_bytes_per_cycle = 64
+    l1_miss_limit = 64
+    l2_interleave_bytes = 256
+    address_valu_ops = 1
+    sgprs_per_simd = 800
+
 Load it with ``load_hardware("my-gcn.toml")``; ``load_hardware("fury-x")`` and
 ``load_hardware("rx-480")`` return the presets. Every key must be present:
-a configuration file describes a whole GPU, so nothing is silently defaulted.
+a configuration file describes a whole GPU, so nothing is silently defaulted,
+with one exception: a file without the ``[pipeline]`` table (the event
+model's parameters, added after the format was first used) gets the GCN3
+values of :data:`FURY_X_PIPELINE`; a ``[pipeline]`` table that is present
+must be complete.
+
+Numbers without a documented source are marked ``ESTIMATE`` or
+``ASSUMPTION`` in the presets; :data:`UNCERTAIN` lists them for the
+sensitivity run (:mod:`cachemodel.sensitivity`).
 """
 
 from __future__ import annotations

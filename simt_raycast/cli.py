@@ -322,7 +322,7 @@ def cmd_calibrate(args) -> int:
               f"({res.params['stack_entries']} entries, {res.params['lds_layout']}), {gpu.name}, event model, "
               f"simt-raycast {__import__('simt_raycast').__version__}")
     text = (f"# Written by `simt-raycast calibrate`: the event timing model's one fitted constant\n"
-            f"# (VALU operations every wave instruction issues beyond those its program declares).\n"
+            f"# (operations every wave instruction issues beyond those its program declares).\n"
             f"overhead_ops = {overhead!r}\nmeasured_mrays_per_s = {measured!r}\n"
             f"source = {_toml_str(args.source)}\nfitted_on = {_toml_str(fitted)}\n"
             f"resolution = \"{w}x{h}\"\norder = \"{args.order}\"\n"

@@ -175,3 +175,43 @@ def test_load_hardware_errors(tmp_path):
     invalid.write_text(FURY_X.to_toml().replace("ways = 4", "ways = 3", 1))
     with pytest.raises(ValueError, match="sets \\* ways \\* line_bytes"):
         load_hardware(invalid)
+
+
+def test_pipeline_table_is_optional_for_older_files_and_validated(tmp_path):
+    from cachemodel.hardware import FURY_X_PIPELINE, PipelineConfig
+
+    text = FURY_X.to_toml()
+    assert "[pipeline]" in text
+    old = tmp_path / "old.toml"
+    old.write_text(text.split("[pipeline]")[0])
+    assert load_hardware(old).pipeline == FURY_X_PIPELINE
+    d = FURY_X.to_dict()
+    del d["pipeline"]["l1_miss_limit"]
+    with pytest.raises(ValueError, match="missing key\\(s\\) pipeline.l1_miss_limit"):
+        GpuConfig.from_dict(d)
+    with pytest.raises(ValueError, match="l2_interleave_bytes must be a power of two"):
+        PipelineConfig(l2_interleave_bytes=300)
+    with pytest.raises(ValueError, match="l1_miss_limit must be >= 1"):
+        PipelineConfig(l1_miss_limit=0)
+
+
+def test_dotted_paths_get_and_replace_values():
+    from cachemodel.hardware import UNCERTAIN
+
+    assert FURY_X.get("l2.latency_cycles") == 190
+    g = FURY_X.with_value("pipeline.l1_miss_limit", 32)
+    assert g.pipeline.l1_miss_limit == 32 and g.l2 == FURY_X.l2 and FURY_X.pipeline.l1_miss_limit == 64
+    for path in UNCERTAIN:
+        assert isinstance(FURY_X.get(path), int)
+    with pytest.raises(ValueError, match="no field"):
+        FURY_X.get("l2.colour")
+    with pytest.raises(ValueError, match="no field"):
+        FURY_X.with_value("turbo", 1)
+
+
+@pytest.mark.parametrize("sgprs,waves", [(0, 40), (80, 40), (88, 36), (100, 32), (102, 28)])
+def test_occupancy_by_sgprs_follows_gfx8(sgprs, waves):
+    # LLVM's AMDGPU backend on GFX8: 800 SGPRs a SIMD, 80 -> 10, 88 -> 9, 100 -> 8 waves a SIMD
+    assert FURY_X.occupancy(24, 0, 1, sgprs) == waves
+    with pytest.raises(ValueError, match="sgprs_per_wave"):
+        FURY_X.occupancy(24, 0, 1, 900)
