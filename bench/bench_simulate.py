@@ -6,7 +6,9 @@ Run ``python bench/bench_simulate.py [--scene sponza] [--resolution 512x384]``.
    timing) on the traces of the three stack variants, primary and bounce-1
    rays in 8x8-tile order, on one core: lane-events per second, best of
    ``--repeats`` after a warm-up, for the event model (the default) and the
-   bound model, with the peak resident memory of the process.
+   bound model, with the peak resident memory of the process. Per-core rates
+   use the process's CPU time (one thread), which a machine shared with other
+   jobs inflates less than wall time.
 2. The cache hierarchy alone against pycachesim on the same request stream:
    the L1 requests of that trace in the model's GPU-wide issue order, loads
    only (pycachesim and this model write-allocate differently), fed to 64
@@ -79,14 +81,14 @@ def pycachesim(gpu, line, cu, instr):
     return (h1, m1, l2.backend.HIT_count, l2.backend.MISS_count), dt
 
 
-def best_of(fn, repeats):
+def best_of(fn, repeats, clock=time.perf_counter):
     fn()
     best = float("inf")
     out = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return out, best
 
 
@@ -105,8 +107,9 @@ def main(argv=None) -> int:
     acc = build_accel(scene)
     gpu = FURY_X
     print(f"{scene.name}, {w}x{h} tile8, {gpu.name}, one core\n")
-    print("| rays | variant | timing | rays | lane-events | simulate s | M lane-events/s | Mrays/s (model) |")
-    print("|---|---|---|---:|---:|---:|---:|---:|")
+    print("| rays | variant | timing | rays | lane-events | simulate s (wall) | CPU s | M lane-events/s per core "
+          "(CPU) | Mrays/s (model) |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
     traces = {}
     for kind in ("primary", "bounce1"):
         rays = make_rays(scene, kind, w, h, order="tile8")
@@ -116,8 +119,10 @@ def main(argv=None) -> int:
                 traces[kind] = res
             for timing in ("event", "bound"):
                 out, dt = best_of(lambda: simulate(res.program, res.events, gpu, timing=timing), args.repeats)
+                _, cpu = best_of(lambda: simulate(res.program, res.events, gpu, timing=timing), args.repeats,
+                                 time.process_time)
                 print(f"| {kind} | {variant} | {timing} | {len(rays):,} | {len(res.events):,} | {dt:.2f} | "
-                      f"{len(res.events) / dt / 1e6:.1f} | {out.timing.mrays_per_s:.1f} |", flush=True)
+                      f"{cpu:.2f} | {len(res.events) / cpu / 1e6:.1f} | {out.timing.mrays_per_s:.1f} |", flush=True)
             del res
     print(f"\npeak resident memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:,.0f} MiB")
 

@@ -157,23 +157,24 @@ def _slice_of(line: wp.uint64, g_shift: int, bits: int, slices: int) -> int:
 
 
 @wp.func
-def _reserve(tag: wp.array(dtype=wp.int64), used: wp.array(dtype=wp.int32), front: wp.array(dtype=wp.int64),
-             r: int, t: wp.float64, bucket: wp.float64, cap: int, service: wp.float64):
+def _reserve(ring: wp.array(dtype=wp.int64), front: wp.array(dtype=wp.int64), r: int, t: wp.float64,
+             bucket: wp.float64, cap: int, service: wp.float64):
     # The earliest bucket at or after t with room; the start is t, or the bucket's next free
     # position when the request spills into a later bucket. A spill past a full bucket jumps
     # to the resource's spill frontier (the buckets up to it filled in order), so a long
-    # queue costs one step, not one per bucket.
+    # queue costs one step, not one per bucket. A ring entry packs (bucket << 16) | lines.
     base = r * 4096
     b = wp.int64(wp.floor(t * (wp.float64(1.0) / bucket)))
     first = int(1)
     while True:
         i = base + int(b & wp.int64(4095))
-        if tag[i] != b:
-            tag[i] = b
-            used[i] = 0
-        if used[i] < cap:
-            start = wp.max(t, wp.float64(b) * bucket + wp.float64(used[i]) * service)
-            used[i] = used[i] + 1
+        e = ring[i]
+        if (e >> wp.int64(16)) != b:
+            e = b << wp.int64(16)
+        used = int(e & wp.int64(0xFFFF))
+        if used < cap:
+            start = wp.max(t, wp.float64(b) * bucket + wp.float64(used) * service)
+            ring[i] = e + wp.int64(1)
             if first == 0:
                 front[r] = b
             return start
@@ -216,8 +217,8 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
                l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
                l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint8),
                l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
-               sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32), sl_front: wp.array(dtype=wp.int64),
-               dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32), dr_front: wp.array(dtype=wp.int64),
+               sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
+               dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
                cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64)):
     """One line request at the L2: returns (done, slice queue, dram queue, served by dram)."""
     zero = wp.float64(0.0)
@@ -225,7 +226,7 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
     s = _slice_of(line, int(cfi[CI_IL_SHIFT]), int(cfi[CI_SLICE_BITS]), slices)
     slice_lines[s] = slice_lines[s] + wp.int64(1)
     bucket = cff[CF_BUCKET]
-    start = _reserve(sl_tag, sl_used, sl_front, s, t_arrive, bucket, int(cfi[CI_SLICE_CAP]), cff[CF_SLICE_SERVICE])
+    start = _reserve(sl_tag, sl_front, s, t_arrive, bucket, int(cfi[CI_SLICE_CAP]), cff[CF_SLICE_SERVICE])
     l2q = start - t_arrive
     lat2 = cff[CF_LAT2]
     half = lat2 * wp.float64(0.5)
@@ -261,14 +262,14 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
             if l2_dirty[base + w] != wp.uint8(0):
                 cnt[C_L2_WB] = cnt[C_L2_WB] + wp.int64(1)
                 cnt[C_DRAM_WRITE_LINES] = cnt[C_DRAM_WRITE_LINES] + wp.int64(1)
-                _reserve(dr_tag, dr_used, dr_front, 0, start, bucket, dcap, dram_service)
+                _reserve(dr_tag, dr_front, 0, start, bucket, dcap, dram_service)
         l2_tags[base + w] = line
         l2_dirty[base + w] = wp.uint8(0)
         l2_full[base + w] = wp.uint8(0)
         l2_ready[base + w] = zero
     if needs_data != 0 and l2_full[base + w] == wp.uint8(0):
         cnt[C_DRAM_READ_LINES] = cnt[C_DRAM_READ_LINES] + wp.int64(1)
-        d0 = _reserve(dr_tag, dr_used, dr_front, 0, start, bucket, dcap, dram_service)
+        d0 = _reserve(dr_tag, dr_front, 0, start, bucket, dcap, dram_service)
         dq = d0 - start
         done = d0 + (cff[CF_LAT_MEM] - half)
         dram = 1
@@ -314,8 +315,8 @@ def _event_kernel(
     l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64), l2_dirty: wp.array(dtype=wp.uint8),
     l2_full: wp.array(dtype=wp.uint8), l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
     l1_ready: wp.array(dtype=wp.float64), sc_ready: wp.array(dtype=wp.float64),
-    sl_tag: wp.array(dtype=wp.int64), sl_used: wp.array(dtype=wp.int32), sl_front: wp.array(dtype=wp.int64),
-    dr_tag: wp.array(dtype=wp.int64), dr_used: wp.array(dtype=wp.int32), dr_front: wp.array(dtype=wp.int64),
+    sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
+    dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
     cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64), acc: wp.array(dtype=wp.float64),
     vmc: wp.array(dtype=wp.float64), busy: wp.array(dtype=wp.float64),
     # per-wave records of the waves that ended in this call
@@ -707,8 +708,8 @@ def _event_kernel(
                                         atomic = 1
                                     d2, l2q, drq, from_dram = _l2_access(
                                         line, is_write, atomic, int(q_full[q]), tm + lat2h,
-                                        cfi, cff, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_used,
-                                        sl_front, dr_tag, dr_used, dr_front, cnt, slice_lines)
+                                        cfi, cff, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, sl_tag,
+                                        sl_front, dr_tag, dr_front, cnt, slice_lines)
                                     miss_ring[mi] = d2
                                     mp = miss_ptr[cu] + 1
                                     if mp == miss_limit:
@@ -816,7 +817,7 @@ def _event_kernel(
                                 if to_l2 != 0:
                                     d2, l2q, drq, from_dram = _l2_access(
                                         line, is_write, 0, int(q_full[q]), tq + lat2h, cfi, cff, l2_tags, l2_stamps,
-                                        l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_used, sl_front, dr_tag, dr_used, dr_front, cnt,
+                                        l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_front, dr_tag, dr_front, cnt,
                                         slice_lines)
                                     dq = d2
                                     if is_write == 0:
@@ -929,8 +930,8 @@ class EventSimulator:
         cfi[CI_IL_SHIFT] = (pl.l2_interleave_bytes // line).bit_length() - 1
         cfi[CI_SLICE_BITS] = gpu.l2.slices.bit_length() - 1
         cfi[CI_MISS_LIMIT] = pl.l1_miss_limit
-        cfi[CI_DRAM_CAP] = max(1, int(BUCKET_CYCLES * dram_bpc // line))
-        cfi[CI_SLICE_CAP] = max(1, int(BUCKET_CYCLES * slice_bpc // line))
+        cfi[CI_DRAM_CAP] = min(0xFFFF, max(1, int(BUCKET_CYCLES * dram_bpc // line)))
+        cfi[CI_SLICE_CAP] = min(0xFFFF, max(1, int(BUCKET_CYCLES * slice_bpc // line)))
         cfi[CI_LINE_BYTES] = line
         cff = np.zeros(N_CFF, np.float64)
         cff[[CF_VALU, CF_ADDR_OPS, CF_OVERHEAD]] = gpu.valu_cycles, pl.address_valu_ops, overhead_ops
@@ -1004,10 +1005,9 @@ class EventSimulator:
         self.l2_ready = np.zeros(len(self.l2_tags), np.float64)
         self.l1_ready = np.zeros(len(self.l1_tags), np.float64)
         self.sc_ready = np.zeros(len(self.sc_tags), np.float64)
-        self.sl_tag = np.full(gpu.l2.slices * BUCKET_RING, -1, np.int64)
-        self.sl_used = np.zeros(gpu.l2.slices * BUCKET_RING, np.int32)
-        self.dr_tag = np.full(BUCKET_RING, -1, np.int64)
-        self.dr_used = np.zeros(BUCKET_RING, np.int32)
+        # bucket rings of the L2 slices and DRAM: (bucket << 16) | lines served in it
+        self.sl_tag = np.full(gpu.l2.slices * BUCKET_RING, -1 << 16, np.int64)
+        self.dr_tag = np.full(BUCKET_RING, -1 << 16, np.int64)
         self.sl_front = np.zeros(gpu.l2.slices, np.int64)
         self.dr_front = np.zeros(1, np.int64)
         self.cnt = np.zeros(N_CNT, np.int64)
@@ -1155,8 +1155,8 @@ class EventSimulator:
             _wa(self.l2_tags, wp.uint64), _wa(self.l2_stamps, wp.int64), _wa(self.l2_dirty, wp.uint8),
             _wa(self.l2_full, wp.uint8), _wa(self.l2_clock, wp.int64), _wa(self.l2_ready, wp.float64),
             _wa(self.l1_ready, wp.float64), _wa(self.sc_ready, wp.float64),
-            _wa(self.sl_tag, wp.int64), _wa(self.sl_used, wp.int32), _wa(self.sl_front, wp.int64),
-            _wa(self.dr_tag, wp.int64), _wa(self.dr_used, wp.int32), _wa(self.dr_front, wp.int64),
+            _wa(self.sl_tag, wp.int64), _wa(self.sl_front, wp.int64),
+            _wa(self.dr_tag, wp.int64), _wa(self.dr_front, wp.int64),
             _wa(self.cnt, wp.int64), _wa(self.slice_lines, wp.int64), _wa(self.acc, wp.float64),
             _wa(self.vmc, wp.float64), _wa(self.busy, wp.float64),
             _wa(out["gid"], wp.int64), _wa(out["start"], wp.float64), _wa(out["end"], wp.float64),

@@ -249,7 +249,11 @@ class EventTiming:
         frame_seconds: their duration at the GPU clock.
         mrays_per_s: rays per second / 1e6.
         bound: the resource that bounds the run (its utilisation is at least
-            :data:`BOUND_UTILIZATION`), or ``"latency"``.
+            :data:`BOUND_UTILIZATION`), or ``"latency (<cause>)"`` naming what
+            the waves spend most of their residency on (e.g. ``"latency
+            (vmcnt)"``, ``"latency (wave issue)"``: a wave's own instruction
+            stream, one instruction a 4-cycle turn, with too few waves to
+            fill the SIMDs).
         causes: wave-cycles by cause (wave residency split into issue, SIMD
             contention, waiting on vmcnt, on lgkmcnt, TA queue, LDS queue,
             scalar queue, barrier), summed over waves.
@@ -311,6 +315,11 @@ class EventTiming:
         return out
 
 
+#: How a latency-bound run names the cause its waves spend most time on.
+_LATENCY_NAMES = {"issue": "wave issue", "simd_contention": "SIMD contention", "vmcnt_wait": "vmcnt",
+                  "lgkmcnt_wait": "lgkmcnt", "ta_queue": "TA queue", "lds_queue": "LDS queue",
+                  "scalar_queue": "scalar queue", "barrier": "barrier"}
+
 #: Bins of the achieved-occupancy time series.
 TIME_BINS = 16
 
@@ -335,7 +344,13 @@ def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict
     dr = (sim.cnt[C_DRAM_READ_LINES] + sim.cnt[C_DRAM_WRITE_LINES]) * sim.dram_service / f
     util["dram"] = mean["dram"] = float(dr)
     top = max(util, key=util.get)
-    bound = top if util[top] >= BOUND_UTILIZATION else "latency"
+    causes = {k: float(v) for k, v in zip(CAUSES, sim.acc)}
+    if util[top] >= BOUND_UTILIZATION:
+        bound = top
+    else:
+        # no resource is saturated: the waves' own chains bound the run; name what they spend most on
+        worst = max(causes, key=causes.get) if any(causes.values()) else "issue"
+        bound = f"latency ({_LATENCY_NAMES.get(worst, worst)})"
     start, end = records["start"], records["end"]
     resid = float((end - start).sum())
     slots = cus * occupancy * frame
@@ -349,7 +364,7 @@ def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict
     loads = int(sim.cnt[C_LOADS])
     return EventTiming(
         frame_cycles=frame, frame_seconds=seconds, mrays_per_s=mrays, bound=bound,
-        causes={k: float(v) for k, v in zip(CAUSES, sim.acc)},
+        causes=causes,
         vmcnt_parts={k: float(v) for k, v in zip(VM_PARTS, sim.vmc)},
         utilization=util, utilization_mean=mean,
         dispatch_tail_cycles=float(frame - sim.cu_last.mean()) if frame > 0 else 0.0,
