@@ -61,6 +61,17 @@ Machine (numbers and their sources: :mod:`cachemodel.hardware`):
   read fills. A write covers its line when its lanes' bytes on that line add
   up to the line size (contiguous, as traversal stores are).
 
+Simplifications (documented, not hidden): a wave's VALU block (``valu_ops``)
+holds its SIMD as one reservation, so waves on a SIMD interleave between
+blocks, not between single operations; the texture-data return path (TD) is
+not a separate queue; LDS and scalar accesses have separate per-CU paths; the
+TA processes all ``wave_size`` lanes of an instruction whatever its EXEC mask
+(ASSUMPTION); a hit on a line still being filled waits for the fill; a wave's
+slot is released when its last accesses have completed (``s_endpgm``);
+dispatch has no launch cost; scratch addresses keep the trace's slab per
+wave (hardware reuses a slab per resident slot: the footprint, not the
+per-wave pattern, is overstated).
+
 Events are pops of a binary heap of wave slots keyed by (time, slot), so the
 run is deterministic. All state lives in arrays that persist between calls:
 a chunk of the trace is simulated until a free block needs a workgroup that

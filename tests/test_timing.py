@@ -323,3 +323,34 @@ def test_sensitivity_ranges_and_order():
     assert "holds under every variation" in s.report()
     with pytest.raises(ValueError, match="unique"):
         sensitivity([runs[0], runs[0]], tiny(), CAL0)
+
+
+def test_simulate_command_timing_models_and_sensitivity(tmp_path, capsys):
+    import json
+
+    from simt_raycast.cli import main
+
+    traces = []
+    for variant in ("stack-lds", "stack-global"):
+        out = tmp_path / f"{variant}.npz"
+        assert main(["trace-dump", "--scene", "bumpy", "--resolution", "16x16", "--variant", variant,
+                     "--out", str(out), "--no-progress", "--no-check"]) == 0
+        traces.append(str(out))
+    capsys.readouterr()
+    js = tmp_path / "event.json"
+    assert main(["simulate", traces[0], "--json", str(js), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    for word in ("cycles by cause", "vmcnt_wait", "utilisation", "waves per CU", "dispatch tail", "bound:"):
+        assert word in text
+    data = json.loads(js.read_text())
+    assert data["timing"]["model"] == "event" and set(data["timing"]["causes_wave_cycles"]) >= {"issue", "barrier"}
+    assert main(["simulate", traces[0], "--timing", "bound", "--no-progress"]) == 0
+    assert "bound model" in capsys.readouterr().out
+    js = tmp_path / "sens.json"
+    assert main(["simulate", *traces, "--sensitivity", "--json", str(js), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "sensitivity (Mrays/s)" in text and "l2.latency_cycles" in text and "order" in text
+    data = json.loads(js.read_text())
+    assert len(data["runs"]) == 2 and set(data["sensitivity"]["range_mrays_per_s"]) == {"stack-lds", "stack-global"}
+    with pytest.raises(SystemExit):
+        main(["simulate", traces[0], "--timing", "formula", "--no-progress"])
