@@ -92,6 +92,19 @@ def best_of(fn, repeats, clock=time.perf_counter):
     return out, best
 
 
+def best_wall_and_cpu(fn, repeats):
+    """(result, best wall seconds, best CPU seconds) of ``repeats`` calls after a warm-up."""
+    fn()
+    wall = cpu = float("inf")
+    out = None
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return out, wall, cpu
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="sponza")
@@ -118,9 +131,8 @@ def main(argv=None) -> int:
             if variant == "stack-lds":
                 traces[kind] = res
             for timing in ("event", "bound"):
-                out, dt = best_of(lambda: simulate(res.program, res.events, gpu, timing=timing), args.repeats)
-                _, cpu = best_of(lambda: simulate(res.program, res.events, gpu, timing=timing), args.repeats,
-                                 time.process_time)
+                out, dt, cpu = best_wall_and_cpu(lambda: simulate(res.program, res.events, gpu, timing=timing),
+                                                 args.repeats)
                 print(f"| {kind} | {variant} | {timing} | {len(rays):,} | {len(res.events):,} | {dt:.2f} | "
                       f"{cpu:.2f} | {len(res.events) / cpu / 1e6:.1f} | {out.timing.mrays_per_s:.1f} |", flush=True)
             del res

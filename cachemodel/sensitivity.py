@@ -8,7 +8,8 @@ fitted ``overhead_ops`` of the calibration and its assumed VALU share
 simulated again. The report gives, per run, the range of Mrays/s over all
 variations, and, for a set of runs, whether their order by Mrays/s changes
 and under which variation; a pairwise table says which comparisons (``a`` is
-faster than ``b``) hold under every variation.
+faster than ``b``) hold under every variation. Rates within ``tie_tolerance``
+(2%) of each other are ties: no order, so no change when they swap.
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ class Sensitivity:
     baseline: dict
     varied: dict
     values: dict
+    #: Rates within this relative difference count as a tie, not an order (a reporting convention).
+    tie_tolerance: float = 0.02
 
     def range(self, label: str) -> tuple:
         """(lowest, highest) Mrays/s of a run over the baseline and all variations."""
@@ -55,18 +58,36 @@ class Sensitivity:
         rates = self.baseline if rates is None else rates
         return sorted(self.labels, key=lambda lab: -rates[lab])
 
+    def _faster(self, rates: dict, a: str, b: str) -> bool:
+        return rates[a] > rates[b] * (1 + self.tie_tolerance)
+
     def order_changes(self) -> list:
-        """``(constant, factor, order)`` for every variation whose order of runs differs from the baseline's."""
-        base = self.order()
-        return [(c, f, self.order(v)) for (c, f), v in self.varied.items() if self.order(v) != base]
+        """``(constant, factor, order)`` for every variation that reverses a pair of the baseline's order.
+
+        A pair whose rates are within :attr:`tie_tolerance` of each other is a
+        tie, neither order; only a pair faster at the baseline that becomes
+        faster the other way round counts as a change.
+        """
+        out = []
+        for (c, f), v in self.varied.items():
+            if any(self._faster(self.baseline, a, b) and self._faster(v, b, a)
+                   for a, b in itertools.permutations(self.labels, 2)):
+                out.append((c, f, self.order(v)))
+        return out
 
     def robust_pairs(self) -> dict:
-        """``(a, b)`` -> True when ``a`` is faster than ``b`` at the baseline and under every variation."""
+        """``(a, b)`` -> True when ``a`` is faster than ``b`` (beyond the tie tolerance) at the baseline
+        and under every variation; pairs tied at the baseline are left out."""
         out = {}
         for a, b in itertools.permutations(self.labels, 2):
-            if self.baseline[a] > self.baseline[b]:
-                out[(a, b)] = all(v[a] > v[b] for v in self.varied.values())
+            if self._faster(self.baseline, a, b):
+                out[(a, b)] = all(self._faster(v, a, b) for v in self.varied.values())
         return out
+
+    def ties(self) -> list:
+        """Pairs within the tie tolerance at the baseline."""
+        return [(a, b) for a, b in itertools.combinations(self.labels, 2)
+                if not self._faster(self.baseline, a, b) and not self._faster(self.baseline, b, a)]
 
     def to_dict(self) -> dict:
         return {"baseline_mrays_per_s": dict(self.baseline),
@@ -74,7 +95,8 @@ class Sensitivity:
                                   **{f"x{f:g}": self.varied[(c, f)] for (cc, f) in self.varied if cc == c}}
                               for c in self.values},
                 "range_mrays_per_s": {lab: list(self.range(lab)) for lab in self.labels},
-                "order": self.order(),
+                "order": self.order(), "tie_tolerance": self.tie_tolerance,
+                "ties": [list(p) for p in self.ties()],
                 "order_changes": [{"constant": c, "factor": f, "order": o} for c, f, o in self.order_changes()],
                 "robust_pairs": [{"faster": a, "slower": b, "robust": r} for (a, b), r in self.robust_pairs().items()]}
 
@@ -91,11 +113,13 @@ class Sensitivity:
             f"{'%.1f-%.1f' % self.range(lab):>14}" for lab in labels))
         if len(labels) > 1:
             changes = self.order_changes()
-            lines.append(f"order            {' > '.join(self.order())}")
+            lines.append(f"order            {' > '.join(self.order())} (rates within "
+                         f"{self.tie_tolerance:.0%} are ties)")
+            lines += [f"  tie at the baseline: {a} and {b}" for a, b in self.ties()]
             if changes:
-                lines += [f"  changes under {c} x{f:g}: {' > '.join(o)}" for c, f, o in changes]
+                lines += [f"  reversed under {c} x{f:g}: {' > '.join(o)}" for c, f, o in changes]
             else:
-                lines.append("  unchanged under every variation")
+                lines.append("  no pair reverses under any variation")
             for (a, b), robust in self.robust_pairs().items():
                 lines.append(f"  {a} faster than {b}: {'holds under every variation' if robust else 'NOT robust'}")
         return "\n".join(lines)
@@ -120,7 +144,8 @@ def vary(gpu: GpuConfig, calibration: Calibration, constant: str, factor: float)
 
 
 def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, *,
-                constants=None, factors=FACTORS, timing: str = "event", progress=None, **simulate_kw) -> Sensitivity:
+                constants=None, factors=FACTORS, timing: str = "event", progress=None, tie_tolerance: float = 0.02,
+                **simulate_kw) -> Sensitivity:
     """Simulate each run with each uncertain constant at each factor (see the module docstring).
 
     Args:
@@ -132,6 +157,7 @@ def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None =
         factors: the multipliers applied to each constant.
         timing: the timing model (``"event"`` or ``"bound"``).
         progress: called with a short description before each simulation.
+        tie_tolerance: relative difference below which two rates are a tie.
         **simulate_kw: passed to :func:`~cachemodel.simulate.simulate` (e.g. ``chunk_lanes``).
 
     Returns:
@@ -172,4 +198,4 @@ def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None =
         for f in factors:
             g, k = vary(gpu, cal, c, f)
             varied[(c, float(f))] = rates(g, k, f"{c} x{f:g}")
-    return Sensitivity(labels=labels, baseline=baseline, varied=varied, values=values)
+    return Sensitivity(labels=labels, baseline=baseline, varied=varied, values=values, tie_tolerance=tie_tolerance)

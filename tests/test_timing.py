@@ -354,3 +354,16 @@ def test_simulate_command_timing_models_and_sensitivity(tmp_path, capsys):
     assert len(data["runs"]) == 2 and set(data["sensitivity"]["range_mrays_per_s"]) == {"stack-lds", "stack-global"}
     with pytest.raises(SystemExit):
         main(["simulate", traces[0], "--timing", "formula", "--no-progress"])
+
+
+def test_sensitivity_ties_are_not_order_changes():
+    from cachemodel.sensitivity import Sensitivity
+
+    s = Sensitivity(labels=("a", "b", "c"), baseline={"a": 100.0, "b": 101.0, "c": 50.0},
+                    varied={("x", 2.0): {"a": 102.0, "b": 100.0, "c": 60.0},
+                            ("y", 2.0): {"a": 40.0, "b": 100.0, "c": 60.0}},
+                    values={"x": 1, "y": 1})
+    assert s.ties() == [("a", "b")]
+    assert [(c, f) for c, f, _ in s.order_changes()] == [("y", 2.0)]
+    assert s.robust_pairs() == {("a", "c"): False, ("b", "c"): True}
+    assert s.range("a") == (40.0, 102.0)
