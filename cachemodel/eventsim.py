@@ -883,6 +883,65 @@ def _event_kernel(
             ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
     r_n[0] = wp.int64(n_ret)
 
+@wp.kernel(enable_backward=False, module="cachemodel_eventsim_cov")
+def _coverage_kernel(ks: wp.array(dtype=wp.int64), ev_start: wp.array(dtype=wp.int64),
+                     lane_event: wp.array(dtype=wp.int64), addr: wp.array(dtype=wp.uint64),
+                     pc: wp.array(dtype=wp.uint16), size_t: wp.array(dtype=wp.int64),
+                     req_start: wp.array(dtype=wp.int64), req_line: wp.array(dtype=wp.uint64),
+                     masks: wp.array(dtype=wp.uint64), full: wp.array(dtype=wp.uint8)):
+    # Per write instruction: OR each lane's bytes into the mask of the request of its line
+    # (the requests of an instruction are its distinct lines; the search starts where the
+    # last lane's line was found, since neighbouring lanes mostly share or follow it).
+    n = ks.shape[0]
+    j = int(0)
+    ones = wp.uint64(0xFFFFFFFFFFFFFFFF)
+    while j < n:
+        k = ks[j]
+        q0 = req_start[k]
+        q1 = req_start[k + wp.int64(1)]
+        q = q0
+        while q < q1:
+            masks[q] = wp.uint64(0)
+            q += wp.int64(1)
+        last = q0
+        p = ev_start[k]
+        while p < ev_start[k + wp.int64(1)]:
+            e = lane_event[p]
+            a = addr[e]
+            end = a + wp.uint64(size_t[int(pc[e])])
+            line = a >> wp.uint64(6)
+            while (line << wp.uint64(6)) < end:
+                lo = wp.max(a, line << wp.uint64(6)) - (line << wp.uint64(6))
+                hi = wp.min(end, (line + wp.uint64(1)) << wp.uint64(6)) - (line << wp.uint64(6))
+                nb = hi - lo
+                m = ones
+                if nb < wp.uint64(64):
+                    m = ((wp.uint64(1) << nb) - wp.uint64(1)) << lo
+                # find the request of this line
+                q = last
+                found = int(0)
+                steps = q1 - q0
+                while steps > wp.int64(0):
+                    if req_line[q] == line:
+                        found = 1
+                        break
+                    q += wp.int64(1)
+                    if q == q1:
+                        q = q0
+                    steps -= wp.int64(1)
+                if found != 0:
+                    masks[q] = masks[q] | m
+                    last = q
+                line = line + wp.uint64(1)
+            p += wp.int64(1)
+        q = q0
+        while q < q1:
+            if masks[q] == ones:
+                full[q] = wp.uint8(1)
+            q += wp.int64(1)
+        j += 1
+
+
 
 def _wa(a: np.ndarray, dtype) -> wp.array:
     return wp.array(a, dtype=dtype, device="cpu", copy=False)
@@ -1086,42 +1145,19 @@ class EventSimulator:
         k_w = writes[rep.winstr_pc]
         if not k_w.any():
             return full
-        line_bytes = self.gpu.l2.line_bytes
-        if line_bytes != 64:
+        if self.gpu.l2.line_bytes != 64:
             # byte masks are 64-bit words: other line sizes fall back to "never whole"
             return full
-        counts = np.diff(rep.winstr_event_start)
-        pos_k = np.repeat(np.flatnonzero(k_w), counts[k_w])
-        pos = _ranges(rep.winstr_event_start[:-1][k_w], counts[k_w])
-        ev = rep.lane_event[pos]
-        a = events.addr[ev].astype(np.uint64)
-        sz = size_t[events.pc[ev]].astype(np.uint64)
-        ks, lines, masks = [], [], []
-        for part in (0, 1):
-            line = (a >> np.uint64(6)) + np.uint64(part)
-            lo = np.maximum(a, line << np.uint64(6)) - (line << np.uint64(6))
-            hi = np.minimum(a + sz, (line + np.uint64(1)) << np.uint64(6))
-            ok = hi > (line << np.uint64(6)) + lo
-            n = (hi - (line << np.uint64(6)) - lo)[ok]
-            lo = lo[ok]
-            m = np.where(n >= np.uint64(64), np.uint64(0xFFFFFFFFFFFFFFFF),
-                         ((np.uint64(1) << (n % np.uint64(64))) - np.uint64(1)) << lo)
-            ks.append(pos_k[ok])
-            lines.append(line[ok])
-            masks.append(m)
-        k_all, l_all, m_all = np.concatenate(ks), np.concatenate(lines), np.concatenate(masks)
-        order = np.lexsort((l_all, k_all))
-        k_all, l_all, m_all = k_all[order], l_all[order], m_all[order]
-        first = np.ones(len(k_all), bool)
-        first[1:] = (k_all[1:] != k_all[:-1]) | (l_all[1:] != l_all[:-1])
-        idx = np.flatnonzero(first)
-        group = np.bitwise_or.reduceat(m_all, idx)
-        # the requests of those instructions are the same (instruction, line) pairs
-        rq = np.flatnonzero(k_w[req.req_winstr])
-        r_order = rq[np.lexsort((req.req_line[rq], req.req_winstr[rq]))]
-        if len(r_order) != len(idx):
-            raise RuntimeError("write coverage: requests and written lines disagree")
-        full[r_order] = (group == np.uint64(0xFFFFFFFFFFFFFFFF)).astype(np.uint8)
+        ks = np.flatnonzero(k_w).astype(np.int64)
+        masks = np.empty(req.n_requests, np.uint64)
+        wp.launch(_coverage_kernel, dim=1, device="cpu", inputs=[
+            _wa(ks, wp.int64), _wa(np.ascontiguousarray(rep.winstr_event_start, np.int64), wp.int64),
+            _wa(np.ascontiguousarray(rep.lane_event, np.int64), wp.int64),
+            _wa(np.ascontiguousarray(events.addr, np.uint64), wp.uint64),
+            _wa(np.ascontiguousarray(events.pc, np.uint16), wp.uint16), _wa(size_t, wp.int64),
+            _wa(np.ascontiguousarray(req.winstr_req_start, np.int64), wp.int64),
+            _wa(np.ascontiguousarray(req.req_line, np.uint64), wp.uint64), _wa(masks, wp.uint64),
+            _wa(full, wp.uint8)])
         return full
 
     def finish(self) -> None:
