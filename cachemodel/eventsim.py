@@ -55,11 +55,11 @@ Machine (numbers and their sources: :mod:`cachemodel.hardware`):
   later; the CU-local ones (SIMDs, TA, L1 port, LDS, scalar issue) are FIFO.
 * L2 slices: ``slice = xor-fold(addr / l2_interleave_bytes) mod slices`` (a
   hashed interleave, :func:`l2_slice`).
-* The L2 is write-back with byte-masked lines: a write miss allocates the
-  line without reading DRAM; a later read of a line not wholly written
-  reads it from DRAM (a "partial fill"), so DRAM reads are exactly the L2's
-  read fills. A write covers its line when its lanes' bytes on that line add
-  up to the line size (contiguous, as traversal stores are).
+* The L2 is write-back with byte-masked lines: each line keeps the mask of the
+  bytes it holds (written, or read from DRAM); a write miss allocates the line
+  without reading DRAM; a read of a line whose mask is not whole reads it
+  from DRAM (a "partial fill"), so DRAM reads are exactly the L2's read fills.
+  A write's mask is the union of its lanes' bytes on the line.
 
 Simplifications (documented, not hidden): a wave's VALU block (``valu_ops``)
 holds its SIMD as one reservation, so waves on a SIMD interleave between
@@ -223,16 +223,20 @@ def _victim(tags: wp.array(dtype=wp.uint64), stamps: wp.array(dtype=wp.int64), b
 
 
 @wp.func
-def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp.float64,
+def _l2_access(line: wp.uint64, write: int, atomic: int, wmask: wp.uint64, t_arrive: wp.float64,
                cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
                l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
-               l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint8),
+               l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint64),
                l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
                sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
                dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
                cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64)):
-    """One line request at the L2: returns (done, slice queue, dram queue, served by dram)."""
+    """One line request at the L2: returns (done, slice queue, dram queue, served by dram).
+
+    ``l2_full`` holds each line's byte mask: the bytes written or read from DRAM.
+    """
     zero = wp.float64(0.0)
+    ones = wp.uint64(0xFFFFFFFFFFFFFFFF)
     slices = int(cfi[CI_SLICES])
     s = _slice_of(line, int(cfi[CI_IL_SHIFT]), int(cfi[CI_SLICE_BITS]), slices)
     slice_lines[s] = slice_lines[s] + wp.int64(1)
@@ -257,7 +261,7 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
         needs_data = 1
         if w < 0:
             cnt[C_L2_READ_MISSES] = cnt[C_L2_READ_MISSES] + wp.int64(1)
-        elif l2_full[base + w] == wp.uint8(0):
+        elif l2_full[base + w] != ones:
             # present but only partly written: the rest of the line comes from DRAM
             cnt[C_L2_READ_MISSES] = cnt[C_L2_READ_MISSES] + wp.int64(1)
             cnt[C_L2_PARTIAL] = cnt[C_L2_PARTIAL] + wp.int64(1)
@@ -276,23 +280,22 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, full: int, t_arrive: wp
                 _reserve(dr_tag, dr_front, 0, start, bucket, dcap, dram_service)
         l2_tags[base + w] = line
         l2_dirty[base + w] = wp.uint8(0)
-        l2_full[base + w] = wp.uint8(0)
+        l2_full[base + w] = wp.uint64(0)
         l2_ready[base + w] = zero
-    if needs_data != 0 and l2_full[base + w] == wp.uint8(0):
+    if needs_data != 0 and l2_full[base + w] != ones:
         cnt[C_DRAM_READ_LINES] = cnt[C_DRAM_READ_LINES] + wp.int64(1)
         d0 = _reserve(dr_tag, dr_front, 0, start, bucket, dcap, dram_service)
         dq = d0 - start
         done = d0 + (cff[CF_LAT_MEM] - half)
         dram = 1
-        l2_full[base + w] = wp.uint8(1)
+        l2_full[base + w] = ones
         l2_ready[base + w] = done
     elif needs_data != 0:
         # a hit on a line whose fill is still on its way waits for the fill
         done = wp.max(done, l2_ready[base + w])
     if write != 0:
         l2_dirty[base + w] = wp.uint8(1)
-        if full != 0:
-            l2_full[base + w] = wp.uint8(1)
+        l2_full[base + w] = l2_full[base + w] | wmask
     l2_stamps[base + w] = clk
     return done, l2q, dq, dram
 
@@ -305,7 +308,7 @@ def _event_kernel(
     pc_ta: wp.array(dtype=wp.float64), pc_wait: wp.array(dtype=wp.uint64),
     # the instruction store of this call
     k_pc: wp.array(dtype=wp.int32), k_req: wp.array(dtype=wp.int64), k_lds: wp.array(dtype=wp.float64),
-    q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint8),
+    q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint64),
     w_kstart: wp.array(dtype=wp.int64), w_kend: wp.array(dtype=wp.int64), w_gid: wp.array(dtype=wp.int64),
     first_new: int, first_new_gid: wp.int64, n_waves_avail: wp.int64, final: int,
     # persistent state
@@ -324,7 +327,7 @@ def _event_kernel(
     l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64), l1_clock: wp.array(dtype=wp.int64),
     sc_tags: wp.array(dtype=wp.uint64), sc_stamps: wp.array(dtype=wp.int64), sc_clock: wp.array(dtype=wp.int64),
     l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64), l2_dirty: wp.array(dtype=wp.uint8),
-    l2_full: wp.array(dtype=wp.uint8), l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
+    l2_full: wp.array(dtype=wp.uint64), l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
     l1_ready: wp.array(dtype=wp.float64), sc_ready: wp.array(dtype=wp.float64),
     sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
     dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
@@ -718,7 +721,7 @@ def _event_kernel(
                                     if kind == 2:
                                         atomic = 1
                                     d2, l2q, drq, from_dram = _l2_access(
-                                        line, is_write, atomic, int(q_full[q]), tm + lat2h,
+                                        line, is_write, atomic, q_full[q], tm + lat2h,
                                         cfi, cff, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, sl_tag,
                                         sl_front, dr_tag, dr_front, cnt, slice_lines)
                                     miss_ring[mi] = d2
@@ -827,7 +830,7 @@ def _event_kernel(
                                         to_l2 = 1
                                 if to_l2 != 0:
                                     d2, l2q, drq, from_dram = _l2_access(
-                                        line, is_write, 0, int(q_full[q]), tq + lat2h, cfi, cff, l2_tags, l2_stamps,
+                                        line, is_write, 0, q_full[q], tq + lat2h, cfi, cff, l2_tags, l2_stamps,
                                         l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_front, dr_tag, dr_front, cnt,
                                         slice_lines)
                                     dq = d2
@@ -888,7 +891,7 @@ def _coverage_kernel(ks: wp.array(dtype=wp.int64), ev_start: wp.array(dtype=wp.i
                      lane_event: wp.array(dtype=wp.int64), addr: wp.array(dtype=wp.uint64),
                      pc: wp.array(dtype=wp.uint16), size_t: wp.array(dtype=wp.int64),
                      req_start: wp.array(dtype=wp.int64), req_line: wp.array(dtype=wp.uint64),
-                     masks: wp.array(dtype=wp.uint64), full: wp.array(dtype=wp.uint8)):
+                     masks: wp.array(dtype=wp.uint64)):
     # Per write instruction: OR each lane's bytes into the mask of the request of its line
     # (the requests of an instruction are its distinct lines; the search starts where the
     # last lane's line was found, since neighbouring lanes mostly share or follow it).
@@ -934,11 +937,6 @@ def _coverage_kernel(ks: wp.array(dtype=wp.int64), ev_start: wp.array(dtype=wp.i
                     last = q
                 line = line + wp.uint64(1)
             p += wp.int64(1)
-        q = q0
-        while q < q1:
-            if masks[q] == ones:
-                full[q] = wp.uint8(1)
-            q += wp.int64(1)
         j += 1
 
 
@@ -1070,7 +1068,7 @@ class EventSimulator:
         self.l2_tags = np.full(gpu.l2.sets * gpu.l2.ways, NO, np.uint64)
         self.l2_stamps = np.zeros(len(self.l2_tags), np.int64)
         self.l2_dirty = np.zeros(len(self.l2_tags), np.uint8)
-        self.l2_full = np.zeros(len(self.l2_tags), np.uint8)
+        self.l2_full = np.zeros(len(self.l2_tags), np.uint64)  # per line: the bytes it holds
         self.l2_clock = np.zeros(1, np.int64)
         self.l2_ready = np.zeros(len(self.l2_tags), np.float64)
         self.l1_ready = np.zeros(len(self.l1_tags), np.float64)
@@ -1134,8 +1132,8 @@ class EventSimulator:
         self._run(w_start, n_live, final)
 
     def _write_coverage(self, events, rep, req) -> np.ndarray:
-        """Per request: 1 where a write's lanes cover its whole line (the byte mask of GCN's L2)."""
-        full = np.zeros(req.n_requests, np.uint8)
+        """Per request: the bytes of its line a write's lanes write (GCN's L2 byte mask); 0 for reads."""
+        full = np.zeros(req.n_requests, np.uint64)
         if not req.n_requests:
             return full
         from .program import Kind
@@ -1149,15 +1147,13 @@ class EventSimulator:
             # byte masks are 64-bit words: other line sizes fall back to "never whole"
             return full
         ks = np.flatnonzero(k_w).astype(np.int64)
-        masks = np.empty(req.n_requests, np.uint64)
         wp.launch(_coverage_kernel, dim=1, device="cpu", inputs=[
             _wa(ks, wp.int64), _wa(np.ascontiguousarray(rep.winstr_event_start, np.int64), wp.int64),
             _wa(np.ascontiguousarray(rep.lane_event, np.int64), wp.int64),
             _wa(np.ascontiguousarray(events.addr, np.uint64), wp.uint64),
             _wa(np.ascontiguousarray(events.pc, np.uint16), wp.uint16), _wa(size_t, wp.int64),
             _wa(np.ascontiguousarray(req.winstr_req_start, np.int64), wp.int64),
-            _wa(np.ascontiguousarray(req.req_line, np.uint64), wp.uint64), _wa(masks, wp.uint64),
-            _wa(full, wp.uint8)])
+            _wa(np.ascontiguousarray(req.req_line, np.uint64), wp.uint64), _wa(full, wp.uint64)])
         return full
 
     def finish(self) -> None:
@@ -1182,7 +1178,7 @@ class EventSimulator:
             _wa(self.pc_ta, wp.float64), _wa(self.pc_wait, wp.uint64),
             _wa(ensure(st["k_pc"], np.int32), wp.int32), _wa(k_req, wp.int64),
             _wa(ensure(st["k_lds"], np.float64), wp.float64),
-            _wa(ensure(st["q_line"], np.uint64), wp.uint64), _wa(ensure(st["q_full"], np.uint8), wp.uint8),
+            _wa(ensure(st["q_line"], np.uint64), wp.uint64), _wa(ensure(st["q_full"], np.uint64), wp.uint64),
             _wa(ensure(self._w_start, np.int64), wp.int64), _wa(ensure(st["w_kend"], np.int64), wp.int64),
             _wa(ensure(st["w_gid"], np.int64), wp.int64),
             int(first_new), wp.int64(first_new_gid), wp.int64(self.n_waves_fed), int(bool(final)),
@@ -1200,7 +1196,7 @@ class EventSimulator:
             _wa(self.l1_tags, wp.uint64), _wa(self.l1_stamps, wp.int64), _wa(self.l1_clock, wp.int64),
             _wa(self.sc_tags, wp.uint64), _wa(self.sc_stamps, wp.int64), _wa(self.sc_clock, wp.int64),
             _wa(self.l2_tags, wp.uint64), _wa(self.l2_stamps, wp.int64), _wa(self.l2_dirty, wp.uint8),
-            _wa(self.l2_full, wp.uint8), _wa(self.l2_clock, wp.int64), _wa(self.l2_ready, wp.float64),
+            _wa(self.l2_full, wp.uint64), _wa(self.l2_clock, wp.int64), _wa(self.l2_ready, wp.float64),
             _wa(self.l1_ready, wp.float64), _wa(self.sc_ready, wp.float64),
             _wa(self.sl_tag, wp.int64), _wa(self.sl_front, wp.int64),
             _wa(self.dr_tag, wp.int64), _wa(self.dr_front, wp.int64),

@@ -367,3 +367,16 @@ def test_sensitivity_ties_are_not_order_changes():
     assert [(c, f) for c, f, _ in s.order_changes()] == [("y", 2.0)]
     assert s.robust_pairs() == {("a", "c"): False, ("b", "c"): True}
     assert s.range("a") == (40.0, 102.0)
+
+
+def test_l2_byte_masks_accumulate_over_partial_writes():
+    # Two stores write the two halves of a line (8 lanes x 4 bytes each); the load after them
+    # finds the line whole in the L2: no DRAM read, no partial fill.
+    s0 = Instr(0, "S0", Kind.STORE, Space.GLOBAL, 4)
+    s1 = Instr(1, "S1", Kind.STORE, Space.GLOBAL, 4)
+    ld = Instr(2, "LD", Kind.LOAD, Space.GLOBAL, 4)
+    p = prog([s0, s1, ld], Seq(Op(0), Op(1), Op(2)))
+    r = run(p, events([[(0, lambda i: LINE + 4 * (i % 8)), (1, lambda i: LINE + 32 + 4 * (i % 8)), (2, LINE)]]),
+            tiny())
+    assert r.memory.l2_write_allocations == 1 and r.memory.l2_partial_fills == 0
+    assert r.memory.dram_read_bytes == 0 and r.memory.l2.read_misses == 0
