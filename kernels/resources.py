@@ -314,11 +314,14 @@ def parse_asm(asm: str, kernel: str = KERNEL_NAME) -> dict[str, int]:
     entry = next((e for e in _metadata_kernels(asm) if e.get("name") == kernel), None)
     if entry is None:
         raise ResourceError(f"no amdhsa.kernels metadata for kernel '{kernel}'")
-    meta = {_META[k]: int(v) for k, v in entry.items() if k in _META}
     wg = entry.get("reqd_workgroup_size")
     if not isinstance(wg, list) or len(wg) != 3:
         raise ResourceError(f"kernel '{kernel}' has no reqd_work_group_size in its metadata")
-    meta["workgroup_lanes"] = int(wg[0]) * int(wg[1]) * int(wg[2])
+    try:
+        meta = {_META[k]: int(v) for k, v in entry.items() if k in _META}
+        meta["workgroup_lanes"] = int(wg[0]) * int(wg[1]) * int(wg[2])
+    except (TypeError, ValueError) as e:
+        raise ResourceError(f"kernel '{kernel}': unreadable metadata value ({e})") from None
     for key, value in meta.items():
         if key in info and info[key] != value:
             raise ResourceError(f"kernel '{kernel}': {key} is {info[key]} in Kernel info but {value} in metadata")

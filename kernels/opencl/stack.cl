@@ -29,7 +29,8 @@
 
 #if RT_PLACEMENT == 0
 #if RT_LDS_INTERLEAVED
-#define STACK(i) lds_stack[(i) * RT_WAVE * (RT_WG_SIZE / RT_WAVE) + lid]
+/* stride = workgroup size: Warp's (i * 64 + j) for the default one-wave workgroup */
+#define STACK(i) lds_stack[(i) * RT_WG_SIZE + lid]
 #else
 #define STACK(i) lds_stack[lid * RT_STACK_ENTRIES + (i)]
 #endif
