@@ -15,18 +15,47 @@ register-resident local array on the CPU.
 =========  ============================================================
 placement  address of stack entry ``i`` of lane ``l`` (wave ``w``, ``j = l mod 64``)
 =========  ============================================================
-lds        LDS offset ``(j * E + i) * 4`` (per lane contiguous) or
-           ``(i * 64 + j) * 4`` (interleaved), within the wave's allocation
-global     ``stack_base + (l * E + i) * 4`` (per lane contiguous)
-scratch    ``stack_base + (w * E * 64 + i * 64 + j) * 4``: GCN's per-lane
+lds        LDS offset ``(j * E + i) * B`` (per lane contiguous) or
+           ``(i * 64 + j) * B`` (interleaved), within the wave's allocation
+global     ``stack_base + (l * E + i) * B`` (per lane contiguous)
+scratch    ``stack_base + (w * E * 64 + i * 64 + j) * B``: GCN's per-lane
            swizzle of private memory (AMD GCN3 ISA guide, sec. 9.5 "Scratch
-           (private) memory": swizzled with element size 4 and an index stride
-           of 64)
+           (private) memory": swizzled with an index stride of 64 and the
+           element size of the access)
 =========  ============================================================
 
-``E`` is the stack's capacity in entries. A push onto a full stack ends the
-lane's traversal with ``STATUS_OVERFLOW``; its hit is reported as invalid, never
-as a wrong hit.
+``E`` is the stack's capacity in entries and ``B`` the bytes of an entry:
+4 (an int32 record index) or 2 (a uint16 record index, which only a tree of at
+most 65,536 records can use; then two lanes' interleaved LDS entries share one
+4-byte bank word). A push onto a full stack ends the lane's traversal with
+``STATUS_OVERFLOW``; its hit is reported as invalid, never as a wrong hit.
+
+Treelet schedule (``implicit-stack-lds``, compiled in with ``wp.static``)
+-----------------------------------------------------------------------
+
+The records are cut into treelets: treelet ``k`` holds the records of the
+inner nodes whose depth-first (pre-order) node index lies in
+``[k * T, (k + 1) * T)`` for ``T = treelet_nodes``, the same cut of the tree as
+the stackless ``implicit`` variant makes; since records are the inner nodes in
+pre-order, a treelet is the contiguous record range below the treelet table's
+entry ``end[k]`` (one int32 per treelet, see
+:func:`simt_raycast.layout.treelet_record_ends`). The wave walks the treelets in
+order: TREELET, a wave-uniform scalar load of ``end[k]``, heads each pass.
+Inside treelet ``k`` a lane runs the loop above with one change: a hit inner
+child whose record lies at or beyond ``end[k]`` is *deferred* (DEFER), not
+visited. Deferred references go into the same per-lane LDS array as the stack,
+filled from its top (slot ``E - 1`` downwards) while the stack grows from slot
+0, so the variant uses exactly the LDS of ``stack-lds`` and overflows when the
+two meet. A lane with work in treelet ``k`` (its start, or a deferred entry
+below ``end[k]``, tracked in a register as the smallest deferred reference)
+marks TREELET_ENTER, then scans its deferred list once (RESUME_LOAD each entry):
+an entry in treelet ``k`` becomes the current node (the first) or is pushed on
+the stack (RESUME_PUSH); an entry of a later treelet is kept, moved down to
+close the gap when one opened (DEFER_KEEP). References only point forward in
+pre-order, so every deferred entry lies in a later treelet than the one that
+deferred it and every lane finishes within one pass over the treelets. A
+lane's visiting order differs from ``stack-lds`` only by the postponement, so
+its hits are the closest (or any) hit as before.
 """
 
 from __future__ import annotations
@@ -43,7 +72,10 @@ RAY_BYTES = 32  #: origin xyz + tmin, direction xyz + tmax: two float4
 HIT_BYTES = 8  #: triangle id (int32) + distance (float32)
 NODE_BYTES = 64  #: see simt_raycast.layout.Bvh2Layout
 TRI_BYTES = 48  #: see simt_raycast.layout.TriangleLayout
-STACK_ENTRY_BYTES = 4  #: one int32 node reference
+STACK_ENTRY_BYTES = 4  #: one int32 node reference (the default entry size)
+STACK_ENTRY_CHOICES = (2, 4)  #: entry sizes a run may choose: uint16 or int32 record references
+MAX_REF_16 = 0xFFFF  #: largest record reference a 2-byte entry holds
+TREELET_ENTRY_BYTES = 4  #: one int32 of the treelet table: the end record of a treelet
 
 MAX_STACK_ENTRIES = 128  #: capacity of the local array that holds the stack
 Stack = wp.types.vector(length=MAX_STACK_ENTRIES, dtype=wp.int32)
@@ -58,7 +90,13 @@ STATUS_OVERFLOW = 1
 
 # Program counters, shared by every placement; the program says which space each uses.
 LOAD_RAY, FETCH_NODE, FETCH_TRI, PUSH, POP, STORE_HIT = range(6)
+# ... and those of the treelet schedule (see the module docstring).
+TREELET, TREELET_ENTER, RESUME_LOAD, RESUME_PUSH, DEFER_KEEP, DEFER = range(6, 12)
 
+# --- kernel resources: the numbers the timing model takes from this family ----------------
+# (one place, so that the table compiled from the OpenCL rendering, kernels/resources.py,
+# can replace them)
+#
 # VALU instructions a wave issues for the arithmetic that follows a fetch in the
 # same basic block, counted from the kernel below: after FETCH_NODE two slab
 # tests with their min/max reductions and the near/far ordering (about 2 x 15);
@@ -68,35 +106,65 @@ LOAD_RAY, FETCH_NODE, FETCH_TRI, PUSH, POP, STORE_HIT = range(6)
 # marker events for them (which would add 40% to its size and say nothing new).
 BOX_TEST_VALU_OPS = 32
 TRI_TEST_VALU_OPS = 30
+# The treelet loop's head: compare the lane's next reference with the treelet's
+# end and reduce the wave's votes (v_cmp + the scalar branch on its mask).
+TREELET_TEST_VALU_OPS = 2
+# Deferring or resuming a reference: one compare and select against the
+# smallest deferred reference, and the slot arithmetic.
+DEFER_VALU_OPS = 2
 # VGPRs per lane: ray (8), shear constants (6), best hit (2), node record (16),
 # traversal state and temporaries; an estimate in line with the 40 to 64
-# registers reported for such kernels (Aila and Laine 2009, sec. 3).
+# registers reported for such kernels (Aila and Laine 2009, sec. 3). The treelet
+# schedule adds the deferred count, the smallest deferred reference and the
+# treelet's end (3 more, rounded up to GCN's allocation granule of 4 VGPRs,
+# AMD GCN3 ISA guide, sec. 3.3).
 VGPRS_PER_LANE = 64
+VGPRS_PER_LANE_TREELETS = 68
 
 PLACEMENT_SPACE = {"lds": Space.LDS, "global": Space.GLOBAL, "scratch": Space.SCRATCH}
 
 
-def program(placement: str, stack_entries: int, name: str | None = None) -> Program:
-    """The declared program of the stack traversal with its stack in ``placement``."""
+def program(placement: str, stack_entries: int, name: str | None = None, *, entry_bytes: int = STACK_ENTRY_BYTES,
+            treelets: bool = False) -> Program:
+    """The declared program of the stack traversal with its stack in ``placement``.
+
+    Args:
+        placement: ``lds``, ``global`` or ``scratch``.
+        stack_entries: the stack's capacity in entries (LDS allocation of an LDS stack).
+        name: the program's name (the variant's).
+        entry_bytes: bytes of a stack entry, 2 or 4.
+        treelets: the treelet schedule of ``implicit-stack-lds`` (see the module docstring).
+    """
     space = PLACEMENT_SPACE[placement]
-    instrs = (
+    instrs = [
         Instr(LOAD_RAY, "LOAD_RAY", Kind.LOAD, Space.GLOBAL, RAY_BYTES),
         Instr(FETCH_NODE, "FETCH_NODE", Kind.LOAD, Space.GLOBAL, NODE_BYTES, valu_ops=BOX_TEST_VALU_OPS),
         Instr(FETCH_TRI, "FETCH_TRI", Kind.LOAD, Space.GLOBAL, TRI_BYTES, valu_ops=TRI_TEST_VALU_OPS),
-        Instr(PUSH, "PUSH", Kind.STORE, space, STACK_ENTRY_BYTES),
-        Instr(POP, "POP", Kind.LOAD, space, STACK_ENTRY_BYTES),
+        Instr(PUSH, "PUSH", Kind.STORE, space, entry_bytes),
+        Instr(POP, "POP", Kind.LOAD, space, entry_bytes),
         Instr(STORE_HIT, "STORE_HIT", Kind.STORE, Space.GLOBAL, HIT_BYTES),
-    )
-    body = Seq(
-        Op(LOAD_RAY),
-        Loop(Seq(Op(FETCH_NODE),
-                 Loop(Op(FETCH_TRI)),
-                 If(Op(PUSH)),
-                 If(Op(POP)))),
-        Op(STORE_HIT),
-    )
-    lds = stack_entries * STACK_ENTRY_BYTES * 64 if placement == "lds" else 0
-    return Program(name or f"stack-{placement}", instrs, body, vgprs_per_lane=VGPRS_PER_LANE,
+    ]
+    if not treelets:
+        node_body = Seq(Op(FETCH_NODE), Loop(Op(FETCH_TRI)), If(Op(PUSH)), If(Op(POP)))
+        traversal = Loop(node_body)
+    else:
+        instrs += [
+            # wave-uniform: one per treelet a wave reaches, with its lanes still traversing
+            Instr(TREELET, "TREELET", Kind.LOAD, Space.SCALAR, TREELET_ENTRY_BYTES, valu_ops=TREELET_TEST_VALU_OPS),
+            # the lanes with work in the treelet
+            Instr(TREELET_ENTER, "TREELET_ENTER", Kind.MARKER),
+            Instr(RESUME_LOAD, "RESUME_LOAD", Kind.LOAD, space, entry_bytes, valu_ops=DEFER_VALU_OPS),
+            Instr(RESUME_PUSH, "RESUME_PUSH", Kind.STORE, space, entry_bytes),
+            Instr(DEFER_KEEP, "DEFER_KEEP", Kind.STORE, space, entry_bytes),
+            Instr(DEFER, "DEFER", Kind.STORE, space, entry_bytes, valu_ops=DEFER_VALU_OPS),
+        ]
+        node_body = Seq(Op(FETCH_NODE), Loop(Op(FETCH_TRI)), Loop(Op(DEFER)), If(Op(PUSH)), If(Op(POP)))
+        resume = Loop(Seq(Op(RESUME_LOAD), If(Op(RESUME_PUSH), If(Op(DEFER_KEEP)))))
+        traversal = Loop(Seq(Op(TREELET), If(Seq(Op(TREELET_ENTER), resume, Loop(node_body)))))
+    body = Seq(Op(LOAD_RAY), traversal, Op(STORE_HIT))
+    lds = stack_entries * entry_bytes * 64 if placement == "lds" else 0
+    vgprs = VGPRS_PER_LANE_TREELETS if treelets else VGPRS_PER_LANE
+    return Program(name or f"stack-{placement}", tuple(instrs), body, vgprs_per_lane=vgprs,
                    lds_bytes_per_wave=lds, waves_per_workgroup=1)
 
 
@@ -131,7 +199,7 @@ class Rays:
 
 @wp.struct
 class AddressParams:
-    """Base addresses (simulated address space) and stack placement."""
+    """Base addresses (simulated address space), stack placement and treelet table."""
 
     ray_base: wp.uint64
     hit_base: wp.uint64
@@ -140,6 +208,9 @@ class AddressParams:
     stack_base: wp.uint64
     stack_mode: int
     stack_entries: int
+    entry_bytes: int  # 2 or 4
+    treelet_base: wp.uint64  # the treelet table (treelet schedule only)
+    treelet_end: wp.array(dtype=wp.int32)  # (T,): first record after treelet k
 
 
 @wp.struct
@@ -147,26 +218,31 @@ class LaneOut:
     tri: wp.array(dtype=wp.int32)  # input-file triangle id, -1 for a miss
     t: wp.array(dtype=wp.float32)  # hit distance, inf for a miss
     status: wp.array(dtype=wp.int32)  # STATUS_OK or STATUS_OVERFLOW
-    nodes: wp.array(dtype=wp.int32)  # inner nodes fetched
+    nodes: wp.array(dtype=wp.int32)  # node records fetched
     tris: wp.array(dtype=wp.int32)  # triangles tested
-    max_sp: wp.array(dtype=wp.int32)  # deepest stack use, entries
+    max_sp: wp.array(dtype=wp.int32)  # deepest stack use, entries (with the deferred ones)
+    treelets: wp.array(dtype=wp.int32)  # treelets the lane worked in (treelet schedules), else 0
 
 
 @wp.func
 def stack_addr(ap: AddressParams, lane: int, sp: int):
     j = lane % 64
     e = ap.stack_entries
+    b = ap.entry_bytes
     if ap.stack_mode == 0:
-        return wp.uint64((j * e + sp) * 4)
+        return wp.uint64((j * e + sp) * b)
     if ap.stack_mode == 1:
-        return wp.uint64((sp * 64 + j) * 4)
+        return wp.uint64((sp * 64 + j) * b)
     if ap.stack_mode == 2:
-        return ap.stack_base + wp.uint64(lane) * wp.uint64(e * 4) + wp.uint64(sp * 4)
+        return ap.stack_base + wp.uint64(lane) * wp.uint64(e * b) + wp.uint64(sp * b)
     w = lane / 64
-    return ap.stack_base + wp.uint64(w) * wp.uint64(e * 64 * 4) + wp.uint64((sp * 64 + j) * 4)
+    return ap.stack_base + wp.uint64(w) * wp.uint64(e * 64 * b) + wp.uint64((sp * 64 + j) * b)
 
 
-def _make_kernel(traced: bool):
+_NO_REF = 2147483647  # "no deferred reference": larger than every record index
+
+
+def _make_kernel(traced: bool, treelets: bool):
     @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
     def stack_traverse(rays: Rays, bvh: Bvh2Arrays, ap: AddressParams, any_hit: int, lane_base: int,
                        tb: TraceBuffers, out: LaneOut):
@@ -188,65 +264,150 @@ def _make_kernel(traced: bool):
         n_tris = int(0)
         node = int(0)
         depth = int(0)
+        cap = ap.stack_entries
+        # treelet schedule: deferred entries at slots cap-1, cap-2, ...; without it the
+        # outer loop runs once over the whole tree (end = no record is beyond it)
+        n_def = int(0)
+        min_def = int(_NO_REF)
+        tl_end = int(_NO_REF)
+        k = int(0)
+        n_entered = int(0)
+        have = bool(True)  # the lane holds a node to visit (the root, at the start)
+        finished = bool(False)
         while True:
-            n_nodes += 1
-            if wp.static(traced):
-                emit(tb, lane, FETCH_NODE, ap.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
-            nd = bvh.nodes[node]
-            r0 = nd.link[0]
-            r1 = nd.link[1]
-            t0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best_t)
-            t1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best_t)
-            # an empty child (ref -1, count 0) is never hit
-            hit0 = t0 >= 0.0 and (r0 >= 0 or nd.link[2] > 0)
-            hit1 = t1 >= 0.0 and (r1 >= 0 or nd.link[3] > 0)
-            # triangles of the hit leaf children, child 0's first, as one run
-            n0 = wp.where(hit0 and r0 < 0, nd.link[2], 0)
-            n1 = wp.where(hit1 and r1 < 0, nd.link[3], 0)
-            if n0 + n1 > 0:
-                f0 = -1 - r0
-                f1 = -1 - r1 - n0
-                for k in range(n0 + n1):
-                    ti = wp.where(k < n0, f0 + k, f1 + k)
-                    n_tris += 1
+            if wp.static(treelets):
+                if not have and n_def == 0:
+                    break
+                if wp.static(traced):
+                    emit(tb, lane, TREELET, ap.treelet_base + wp.uint64(k * TREELET_ENTRY_BYTES), 0)
+                tl_end = ap.treelet_end[k]
+                k += 1
+                if not have and min_def >= tl_end:
+                    continue  # parked until the wave reaches the treelet of its next node
+                n_entered += 1
+                if wp.static(traced):
+                    emit(tb, lane, TREELET_ENTER, wp.uint64(0), 0)
+                # take up the deferred entries of this treelet, keep the others packed
+                kept = int(0)
+                min_def = int(_NO_REF)
+                for i in range(n_def):
+                    slot = cap - 1 - i
+                    e = stack[slot]
+                    d_e = int(0)
                     if wp.static(traced):
-                        emit(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
-                    t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best_t)
-                    if t >= 0.0:
-                        best_t = t
-                        best = ti
-                        if any_hit != 0:
+                        d_e = bvh.depth[e]
+                        emit(tb, lane, RESUME_LOAD, stack_addr(ap, lane, slot), d_e)
+                    if e < tl_end:
+                        if have:
+                            if wp.static(traced):
+                                emit(tb, lane, RESUME_PUSH, stack_addr(ap, lane, sp), d_e)
+                            stack[sp] = e
+                            sp += 1
+                            max_sp = wp.max(max_sp, sp + n_def)
+                        else:
+                            node = e
+                            depth = d_e
+                            have = True
+                    else:
+                        if kept != i:
+                            if wp.static(traced):
+                                emit(tb, lane, DEFER_KEEP, stack_addr(ap, lane, cap - 1 - kept), d_e)
+                            stack[cap - 1 - kept] = e
+                        kept += 1
+                        min_def = wp.min(min_def, e)
+                n_def = kept
+            while True:
+                n_nodes += 1
+                if wp.static(traced):
+                    emit(tb, lane, FETCH_NODE, ap.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                nd = bvh.nodes[node]
+                r0 = nd.link[0]
+                r1 = nd.link[1]
+                t0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best_t)
+                t1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best_t)
+                # an empty child (ref -1, count 0) is never hit
+                hit0 = t0 >= 0.0 and (r0 >= 0 or nd.link[2] > 0)
+                hit1 = t1 >= 0.0 and (r1 >= 0 or nd.link[3] > 0)
+                # triangles of the hit leaf children, child 0's first, as one run
+                n0 = wp.where(hit0 and r0 < 0, nd.link[2], 0)
+                n1 = wp.where(hit1 and r1 < 0, nd.link[3], 0)
+                if n0 + n1 > 0:
+                    f0 = -1 - r0
+                    f1 = -1 - r1 - n0
+                    for kk in range(n0 + n1):
+                        ti = wp.where(kk < n0, f0 + kk, f1 + kk)
+                        n_tris += 1
+                        if wp.static(traced):
+                            emit(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
+                        t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best_t)
+                        if t >= 0.0:
+                            best_t = t
+                            best = ti
+                            if any_hit != 0:
+                                break
+                    if any_hit != 0 and best >= 0:
+                        finished = True
+                        break
+                # Branches, not selects, pick the next node: a predicted branch lets the CPU
+                # fetch the next record before the box tests finish; with selects the fetch
+                # waits for them (measured 25-30% slower on Sponza, as were branch-free hits).
+                in0 = hit0 and r0 >= 0
+                in1 = hit1 and r1 >= 0
+                if wp.static(treelets):
+                    # children of a later treelet are deferred, not visited
+                    if in0 and r0 >= tl_end:
+                        if sp + n_def >= cap:
+                            status = STATUS_OVERFLOW
+                            finished = True
                             break
-                if any_hit != 0 and best >= 0:
-                    break
-            # Branches, not selects, pick the next node: a predicted branch lets the CPU
-            # fetch the next record before the box tests finish; with selects the fetch
-            # waits for them (measured 25-30% slower on Sponza, as were branch-free hits).
-            in0 = hit0 and r0 >= 0
-            in1 = hit1 and r1 >= 0
-            if in0 and in1:
-                if sp >= ap.stack_entries:
-                    status = STATUS_OVERFLOW
-                    break
-                swap = t1 < t0
-                if wp.static(traced):
-                    emit(tb, lane, PUSH, stack_addr(ap, lane, sp), depth + 1)
-                stack[sp] = wp.where(swap, r0, r1)
-                sp += 1
-                max_sp = wp.max(max_sp, sp)
-                node = wp.where(swap, r1, r0)
-                depth += 1
-            elif in0 or in1:
-                node = wp.where(in0, r0, r1)
-                depth += 1
-            else:
-                if sp == 0:
-                    break
-                sp -= 1
-                node = stack[sp]
-                if wp.static(traced):
-                    depth = bvh.depth[node]
-                    emit(tb, lane, POP, stack_addr(ap, lane, sp), depth)
+                        if wp.static(traced):
+                            emit(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
+                        stack[cap - 1 - n_def] = r0
+                        n_def += 1
+                        min_def = wp.min(min_def, r0)
+                        max_sp = wp.max(max_sp, sp + n_def)
+                        in0 = False
+                    if in1 and r1 >= tl_end:
+                        if sp + n_def >= cap:
+                            status = STATUS_OVERFLOW
+                            finished = True
+                            break
+                        if wp.static(traced):
+                            emit(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
+                        stack[cap - 1 - n_def] = r1
+                        n_def += 1
+                        min_def = wp.min(min_def, r1)
+                        max_sp = wp.max(max_sp, sp + n_def)
+                        in1 = False
+                if in0 and in1:
+                    if sp + n_def >= cap:
+                        status = STATUS_OVERFLOW
+                        finished = True
+                        break
+                    swap = t1 < t0
+                    if wp.static(traced):
+                        emit(tb, lane, PUSH, stack_addr(ap, lane, sp), depth + 1)
+                    stack[sp] = wp.where(swap, r0, r1)
+                    sp += 1
+                    max_sp = wp.max(max_sp, sp + n_def)
+                    node = wp.where(swap, r1, r0)
+                    depth += 1
+                elif in0 or in1:
+                    node = wp.where(in0, r0, r1)
+                    depth += 1
+                else:
+                    if sp == 0:
+                        break
+                    sp -= 1
+                    node = stack[sp]
+                    if wp.static(traced):
+                        depth = bvh.depth[node]
+                        emit(tb, lane, POP, stack_addr(ap, lane, sp), depth)
+            if wp.static(not treelets):
+                break
+            if finished:
+                break
+            have = False
         if wp.static(traced):
             emit(tb, lane, STORE_HIT, ap.hit_base + wp.uint64(lane) * wp.uint64(HIT_BYTES), 0)
         if status != STATUS_OK or best < 0:
@@ -259,10 +420,14 @@ def _make_kernel(traced: bool):
         out.nodes[tid] = n_nodes
         out.tris[tid] = n_tris
         out.max_sp[tid] = max_sp
+        out.treelets[tid] = n_entered
 
     return stack_traverse
 
 
 #: The kernel with and without recording, compiled from the one source above.
-KERNEL_TRACED = _make_kernel(True)
-KERNEL_PLAIN = _make_kernel(False)
+KERNEL_TRACED = _make_kernel(True, False)
+KERNEL_PLAIN = _make_kernel(False, False)
+#: The same source with the treelet schedule compiled in (implicit-stack-lds).
+KERNEL_TREELETS_TRACED = _make_kernel(True, True)
+KERNEL_TREELETS_PLAIN = _make_kernel(False, True)

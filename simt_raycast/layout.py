@@ -36,6 +36,17 @@ SkipLayout, 32 bytes per tree node in depth-first pre-order (stackless)::
 
     The first child of an inner node is the next record; count is 1..15.
 
+Treelet table of the Bvh2Layout (``implicit-stack-lds``), 4 bytes per treelet::
+
+    offset  size  field
+     4 * k     4  end record       int32 first Bvh2 record after treelet k
+                                   = 4 bytes a treelet, T = ceil(M / treelet_nodes) treelets
+
+    Treelet k holds the tree nodes k * treelet_nodes .. (k + 1) * treelet_nodes - 1
+    of the depth-first order (the cut of the skip layout's ``implicit``
+    treelets); Bvh2 records are the inner nodes in that order, so treelet k's
+    records are end[k - 1] .. end[k] - 1 (end[-1] = 0) and end[T - 1] = R.
+
 TriangleLayout, 48 bytes per triangle in leaf order::
 
     offset  size  field
@@ -66,7 +77,48 @@ __all__ = [
     "SkipLayout",
     "TriangleLayout",
     "build_layouts",
+    "default_treelet_nodes",
+    "treelet_record_ends",
 ]
+
+#: Treelet sizes of the Fury X measurements (../shared/DESIGN.md, "Implicit
+#: scheduling"): 4,096 nodes for small scenes, 65,536 for large ones; a scene is
+#: small below :data:`TREELET_SMALL_SCENE_NODES` tree nodes.
+TREELET_NODES_SMALL = 4096
+TREELET_NODES_LARGE = 65536
+#: Tree nodes below which a scene counts as small for :func:`default_treelet_nodes`.
+TREELET_SMALL_SCENE_NODES = 16384
+
+
+def default_treelet_nodes(n_nodes: int) -> int:
+    """The measurements' treelet size for a tree of ``n_nodes`` nodes (4,096 or 65,536)."""
+    return TREELET_NODES_SMALL if int(n_nodes) < TREELET_SMALL_SCENE_NODES else TREELET_NODES_LARGE
+
+
+def treelet_record_ends(bvh: BVH, treelet_nodes: int) -> np.ndarray:
+    """The treelet table of the Bvh2 records: ``end[k]`` = first record after treelet ``k``.
+
+    Args:
+        bvh: The tree.
+        treelet_nodes: Tree nodes per treelet (>= 1).
+
+    Returns:
+        (T,) int32, ``T = ceil(n_nodes / treelet_nodes)``, non-decreasing, the last equal
+        to the record count.
+
+    Raises:
+        ValueError: ``treelet_nodes`` is not positive.
+    """
+    _require_bvh(bvh)
+    if int(treelet_nodes) < 1:
+        raise ValueError(f"treelet_nodes must be >= 1, got {treelet_nodes}")
+    tn = int(treelet_nodes)
+    n_treelets = -(-bvh.n_nodes // tn)
+    inner = np.flatnonzero(bvh.left >= 0)  # record r is tree node inner[r]
+    if inner.size == 0:  # a single leaf: one record (see Bvh2Layout.from_bvh)
+        return np.ones(n_treelets, np.int32)
+    bounds = np.arange(1, n_treelets + 1, dtype=np.int64) * tn
+    return np.searchsorted(inner, bounds, side="left").astype(np.int32)
 
 #: ref of an empty Bvh2 child (paired with count 0); ``~BVH2_EMPTY_REF == 0``.
 BVH2_EMPTY_REF = -1

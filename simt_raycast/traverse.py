@@ -1,6 +1,8 @@
 """Run a traversal variant over a ray set: hits, per-lane trace and per-lane counters.
 
-The rays are cut into chunks of whole wavefronts. Two Python threads launch
+Every single-ray family (the stack kernel with its placements and its treelet
+schedule, the stackless kernel with and without treelets) goes through one
+launcher, :func:`_launch_chunks`: the rays are cut into chunks of whole wavefronts. Two Python threads launch
 the Warp kernel on chunks (a CPU launch runs on one core and releases the GIL,
 so two threads use both cores): worker 0 takes chunks from the front and
 records its events straight into the result's arrays, worker 1 takes them from
@@ -26,10 +28,11 @@ from cachemodel.program import Program
 from cachemodel.trace import EVENT_FIELDS, Events
 from kernels import emitter
 from kernels import stack_traversal as st
+from kernels import stackless_traversal as sl
 
 from .addressmap import AddressMap
 from .bvh import BVH, build_bvh
-from .layout import Bvh2Layout, TriangleLayout
+from .layout import Bvh2Layout, SkipLayout, TriangleLayout, default_treelet_nodes, treelet_record_ends
 from .rays import Hits, RaySet
 from .scenes import Scene
 
@@ -49,7 +52,9 @@ class Variant:
         placement: where the variant's stack lives (``lds``, ``global``, ``scratch``) or ``""``.
         description: one line for listings.
         aliases: the Fury X measurement names it answers to.
-        family: which runner traces it (see :func:`register_variant`); ``"stack"`` is this module's.
+        family: which runner traces it (see :func:`register_variant`); ``"stack"`` and
+            ``"stackless"`` are this module's.
+        treelets: the variant walks the BVH treelet by treelet (the implicit schedule).
     """
 
     name: str
@@ -57,6 +62,7 @@ class Variant:
     description: str
     aliases: tuple = ()
     family: str = "stack"
+    treelets: bool = False
 
 
 #: Every registered variant by name, in registry order (the order of tables and ``--variants all``).
@@ -83,22 +89,10 @@ def register_variant(variant: Variant, runner=None) -> Variant:
         raise ValueError(f"variant {variant.name}: name or alias already registered: {sorted(clash)}")
     if runner is not None:
         _RUNNERS.setdefault(variant.family, runner)
-    if variant.family != "stack" and variant.family not in _RUNNERS:
+    if variant.family not in _RUNNERS:
         raise ValueError(f"variant {variant.name}: family {variant.family!r} has no runner")
     VARIANTS[variant.name] = variant
     return variant
-
-
-for _v in (
-    Variant("stack-lds", "lds", "single ray per lane, stack in LDS (its size bounds occupancy)",
-            ("singular_localStack",)),
-    Variant("stack-global", "global", "single ray per lane, stack in global memory",
-            ("singular_globalStack",)),
-    Variant("stack-scratch", "scratch",
-            "single ray per lane, stack in scratch (private memory indexed dynamically)",
-            ("singular_privateStack", "singular_scratchStack")),
-):
-    register_variant(_v)
 
 
 def get_variant(name: str) -> Variant:
@@ -121,6 +115,7 @@ class Accel:
     nodes: Bvh2Layout
     tris: TriangleLayout
     _warp: list = field(default_factory=list, repr=False)
+    _skip: list = field(default_factory=list, repr=False)
 
     def warp_arrays(self) -> "st.Bvh2Arrays":
         if not self._warp:
@@ -133,12 +128,55 @@ class Accel:
             a.nodes = wp.array(rec, dtype=st.Node, device=kernels.DEVICE)
             a.depth = wp.array(np.ascontiguousarray(self.nodes.depth, dtype=np.int32), dtype=wp.int32,
                                device=kernels.DEVICE)
-            a.tri_xyz = wp.array(np.ascontiguousarray(self.tris.verts.reshape(-1), dtype=np.float32),
-                                 dtype=wp.float32, device=kernels.DEVICE)
-            a.tri_ids = wp.array(np.ascontiguousarray(self.tris.ids, dtype=np.int32), dtype=wp.int32,
-                                 device=kernels.DEVICE)
+            a.tri_xyz = self._tri_xyz()
+            a.tri_ids = self._tri_ids()
             self._warp.append(a)
         return self._warp[0]
+
+    def _tri_xyz(self):
+        if self._warp:
+            return self._warp[0].tri_xyz
+        if self._skip:
+            return self._skip[1].tri_xyz
+        return wp.array(np.ascontiguousarray(self.tris.verts.reshape(-1), dtype=np.float32), dtype=wp.float32,
+                        device=kernels.DEVICE)
+
+    def _tri_ids(self):
+        if self._warp:
+            return self._warp[0].tri_ids
+        if self._skip:
+            return self._skip[1].tri_ids
+        return wp.array(np.ascontiguousarray(self.tris.ids, dtype=np.int32), dtype=wp.int32, device=kernels.DEVICE)
+
+    @property
+    def skip(self) -> SkipLayout:
+        """The 32-byte skip-link layout of the stackless variants (built on first use).
+
+        Raises:
+            ValueError: a leaf holds more than 15 triangles (the layout's leaf word).
+        """
+        if not self._skip:
+            self._skip.append(SkipLayout.from_bvh(self.bvh))
+        return self._skip[0]
+
+    def skip_warp_arrays(self) -> "sl.SkipArrays":
+        skip = self.skip
+        if len(self._skip) < 2:
+            a = sl.SkipArrays()
+            rec = np.empty(skip.n_records, dtype=sl.SkipNode.numpy_dtype())
+            rec["lo"], rec["hi"] = skip.lo, skip.hi
+            rec["skip"], rec["leaf"] = skip.skip, skip.leaf
+            a.nodes = wp.array(rec, dtype=sl.SkipNode, device=kernels.DEVICE)
+            a.depth = wp.array(np.ascontiguousarray(skip.depth, dtype=np.int32), dtype=wp.int32,
+                               device=kernels.DEVICE)
+            a.tri_xyz = self._tri_xyz()
+            a.tri_ids = self._tri_ids()
+            self._skip.append(a)
+        return self._skip[1]
+
+    def default_treelet_nodes(self) -> int:
+        """The measurements' treelet size for this tree (see :func:`simt_raycast.layout.default_treelet_nodes`)."""
+        return default_treelet_nodes(self.bvh.n_nodes)
 
     def params(self) -> dict:
         """BVH and layout parameters, for trace metadata."""
@@ -201,15 +239,32 @@ class TraversalResult:
         return {i.name: counts[i.pc] / n for i in self.program.instrs}
 
 
-def address_map_for(accel: Accel, n_rays: int, placement: str, stack_entries: int) -> AddressMap:
-    """The address map of a stack traversal of ``n_rays`` rays."""
+def address_map_for(accel: Accel, n_rays: int, placement: str, stack_entries: int, *,
+                    stack_entry_bytes: int = st.STACK_ENTRY_BYTES, n_treelets: int = 0,
+                    node_layout: str = "bvh2") -> AddressMap:
+    """The address map of a single-ray traversal of ``n_rays`` rays.
+
+    Args:
+        accel: the scene's BVH and layouts.
+        n_rays: rays of the whole dispatch.
+        placement: where the stack lives (``lds``, ``global``, ``scratch``), ``""`` for none.
+        stack_entries, stack_entry_bytes: the stack's capacity and entry size.
+        n_treelets: entries of the treelet table (0: no table).
+        node_layout: ``"bvh2"`` (64-byte records) or ``"skip"`` (32-byte skip-link records).
+    """
+    if node_layout == "skip":
+        node_bytes = accel.skip.n_records * sl.NODE_BYTES
+    else:
+        node_bytes = len(accel.nodes.refs) * st.NODE_BYTES
     regions = [("rays", n_rays * st.RAY_BYTES), ("hits", n_rays * st.HIT_BYTES),
-               ("nodes", len(accel.nodes.refs) * st.NODE_BYTES), ("tris", len(accel.tris.ids) * st.TRI_BYTES)]
+               ("nodes", node_bytes), ("tris", len(accel.tris.ids) * st.TRI_BYTES)]
+    if n_treelets:
+        regions.append(("treelets", n_treelets * st.TREELET_ENTRY_BYTES))
     n_waves = -(-n_rays // WAVE)
     if placement == "global":
-        regions.append(("stack", n_rays * stack_entries * st.STACK_ENTRY_BYTES))
+        regions.append(("stack", n_rays * stack_entries * stack_entry_bytes))
     elif placement == "scratch":
-        regions.append(("stack", n_waves * WAVE * stack_entries * st.STACK_ENTRY_BYTES))
+        regions.append(("stack", n_waves * WAVE * stack_entries * stack_entry_bytes))
     return AddressMap.build(regions)
 
 
@@ -310,7 +365,8 @@ def _empty_buffers():
 def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_events: bool = True,
         stack_entries: int = 64, lds_layout: str = "interleaved", threads: int = 2, chunk_rays: int = 16384,
         events_per_ray_hint: int = 160, allow_overflow: bool = False, progress=None,
-        lanes: tuple | None = None, **params) -> TraversalResult:
+        lanes: tuple | None = None, treelet_nodes: int | None = None, stack_entry_bytes: int | None = None,
+        **params) -> TraversalResult:
     """Trace ``rays`` through ``accel`` with a traversal variant.
 
     Args:
@@ -319,7 +375,7 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
         rays: the ray set; ``rays.any_hit`` selects any-hit mode.
         traced: record the per-lane trace (the instrumented kernel).
         keep_events: keep the events (False measures recording speed only).
-        stack_entries: stack capacity in entries (1 to 128).
+        stack_entries: stack capacity in entries (1 to 128); stack variants only.
         lds_layout: ``"interleaved"`` (entry i of all lanes contiguous) or
             ``"contiguous"`` (each lane's entries contiguous); LDS stacks only.
         threads: Python threads launching chunks (1 or 2).
@@ -333,29 +389,69 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
             renumbered from 0 as :meth:`Events.lanes` would cut them from the whole
             run's trace. ``lo`` must start a wavefront. Streaming drivers trace a
             large ray set this way, one slice at a time, in bounded memory.
+        treelet_nodes: tree nodes per treelet of the treelet variants (``implicit``,
+            ``implicit-stack-lds``); None: the measurements' 4,096 for trees below
+            16,384 nodes, else 65,536. Other single-ray variants ignore it.
+        stack_entry_bytes: bytes of a stack entry, 4 (default) or 2 (a uint16 record
+            reference: halves an LDS stack; refused when the tree has more than 65,536
+            records). Variants without a stack ignore it.
         params: parameters of other families' variants (passed to their runner).
 
     Raises:
         StackOverflowError: a ray overflowed the stack and ``allow_overflow`` is False.
+        ValueError: a parameter is out of range, or 2-byte entries cannot hold the tree's references.
     """
     v = get_variant(variant)
-    if v.family != "stack":
-        return _RUNNERS[v.family](v, accel, rays, traced=traced, keep_events=keep_events,
-                                  stack_entries=stack_entries, lds_layout=lds_layout, threads=threads,
-                                  chunk_rays=chunk_rays, events_per_ray_hint=events_per_ray_hint,
-                                  allow_overflow=allow_overflow, progress=progress, lanes=lanes, **params)
+    if v.family in ("stack", "stackless"):
+        params = dict(params, treelet_nodes=treelet_nodes, stack_entry_bytes=stack_entry_bytes)
+    else:  # other families get these only when given, so their runners need not know them
+        params = dict(params, **{k: x for k, x in (("treelet_nodes", treelet_nodes),
+                                                   ("stack_entry_bytes", stack_entry_bytes)) if x is not None})
+    return _RUNNERS[v.family](v, accel, rays, traced=traced, keep_events=keep_events,
+                              stack_entries=stack_entries, lds_layout=lds_layout, threads=threads,
+                              chunk_rays=chunk_rays, events_per_ray_hint=events_per_ray_hint,
+                              allow_overflow=allow_overflow, progress=progress, lanes=lanes, **params)
+
+
+def _check_common(v: Variant, threads: int, params: dict) -> None:
     if params:
         raise TypeError(f"run() of {v.name}: unexpected parameters {sorted(params)}")
+    if threads not in (1, 2):
+        raise ValueError(f"threads must be 1 or 2, got {threads}")
+
+
+def _treelet_nodes(accel: Accel, treelet_nodes) -> int:
+    if treelet_nodes is None:
+        return accel.default_treelet_nodes()
+    tn = int(treelet_nodes)
+    if tn < 1:
+        raise ValueError(f"treelet_nodes must be >= 1, got {treelet_nodes}")
+    return tn
+
+
+def _run_stack(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_events, stack_entries, lds_layout, threads,
+               chunk_rays, events_per_ray_hint, allow_overflow, progress, lanes, treelet_nodes=None,
+               stack_entry_bytes=None, **params) -> TraversalResult:
+    """Runner of the stack family: stack-lds, stack-global, stack-scratch, implicit-stack-lds."""
+    _check_common(v, threads, params)
     if not 1 <= stack_entries <= st.MAX_STACK_ENTRIES:
         raise ValueError(f"stack_entries must be in 1..{st.MAX_STACK_ENTRIES}, got {stack_entries}")
     if lds_layout not in ("interleaved", "contiguous"):
         raise ValueError(f"lds_layout must be 'interleaved' or 'contiguous', got {lds_layout!r}")
-    if threads not in (1, 2):
-        raise ValueError(f"threads must be 1 or 2, got {threads}")
+    entry_bytes = st.STACK_ENTRY_BYTES if stack_entry_bytes is None else int(stack_entry_bytes)
+    if entry_bytes not in st.STACK_ENTRY_CHOICES:
+        raise ValueError(f"stack_entry_bytes must be 2 or 4, got {stack_entry_bytes}")
+    n_records = len(accel.nodes.refs)
+    if entry_bytes == 2 and n_records - 1 > st.MAX_REF_16:
+        raise ValueError(f"2-byte stack entries cannot hold the node references of {accel.scene.name}: its BVH has "
+                         f"{n_records:,} node records, references up to {n_records - 1:,} need more than 16 bits "
+                         f"(at most {st.MAX_REF_16 + 1:,} records); use 4-byte entries")
     lane0, lane1 = _lane_range(lanes, len(rays))
-    n = lane1 - lane0
-    prog = st.program(v.placement, stack_entries, v.name)
-    amap = address_map_for(accel, len(rays), v.placement, stack_entries)
+    tn = _treelet_nodes(accel, treelet_nodes) if v.treelets else 0
+    ends = treelet_record_ends(accel.bvh, tn) if v.treelets else np.zeros(1, np.int32)
+    prog = st.program(v.placement, stack_entries, v.name, entry_bytes=entry_bytes, treelets=v.treelets)
+    amap = address_map_for(accel, len(rays), v.placement, stack_entries, stack_entry_bytes=entry_bytes,
+                           n_treelets=len(ends) if v.treelets else 0)
     ap = st.AddressParams()
     ap.ray_base = wp.uint64(amap.base("rays"))
     ap.hit_base = wp.uint64(amap.base("hits"))
@@ -365,18 +461,164 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
     ap.stack_mode = {"lds": st.STACK_LDS if lds_layout == "contiguous" else st.STACK_LDS_INTERLEAVED,
                      "global": st.STACK_GLOBAL, "scratch": st.STACK_SCRATCH}[v.placement]
     ap.stack_entries = stack_entries
+    ap.entry_bytes = entry_bytes
+    ap.treelet_base = wp.uint64(amap.base("treelets") if "treelets" in amap else 0)
+    ap.treelet_end = wp.array(ends, dtype=wp.int32, device=kernels.DEVICE)
+    if v.treelets:
+        kernel = st.KERNEL_TREELETS_TRACED if traced else st.KERNEL_TREELETS_PLAIN
+    else:
+        kernel = st.KERNEL_TRACED if traced else st.KERNEL_PLAIN
+    outs, events, n_events, seconds = _launch_chunks(
+        kernel, accel.warp_arrays(), ap, rays, lane0, lane1, traced=traced, keep_events=keep_events,
+        threads=threads, chunk_rays=chunk_rays, events_per_ray_hint=events_per_ray_hint, progress=progress)
+    status = outs["status"]
+    n_over = int(np.count_nonzero(status == st.STATUS_OVERFLOW))
+    if n_over and not allow_overflow:
+        first = lane0 + int(np.argmax(status == st.STATUS_OVERFLOW))
+        raise StackOverflowError(f"{n_over} of {lane1 - lane0} rays overflowed the {stack_entries}-entry traversal "
+                                 f"stack (first: ray {first}); use more stack entries (at most "
+                                 f"{st.MAX_STACK_ENTRIES})")
+    run_params = {"stack_entries": stack_entries, "lds_layout": lds_layout, "placement": v.placement,
+                  "wave_size": WAVE, "stack_entry_bytes": entry_bytes, "node_layout": "bvh2-64"}
+    stats = {}
+    if v.treelets:
+        run_params.update(treelet_nodes=tn, treelets=int(len(ends)))
+        stats = _treelet_stats(outs, tn, len(ends))
+        if traced:
+            stats.update(_compare_with_stack(accel, rays, lane0, lane1, outs, st.NODE_BYTES, threads))
+    return TraversalResult(variant=v.name, program=prog, hits=Hits(tri=outs["tri"], t=outs["t"]), events=events,
+                           address_map=amap, status=status, nodes=outs["nodes"], tris=outs["tris"],
+                           max_stack=outs["max_sp"], seconds=seconds, n_events=n_events, params=run_params,
+                           stats=stats)
 
+
+def _run_stackless(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_events, stack_entries, lds_layout,
+                   threads, chunk_rays, events_per_ray_hint, allow_overflow, progress, lanes, treelet_nodes=None,
+                   stack_entry_bytes=None, **params) -> TraversalResult:
+    """Runner of the stackless family: stackless and implicit (no stack: the stack parameters do not apply)."""
+    _check_common(v, threads, params)
+    if stack_entry_bytes is not None and int(stack_entry_bytes) not in st.STACK_ENTRY_CHOICES:
+        raise ValueError(f"stack_entry_bytes must be 2 or 4, got {stack_entry_bytes}")
+    lane0, lane1 = _lane_range(lanes, len(rays))
+    tn = _treelet_nodes(accel, treelet_nodes) if v.treelets else 0
+    skip_arrays = accel.skip_warp_arrays()
+    m = accel.skip.n_records
+    prog = sl.program(v.name, treelets=v.treelets)
+    amap = address_map_for(accel, len(rays), "", 0, node_layout="skip")
+    ap = sl.SkipParams()
+    ap.ray_base = wp.uint64(amap.base("rays"))
+    ap.hit_base = wp.uint64(amap.base("hits"))
+    ap.node_base = wp.uint64(amap.base("nodes"))
+    ap.tri_base = wp.uint64(amap.base("tris"))
+    ap.treelet_nodes = max(tn, 1)
+    if v.treelets:
+        kernel = sl.KERNEL_TREELETS_TRACED if traced else sl.KERNEL_TREELETS_PLAIN
+    else:
+        kernel = sl.KERNEL_TRACED if traced else sl.KERNEL_PLAIN
+    outs, events, n_events, seconds = _launch_chunks(
+        kernel, skip_arrays, ap, rays, lane0, lane1, traced=traced, keep_events=keep_events, threads=threads,
+        chunk_rays=chunk_rays, events_per_ray_hint=events_per_ray_hint, progress=progress)
+    run_params = {"wave_size": WAVE, "node_layout": "skip-32"}
+    stats = {}
+    if v.treelets:
+        n_treelets = -(-m // tn)
+        run_params.update(treelet_nodes=tn, treelets=int(n_treelets))
+        stats = _treelet_stats(outs, tn, n_treelets)
+    if traced:  # the statistics of a run that is to be simulated
+        stats.update(_compare_with_stack(accel, rays, lane0, lane1, outs, sl.NODE_BYTES, threads))
+    return TraversalResult(variant=v.name, program=prog, hits=Hits(tri=outs["tri"], t=outs["t"]), events=events,
+                           address_map=amap, status=outs["status"], nodes=outs["nodes"], tris=outs["tris"],
+                           max_stack=outs["max_sp"], seconds=seconds, n_events=n_events, params=run_params,
+                           stats=stats)
+
+
+def _treelet_stats(outs: dict, treelet_nodes: int, n_treelets: int) -> dict:
+    """Per-ray treelet statistics of a run (the per-wave ones come from the replay: see :func:`variant_stats`)."""
+    n = max(len(outs["treelets"]), 1)
+    return {"treelet_nodes": int(treelet_nodes), "treelets": int(n_treelets),
+            "treelets_entered_per_ray": float(outs["treelets"].sum() / n),
+            "treelets_entered_sum": int(outs["treelets"].sum())}
+
+
+def _compare_with_stack(accel: Accel, rays: RaySet, lane0: int, lane1: int, outs: dict, node_bytes: int,
+                        threads: int) -> dict:
+    """Nodes fetched per ray next to those of ``stack-lds`` on the same rays (the cost of the visiting order).
+
+    The stack kernel runs uninstrumented on the same slice of rays, with its
+    largest stack (rays that would overflow it count the nodes fetched until then).
+    """
+    ref = run("stack-lds", accel, rays, traced=False, stack_entries=st.MAX_STACK_ENTRIES, threads=threads,
+              allow_overflow=True, lanes=(lane0, lane1))
+    n = max(lane1 - lane0, 1)
+    nodes, ref_nodes = int(outs["nodes"].sum()), int(ref.nodes.sum())
+    return {"rays": int(lane1 - lane0), "nodes_fetched": nodes, "node_bytes": int(node_bytes),
+            "nodes_per_ray": nodes / n, "node_bytes_per_ray": nodes * node_bytes / n,
+            "tris_per_ray": float(outs["tris"].sum() / n),
+            "stack_lds_nodes_fetched": ref_nodes, "stack_lds_nodes_per_ray": ref_nodes / n,
+            "stack_lds_node_bytes_per_ray": ref_nodes * st.NODE_BYTES / n,
+            "stack_lds_tris_per_ray": float(ref.tris.sum() / n),
+            "nodes_vs_stack_lds": nodes / ref_nodes if ref_nodes else float("nan"),
+            "node_bytes_vs_stack_lds": nodes * node_bytes / (ref_nodes * st.NODE_BYTES) if ref_nodes else float("nan")}
+
+
+def variant_stats(program: Program, sim) -> dict:
+    """Statistics of a simulated run that the coherency analysis needs, from its replay.
+
+    For a treelet variant (its program declares the wave-uniform TREELET
+    instruction): ``treelets_per_wave``, the treelet passes a wave made (every
+    pass costs its TREELET instruction, work or not); ``lanes_per_treelet``, the
+    wave's lanes still traversing in a pass; ``treelets_worked_per_wave`` and
+    ``lanes_working_per_treelet``, the same for the passes in which some lane had
+    work (TREELET_ENTER). For every variant: node fetches and their active lanes
+    per wave.
+
+    Args:
+        program: the variant's program.
+        sim: its :class:`cachemodel.simulate.SimulationResult` (``by_pc``: pc ->
+            (wave instructions, active lanes)).
+
+    Returns:
+        A JSON-ready dict (empty when the program declares none of these instructions).
+    """
+    names = {i.name: i.pc for i in program.instrs}
+    n_waves = max(-(-int(sim.n_lanes) // int(sim.gpu.wave_size)), 1)
+    out: dict = {}
+
+    def per_wave(key, name, lanes_key):
+        if name not in names:
+            return
+        n, lanes = sim.by_pc.get(names[name], (0, 0))
+        out[key] = n / n_waves
+        out[lanes_key] = lanes / n if n else float("nan")
+
+    per_wave("treelets_per_wave", "TREELET", "lanes_per_treelet")
+    per_wave("treelets_worked_per_wave", "TREELET_ENTER", "lanes_working_per_treelet")
+    per_wave("node_fetches_per_wave", "FETCH_NODE", "lanes_per_node_fetch")
+    return out
+
+
+def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int, *, traced: bool,
+                   keep_events: bool, threads: int, chunk_rays: int, events_per_ray_hint: int, progress):
+    """Launch a single-ray kernel over rays ``lane0 .. lane1`` in chunks, on one or two threads.
+
+    Every single-ray kernel takes ``(rays, bvh_arrays, ap, any_hit, lane_base, trace_buffers,
+    lane_out)`` (:class:`kernels.stack_traversal.Rays` and ``LaneOut``).
+
+    Returns:
+        ``(outs, events, n_events, seconds)``: the per-ray outputs by name (``tri``, ``t``,
+        ``status``, ``nodes``, ``tris``, ``max_sp``, ``treelets``), the events (None unless
+        traced and kept), the number of events recorded and the wall time.
+    """
+    n = lane1 - lane0
     dev = kernels.DEVICE
     r_o = wp.array(np.ascontiguousarray(rays.origins[lane0:lane1], np.float32), dtype=wp.vec3, device=dev)
     r_d = wp.array(np.ascontiguousarray(rays.directions[lane0:lane1], np.float32), dtype=wp.vec3, device=dev)
     r_tmin = wp.array(np.ascontiguousarray(rays.tmin[lane0:lane1], np.float32), dtype=wp.float32, device=dev)
     r_tmax = wp.array(np.ascontiguousarray(rays.tmax[lane0:lane1], np.float32), dtype=wp.float32, device=dev)
     outs = {k: np.empty(n, dtype=np.float32 if k == "t" else np.int32)
-            for k in ("tri", "t", "status", "nodes", "tris", "max_sp")}
+            for k in ("tri", "t", "status", "nodes", "tris", "max_sp", "treelets")}
     out_wp = {k: wp.array(a, dtype=wp.float32 if k == "t" else wp.int32, device=dev, copy=False)
               for k, a in outs.items()}
-    bvh_arrays = accel.warp_arrays()
-    kernel = st.KERNEL_TRACED if traced else st.KERNEL_PLAIN
 
     chunk = max(WAVE, -(-chunk_rays // WAVE) * WAVE)
     starts = list(range(0, n, chunk))
@@ -414,11 +656,11 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
         rs = st.Rays()
         rs.origin, rs.direction, rs.tmin, rs.tmax = r_o[lo:hi], r_d[lo:hi], r_tmin[lo:hi], r_tmax[lo:hi]
         lo_ = st.LaneOut()
-        lo_.tri, lo_.t, lo_.status = out_wp["tri"][lo:hi], out_wp["t"][lo:hi], out_wp["status"][lo:hi]
-        lo_.nodes, lo_.tris, lo_.max_sp = out_wp["nodes"][lo:hi], out_wp["tris"][lo:hi], out_wp["max_sp"][lo:hi]
+        for name, arr in out_wp.items():
+            setattr(lo_, name, arr[lo:hi])
         if not traced:
-            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo, _empty_buffers(), lo_],
-                      device=dev)
+            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo,
+                                                   _empty_buffers(), lo_], device=dev)
             return
         if keep:
             store = result if slot == 0 else side
@@ -430,8 +672,8 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
         want = (hi - lo) * events_per_ray_hint
         while True:
             store.reserve(want)
-            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo, store.buffers(), lo_],
-                      device=dev)
+            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo,
+                                                   store.buffers(), lo_], device=dev)
             used = store.written()
             if store.used + used <= store.capacity:
                 break
@@ -469,19 +711,29 @@ def run(variant: str, accel: Accel, rays: RaySet, *, traced: bool = True, keep_e
     if keep:
         events = _finish(result, side, placed, n, lane0)
     seconds = time.perf_counter() - t0
+    return outs, events, int(sum(n_events)), seconds
 
-    status = outs["status"]
-    n_over = int(np.count_nonzero(status == st.STATUS_OVERFLOW))
-    if n_over and not allow_overflow:
-        first = lane0 + int(np.argmax(status == st.STATUS_OVERFLOW))
-        raise StackOverflowError(f"{n_over} of {n} rays overflowed the {stack_entries}-entry traversal stack "
-                                 f"(first: ray {first}); use more stack entries (at most {st.MAX_STACK_ENTRIES})")
-    hits = Hits(tri=outs["tri"], t=outs["t"])
-    return TraversalResult(variant=v.name, program=prog, hits=hits, events=events, address_map=amap,
-                           status=status, nodes=outs["nodes"], tris=outs["tris"], max_stack=outs["max_sp"],
-                           seconds=seconds, n_events=int(sum(n_events)),
-                           params={"stack_entries": stack_entries, "lds_layout": lds_layout,
-                                   "placement": v.placement, "wave_size": WAVE})
+
+_RUNNERS["stack"] = _run_stack
+_RUNNERS["stackless"] = _run_stackless
+
+for _v in (
+    Variant("stack-lds", "lds", "single ray per lane, stack in LDS (its size bounds occupancy)",
+            ("singular_localStack",)),
+    Variant("stack-global", "global", "single ray per lane, stack in global memory",
+            ("singular_globalStack",)),
+    Variant("stack-scratch", "scratch",
+            "single ray per lane, stack in scratch (private memory indexed dynamically)",
+            ("singular_privateStack", "singular_scratchStack")),
+    Variant("stackless", "", "single ray per lane, stackless over the 32-byte skip-link layout (fixed order)",
+            ("singular_stackless",), family="stackless"),
+    Variant("implicit", "", "stackless order cut into treelets that the wave walks in order (implicit scheduling)",
+            ("singular_implicit",), family="stackless", treelets=True),
+    Variant("implicit-stack-lds", "lds",
+            "treelet schedule with a near-child-first LDS stack inside each treelet (later treelets deferred)",
+            ("singular_implicit_localStack",), family="stack", treelets=True),
+):
+    register_variant(_v)
 
 
 def _lane_range(lanes, n_rays: int) -> tuple[int, int]:

@@ -189,7 +189,12 @@ def test_stack_overflow_is_reported_never_a_wrong_hit():
 
 def test_variant_names_and_aliases():
     assert get_variant("singular_localStack").name == "stack-lds"
-    assert set(VARIANTS) == {"stack-lds", "stack-global", "stack-scratch"}
+    # registry order is table order
+    assert list(VARIANTS)[:6] == ["stack-lds", "stack-global", "stack-scratch", "stackless", "implicit",
+                                  "implicit-stack-lds"]
+    for alias, name in (("singular_stackless", "stackless"), ("singular_implicit", "implicit"),
+                        ("singular_implicit_localStack", "implicit-stack-lds")):
+        assert get_variant(alias).name == name
     with pytest.raises(ValueError, match="unknown traversal variant 'nope'"):
         get_variant("nope")
     with pytest.raises(ValueError, match="stack_entries"):

@@ -1,0 +1,208 @@
+"""Single ray per lane, stackless traversal of the 32-byte skip-link BVH, with or without treelets.
+
+The tree is the :class:`simt_raycast.layout.SkipLayout`: one record per tree
+node in depth-first pre-order, each with its own box, a skip link to the record
+after its subtree and a leaf word. The loop is the measurements'
+``singular_stackless`` kernel::
+
+    node = root
+    while node != END:                       # END = the record count M
+        n = FETCH(node); node = n.skip
+        if the ray hits n.box within its current best distance:
+            if n is a leaf: intersect its triangles
+            else: node = first child (the next record)
+
+There is no stack and no stack traffic; the visiting order is fixed (child 0
+first, never near-child-first) and each visited node costs one 32-byte fetch
+and one box test. Closest-hit rays shrink their interval as they find hits;
+any-hit rays leave at their first hit.
+
+Treelet schedule (``implicit``, compiled in with ``wp.static``)
+---------------------------------------------------------------
+
+The same order cut into treelets of ``T = treelet_nodes`` contiguous records:
+treelet ``k`` is records ``[k T, (k + 1) T)``. The wave walks the treelets in
+order; TREELET, a wave-uniform marker (the compare of every lane's next record
+with the treelet's end, reduced over the wave, and the scalar branch on the
+result), heads each pass and is declared in the program so that the replay
+charges it even when no lane has work in the treelet. Inside treelet ``k`` a
+lane whose next record lies in it marks TREELET_ENTER and advances while its
+next record lies below ``(k + 1) T``; a lane whose next record lies further on
+is parked and resumes when the wave reaches that record's treelet. Skip links
+and first-child links only point forward, so a lane's sequence of visited
+records is exactly the stackless one and every lane finishes within one pass
+over the treelets. The treelet bounds are computed from ``k``; no table is read.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from cachemodel.program import Instr, Kind, If, Loop, Op, Program, Seq, Space
+
+from .emitter import TraceBuffers, emit
+from .intersect import precompute, ray_box, ray_triangle_at
+from .stack_traversal import (HIT_BYTES, RAY_BYTES, STATUS_OK, TRI_BYTES, LaneOut, Rays)
+
+NODE_BYTES = 32  #: see simt_raycast.layout.SkipLayout
+LEAF_COUNT_BITS = 4  #: leaf word = first * 16 + count (simt_raycast.layout.SkipLayout)
+
+# Program counters (the same numbers as the stack family's where the meaning is the same).
+LOAD_RAY, FETCH_NODE, FETCH_TRI, STORE_HIT, TREELET, TREELET_ENTER = 0, 1, 2, 5, 6, 7
+
+# --- kernel resources: the numbers the timing model takes from this family ----------------
+# (one place, so that the table compiled from the OpenCL rendering, kernels/resources.py,
+# can replace them)
+#
+# VALU work after FETCH_NODE: one slab test (about 15 instructions: six
+# subtract-multiplies, the min/max reductions, the interval compare) and the
+# select of the next record; after FETCH_TRI the watertight test, as in the
+# stack kernel (kernels.stack_traversal.TRI_TEST_VALU_OPS).
+BOX_TEST_VALU_OPS = 17
+TRI_TEST_VALU_OPS = 30
+# The treelet loop's head: the compare of the next record with the treelet's end
+# and the wave's vote (v_cmp, then a scalar branch on its mask).
+TREELET_TEST_VALU_OPS = 2
+# VGPRs per lane: ray (8), shear constants (6), best hit (2), node record (8),
+# next record and temporaries: fewer than the stack kernel's 64 (it holds two
+# boxes), an estimate until the compiled table replaces it.
+VGPRS_PER_LANE = 48
+VGPRS_PER_LANE_TREELETS = 52  # + the treelet's end and index, rounded to GCN's 4-VGPR granule
+
+
+def program(name: str | None = None, *, treelets: bool = False) -> Program:
+    """The declared program of the stackless traversal (``treelets``: the implicit schedule)."""
+    instrs = [
+        Instr(LOAD_RAY, "LOAD_RAY", Kind.LOAD, Space.GLOBAL, RAY_BYTES),
+        Instr(FETCH_NODE, "FETCH_NODE", Kind.LOAD, Space.GLOBAL, NODE_BYTES, valu_ops=BOX_TEST_VALU_OPS),
+        Instr(FETCH_TRI, "FETCH_TRI", Kind.LOAD, Space.GLOBAL, TRI_BYTES, valu_ops=TRI_TEST_VALU_OPS),
+        Instr(STORE_HIT, "STORE_HIT", Kind.STORE, Space.GLOBAL, HIT_BYTES),
+    ]
+    walk = Loop(Seq(Op(FETCH_NODE), Loop(Op(FETCH_TRI))))
+    if treelets:
+        instrs += [Instr(TREELET, "TREELET", Kind.MARKER, valu_ops=TREELET_TEST_VALU_OPS),
+                   Instr(TREELET_ENTER, "TREELET_ENTER", Kind.MARKER)]
+        walk = Loop(Seq(Op(TREELET), If(Seq(Op(TREELET_ENTER), walk))))
+    return Program(name or ("implicit" if treelets else "stackless"), tuple(instrs),
+                   Seq(Op(LOAD_RAY), walk, Op(STORE_HIT)),
+                   vgprs_per_lane=VGPRS_PER_LANE_TREELETS if treelets else VGPRS_PER_LANE,
+                   lds_bytes_per_wave=0, waves_per_workgroup=1)
+
+
+@wp.struct
+class SkipNode:
+    """One 32-byte record of simt_raycast.layout.SkipLayout, read with one load."""
+
+    lo: wp.vec3
+    hi: wp.vec3
+    skip: wp.int32  # record after this node's subtree (M past the end)
+    leaf: wp.int32  # -1 for an inner node, else first * 16 + count
+
+
+@wp.struct
+class SkipArrays:
+    """The skip-link layout as the kernel reads it."""
+
+    nodes: wp.array(dtype=SkipNode)  # (M,)
+    depth: wp.array(dtype=wp.int32)  # (M,): BVH depth of each node
+    tri_xyz: wp.array(dtype=wp.float32)  # (9 N,): leaf-ordered triangles
+    tri_ids: wp.array(dtype=wp.int32)  # (N,): input-file triangle id
+
+
+@wp.struct
+class SkipParams:
+    """Base addresses (simulated address space) and the treelet size."""
+
+    ray_base: wp.uint64
+    hit_base: wp.uint64
+    node_base: wp.uint64
+    tri_base: wp.uint64
+    treelet_nodes: int  # records per treelet (treelet schedule only)
+
+
+def _make_kernel(traced: bool, treelets: bool):
+    @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
+    def stackless_traverse(rays: Rays, sk: SkipArrays, ap: SkipParams, any_hit: int, lane_base: int,
+                           tb: TraceBuffers, out: LaneOut):
+        tid = wp.tid()
+        lane = lane_base + tid
+        org = rays.origin[tid]
+        dirn = rays.direction[tid]
+        tmin = rays.tmin[tid]
+        best_t = rays.tmax[tid]
+        if wp.static(traced):
+            emit(tb, lane, LOAD_RAY, ap.ray_base + wp.uint64(lane) * wp.uint64(RAY_BYTES), 0)
+        pre = precompute(org, dirn)
+        best = int(-1)
+        n_nodes = int(0)
+        n_tris = int(0)
+        n_entered = int(0)
+        m = sk.nodes.shape[0]
+        node = int(0)
+        k = int(0)
+        end = m
+        while True:
+            if wp.static(treelets):
+                if node >= m:
+                    break
+                if wp.static(traced):
+                    emit(tb, lane, TREELET, wp.uint64(0), 0)
+                end = wp.min((k + 1) * ap.treelet_nodes, m)
+                k += 1
+                if node >= end:
+                    continue  # parked until the wave reaches the treelet of its next record
+                n_entered += 1
+                if wp.static(traced):
+                    emit(tb, lane, TREELET_ENTER, wp.uint64(0), 0)
+            while node < end:
+                n_nodes += 1
+                depth = int(0)
+                if wp.static(traced):
+                    depth = sk.depth[node]
+                    emit(tb, lane, FETCH_NODE, ap.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                nd = sk.nodes[node]
+                nxt = nd.skip
+                if ray_box(pre, nd.lo, nd.hi, tmin, best_t) >= 0.0:
+                    if nd.leaf < 0:
+                        nxt = node + 1
+                    else:
+                        first = nd.leaf >> LEAF_COUNT_BITS
+                        cnt = nd.leaf & ((1 << LEAF_COUNT_BITS) - 1)
+                        for ti in range(first, first + cnt):
+                            n_tris += 1
+                            if wp.static(traced):
+                                emit(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth)
+                            t = ray_triangle_at(pre, sk.tri_xyz, ti, tmin, best_t)
+                            if t >= 0.0:
+                                best_t = t
+                                best = ti
+                                if any_hit != 0:
+                                    break
+                        if any_hit != 0 and best >= 0:
+                            nxt = m  # an any-hit ray leaves at its first hit
+                node = nxt
+            if wp.static(not treelets):
+                break
+        if wp.static(traced):
+            emit(tb, lane, STORE_HIT, ap.hit_base + wp.uint64(lane) * wp.uint64(HIT_BYTES), 0)
+        if best < 0:
+            out.tri[tid] = -1
+            out.t[tid] = wp.inf
+        else:
+            out.tri[tid] = sk.tri_ids[best]
+            out.t[tid] = best_t
+        out.status[tid] = STATUS_OK
+        out.nodes[tid] = n_nodes
+        out.tris[tid] = n_tris
+        out.max_sp[tid] = 0
+        out.treelets[tid] = n_entered
+
+    return stackless_traverse
+
+
+#: The kernels with and without recording, compiled from the one source above.
+KERNEL_TRACED = _make_kernel(True, False)
+KERNEL_PLAIN = _make_kernel(False, False)
+#: The same source with the treelet schedule compiled in (implicit).
+KERNEL_TREELETS_TRACED = _make_kernel(True, True)
+KERNEL_TREELETS_PLAIN = _make_kernel(False, True)
