@@ -62,6 +62,15 @@ def _add_variant_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
     g.add_argument("--lds-layout", choices=("interleaved", "contiguous"), default="interleaved",
                    help="LDS stack layout: entry i of all lanes together, or each lane's entries together")
+    _add_treelet_and_entry_args(g)
+
+
+def _add_treelet_and_entry_args(g) -> None:
+    g.add_argument("--treelet-nodes", type=int, default=None,
+                   help="tree nodes per treelet of the treelet variants (default: 4096 below 16384 nodes, "
+                        "else 65536, as the Fury X measurements)")
+    g.add_argument("--stack-entry-bytes", type=int, choices=(2, 4), default=4,
+                   help="bytes of a stack entry (2: 16-bit node references, refused when they do not fit)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("traversal")
     g.add_argument("--variants", default="all", help="comma-separated variants, or 'all'")
     g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
+    _add_treelet_and_entry_args(g)
     _add_hw_args(p)
     g = p.add_argument_group("output")
     g.add_argument("--json", metavar="OUT", help="also write every run's statistics as JSON")
@@ -183,7 +193,7 @@ def cmd_trace_dump(args) -> int:
                      reference=ref)
     with _progress(len(rays), f"{args.variant} {args.rays}", args.no_progress) as bar:
         res = run(args.variant, accel, rays, stack_entries=args.stack_entries, lds_layout=args.lds_layout,
-                  progress=bar.update)
+                  treelet_nodes=args.treelet_nodes, stack_entry_bytes=args.stack_entry_bytes, progress=bar.update)
     path = save_trace(args.out, res, accel, rays, compress=args.compress)
 
     hits = int(np.count_nonzero(res.hits.tri >= 0))
@@ -229,8 +239,11 @@ def cmd_simulate(args) -> int:
     print(f"trace        {args.trace}: scene {scene}, {rays} rays")
     print(res.report())
     if args.json:
+        from .traverse import variant_stats
+
         data = res.to_dict()
         data["trace"] = {"path": str(args.trace), "scene": meta.get("scene"), "rays": meta.get("rays")}
+        data["variant_stats"] = dict(meta.get("variant_stats", {}), **variant_stats(trace.program, res))
         write_json(args.json, data)
         print(f"written      {args.json}")
     return 0
@@ -253,6 +266,7 @@ def cmd_run(args) -> int:
     with _progress(None, "trace + simulate", args.no_progress) as bar:
         cmp = compare(args.scene, variants=variants, kinds=kinds, resolution=(w, h), order=args.order,
                       seed=args.seed, ao_samples=args.ao_samples, stack_entries=args.stack_entries,
+                      treelet_nodes=args.treelet_nodes, stack_entry_bytes=args.stack_entry_bytes,
                       leaf_size=args.leaf_size, gpu=gpu, calibration=cal, chunk_lanes=args.chunk_lanes,
                       progress=bar.update)
     sc = cmp.accel.scene
@@ -260,7 +274,12 @@ def cmd_run(args) -> int:
           f"{w}x{h} {args.order} primary rays, {n_var} variants")
     print(cmp.text())
     if args.json:
-        write_json(args.json, cmp.to_dict())
+        from .traverse import variant_stats
+
+        data = cmp.to_dict()
+        for d, r in zip(data["runs"], cmp.runs):  # per-variant statistics of the traversal and the replay
+            d["variant_stats"] = dict(r.traversal.stats, **variant_stats(r.sim.program, r.sim))
+        write_json(args.json, data)
         print(f"written      {args.json}")
     return 0
 

@@ -74,7 +74,7 @@ class Comparison:
 
 def compare(scene="bumpy", *, variants=None, kinds=("primary", "ao", "bounce1"), resolution=(128, 96),
             order: str = "tile8", seed: int = 0, ao_samples: int = 1, stack_entries: int = 64,
-            leaf_size: int = 1, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None,
+            treelet_nodes: int | None = None, stack_entry_bytes: int | None = None, leaf_size: int = 1, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None,
             chunk_lanes: int = 1 << 18, progress=None) -> Comparison:
     """Trace and simulate every variant on every ray type of a scene.
 
@@ -85,6 +85,9 @@ def compare(scene="bumpy", *, variants=None, kinds=("primary", "ao", "bounce1"),
         resolution: primary ray resolution (width, height).
         order, seed, ao_samples: how rays are made (see :func:`simt_raycast.rays.make_rays`).
         stack_entries, leaf_size: traversal stack capacity and BVH leaf size.
+        treelet_nodes, stack_entry_bytes: treelet size of the treelet variants (None: the
+            measurements' default) and stack entry bytes (2 or 4; None: 4), see
+            :func:`simt_raycast.traverse.run`.
         gpu, calibration, chunk_lanes: the GPU model.
         progress: called with the number of rays finished after each run.
 
@@ -104,7 +107,8 @@ def compare(scene="bumpy", *, variants=None, kinds=("primary", "ao", "bounce1"),
         rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=ref)
         ref_hits = ref.intersect(rays)
         for name in names:
-            tr = run(name, accel, rays, stack_entries=stack_entries)
+            tr = run(name, accel, rays, stack_entries=stack_entries, treelet_nodes=treelet_nodes,
+                     stack_entry_bytes=stack_entry_bytes)
             check = compare_hits(tr.hits, ref_hits, rays, sc.triangles)
             sim = simulate(tr.program, tr.events, gpu, calibration=calibration, chunk_lanes=chunk_lanes)
             result.runs.append(Run(kind=kind, variant=name, traversal=tr, check=check, sim=sim))

@@ -136,7 +136,7 @@ class Accel:
     def _tri_xyz(self):
         if self._warp:
             return self._warp[0].tri_xyz
-        if self._skip:
+        if len(self._skip) > 1:
             return self._skip[1].tri_xyz
         return wp.array(np.ascontiguousarray(self.tris.verts.reshape(-1), dtype=np.float32), dtype=wp.float32,
                         device=kernels.DEVICE)
@@ -144,7 +144,7 @@ class Accel:
     def _tri_ids(self):
         if self._warp:
             return self._warp[0].tri_ids
-        if self._skip:
+        if len(self._skip) > 1:
             return self._skip[1].tri_ids
         return wp.array(np.ascontiguousarray(self.tris.ids, dtype=np.int32), dtype=wp.int32, device=kernels.DEVICE)
 

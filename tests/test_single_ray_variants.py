@@ -1,0 +1,373 @@
+"""The stackless, implicit (treelet) and implicit-stack-lds variants, 16-bit stack entries, lane slices of
+every single-ray variant, and the per-variant statistics."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cachemodel.replay import replay
+from cachemodel.simulate import simulate
+from kernels import stack_traversal as st
+from kernels import stackless_traversal as sl
+from simt_raycast.catalogue import load_scene, scene_dir
+from simt_raycast.cli import main
+from simt_raycast.layout import default_treelet_nodes, treelet_record_ends
+from simt_raycast.rays import make_rays
+from simt_raycast.reference import EmbreeReference, compare_hits, reference_for
+from simt_raycast.tracefile import load_trace
+from simt_raycast.traverse import VARIANTS, build_accel, run, variant_stats
+
+KINDS = ("primary", "ao", "bounce1", "bounce2", "bounce3")
+FILE_SCENES = ("teapot", "bunny", "sponza", "conference")
+NEW = ("stackless", "implicit", "implicit-stack-lds")
+SINGLE_RAY = ("stack-lds", "stack-global", "stack-scratch") + NEW
+
+
+def _scenes():
+    out = [pytest.param("bumpy", id="bumpy"), pytest.param("interior", id="interior")]
+    folder = scene_dir()
+    for name in FILE_SCENES:
+        out.append(pytest.param(name, id=name, marks=pytest.mark.skipif(
+            folder is None or not (folder / f"{name}.ply").exists(),
+            reason=f"{name}.ply not found: set SIMT_RAYCAST_SCENES to the shared scenes folder")))
+    return out
+
+
+_ACCEL = {}
+
+
+def accel_of(name):
+    if name not in _ACCEL:
+        _ACCEL[name] = build_accel(load_scene(name))
+    return _ACCEL[name]
+
+
+@pytest.mark.parametrize("scene", _scenes())
+def test_every_hit_agrees_with_embree(scene):
+    acc = accel_of(scene)
+    sc = acc.scene
+    ref = reference_for(sc)
+    # the measurements' treelets, and small ones so that rays cross many treelet boundaries
+    small = max(acc.bvh.n_nodes // 37, 1)
+    total = explained = 0
+    for kind in KINDS:
+        rays = make_rays(sc, kind, 40, 30, order="tile8", seed=7, ao_samples=2, reference=ref)
+        if len(rays) == 0:
+            continue
+        expect = ref.intersect(rays)
+        for variant, tn in (("stackless", None), ("implicit", None), ("implicit", small),
+                            ("implicit-stack-lds", None), ("implicit-stack-lds", small)):
+            res = run(variant, acc, rays, traced=False, treelet_nodes=tn)
+            cmp = compare_hits(res.hits, expect, rays, sc.triangles)
+            total += cmp.n
+            explained += cmp.ties
+            # ties on shared edges (verified in float64 by compare_hits) are the only allowed difference
+            assert cmp.n_unexplained == 0, f"{variant} {tn} {kind}: {cmp.summary()}"
+    assert total > 0
+    assert explained <= max(1, total // 1000)
+
+
+def test_implicit_visits_exactly_the_stackless_nodes():
+    acc = accel_of("interior")
+    rays = make_rays(acc.scene, "bounce1", 48, 32, seed=3)
+    a = run("stackless", acc, rays)
+    b = run("implicit", acc, rays, treelet_nodes=97)
+    pa, pb = a.events, b.events
+    # the treelet schedule only parks lanes: each lane's node and triangle fetches are the same, in order
+    for pc in (sl.FETCH_NODE, sl.FETCH_TRI):
+        np.testing.assert_array_equal(pa.addr[pa.pc == pc], pb.addr[pb.pc == pc])
+    np.testing.assert_array_equal(a.hits.tri, b.hits.tri)
+    np.testing.assert_array_equal(a.nodes, b.nodes)
+
+
+@pytest.mark.parametrize("variant", NEW)
+def test_traced_and_plain_kernels_agree_and_runs_are_deterministic(variant):
+    acc = accel_of("interior")
+    rays = make_rays(acc.scene, "ao", 48, 32, seed=3)
+    a = run(variant, acc, rays, threads=2, chunk_rays=256, treelet_nodes=300)
+    b = run(variant, acc, rays, threads=1, chunk_rays=4096, treelet_nodes=300)
+    plain = run(variant, acc, rays, traced=False, treelet_nodes=300)
+    for f in ("lane", "pc", "addr", "depth"):
+        np.testing.assert_array_equal(getattr(a.events, f), getattr(b.events, f))
+    np.testing.assert_array_equal(a.hits.tri, plain.hits.tri)
+    np.testing.assert_array_equal(a.hits.t, plain.hits.t)
+    np.testing.assert_array_equal(a.nodes, plain.nodes)
+
+
+def _regions(res):
+    ev, prog, amap = res.events, res.program, res.address_map
+    size = prog.table("size")[ev.pc]
+    return amap.region_index(ev.addr, size), [r.name for r in amap.regions]
+
+
+@pytest.mark.parametrize("treelet_nodes", [None, 151])
+def test_stackless_trace_invariants(treelet_nodes):
+    acc = accel_of("interior")
+    skip = acc.skip
+    rays = make_rays(acc.scene, "primary", 40, 30, order="morton")
+    variant = "stackless" if treelet_nodes is None else "implicit"
+    res = run(variant, acc, rays, treelet_nodes=treelet_nodes)
+    ev, amap = res.events, res.address_map
+    assert replay(res.program, ev).n_events == len(ev)
+    region, names = _regions(res)
+    for pc, name in ((sl.LOAD_RAY, "rays"), (sl.STORE_HIT, "hits"), (sl.FETCH_NODE, "nodes"), (sl.FETCH_TRI, "tris")):
+        assert np.all(region[ev.pc == pc] == names.index(name)), name
+    assert amap["nodes"].size == skip.n_records * sl.NODE_BYTES
+    off = ev.lane_offsets()
+    tn = treelet_nodes or 1
+    for lane in range(0, len(rays), 5):
+        pcs = ev.pc[off[lane]:off[lane + 1]]
+        addrs = ev.addr[off[lane]:off[lane + 1]].astype(np.int64)
+        assert pcs[0] == sl.LOAD_RAY and pcs[-1] == sl.STORE_HIT
+        fetched = (addrs[pcs == sl.FETCH_NODE] - amap.base("nodes")) // sl.NODE_BYTES
+        assert len(fetched) == res.nodes[lane] and np.count_nonzero(pcs == sl.FETCH_TRI) == res.tris[lane]
+        assert fetched[0] == 0
+        # the fixed order: each fetch is the first child (next record) or the skip link of the one before
+        for a, b in zip(fetched[:-1], fetched[1:]):
+            assert b == a + 1 or b == skip.skip[a]
+        assert np.all(np.diff(fetched) > 0)
+        if treelet_nodes is None:
+            assert not np.isin(pcs, (sl.TREELET, sl.TREELET_ENTER)).any()
+            continue
+        # treelet passes: one TREELET per treelet up to the one of the last node, fetches inside the entered one
+        k = -1
+        entered = 0
+        for pc, a in zip(pcs, addrs):
+            if pc == sl.TREELET:
+                k += 1
+            elif pc == sl.TREELET_ENTER:
+                entered += 1
+                cur = k
+            elif pc == sl.FETCH_NODE:
+                node = (a - amap.base("nodes")) // sl.NODE_BYTES
+                assert node // tn == cur == k
+        assert k == fetched[-1] // tn or res.hits.tri[lane] >= 0 and rays.any_hit
+        assert entered == len(np.unique(fetched // tn))
+
+
+@pytest.mark.parametrize("entry_bytes", [4, 2])
+def test_implicit_stack_lds_trace_invariants(entry_bytes):
+    acc = accel_of("interior")
+    nodes = acc.nodes
+    rays = make_rays(acc.scene, "bounce1", 40, 30, seed=5)
+    tn, entries = 211, 48
+    res = run("implicit-stack-lds", acc, rays, treelet_nodes=tn, stack_entries=entries, stack_entry_bytes=entry_bytes)
+    ev, prog, amap = res.events, res.program, res.address_map
+    assert replay(prog, ev).n_events == len(ev)
+    assert prog.lds_bytes_per_wave == entries * entry_bytes * 64
+    ends = treelet_record_ends(acc.bvh, tn)
+    assert amap["treelets"].size == len(ends) * 4
+    region, names = _regions(res)
+    for pc, name in ((st.LOAD_RAY, "rays"), (st.STORE_HIT, "hits"), (st.FETCH_NODE, "nodes"), (st.FETCH_TRI, "tris"),
+                     (st.TREELET, "treelets")):
+        assert np.all(region[ev.pc == pc] == names.index(name)), name
+    lds = np.isin(ev.pc, (st.PUSH, st.POP, st.RESUME_LOAD, st.RESUME_PUSH, st.DEFER_KEEP, st.DEFER))
+    assert lds.any() and np.all(ev.addr[lds] + entry_bytes <= prog.lds_bytes_per_wave)
+    off = ev.lane_offsets()
+    starts = np.concatenate([[0], ends[:-1]])
+    for lane in range(0, len(rays), 3):
+        pcs = ev.pc[off[lane]:off[lane + 1]]
+        addrs = ev.addr[off[lane]:off[lane + 1]].astype(np.int64)
+        assert np.count_nonzero(pcs == st.FETCH_NODE) == res.nodes[lane]
+        assert np.count_nonzero(pcs == st.FETCH_TRI) == res.tris[lane]
+        # slot of an LDS event (interleaved layout): address = (slot * 64 + lane) * bytes
+        slots = (addrs // entry_bytes - lane % 64) // 64
+        k, n_def, sp, visited, i = -1, 0, 0, [], 0
+        top = entries - 1  # deferred entries fill the array from its top
+        while i < len(pcs):
+            pc = pcs[i]
+            if pc == st.TREELET:
+                k = (int(addrs[i]) - amap.base("treelets")) // 4
+            elif pc == st.TREELET_ENTER:
+                assert (pcs[i + 1] == st.RESUME_LOAD) == (n_def > 0)
+            elif pc == st.RESUME_LOAD:
+                # one scan of the deferred list, from its top: an entry of this treelet becomes the node
+                # (the first, no event) or is pushed; one of a later treelet stays (in place while nothing
+                # was taken yet, else moved down: DEFER_KEEP)
+                follows = []
+                for j in range(n_def):
+                    assert pcs[i] == st.RESUME_LOAD and slots[i] == top - j
+                    i += 1
+                    if pcs[i] in (st.RESUME_PUSH, st.DEFER_KEEP):
+                        follows.append((pcs[i], slots[i]))
+                        i += 1
+                    else:
+                        follows.append(None)
+                quiet = follows.count(None)
+                assert quiet >= 1 and all(f is None for f in follows[:quiet]), "the first taken entry ends the quiet run"
+                kept = quiet - 1
+                for f_pc, f_slot in follows[quiet:]:
+                    if f_pc == st.DEFER_KEEP:
+                        assert f_slot == top - kept
+                        kept += 1
+                    else:
+                        assert f_slot == sp
+                        sp += 1
+                n_def = kept
+                continue
+            elif pc == st.FETCH_NODE:
+                r = (int(addrs[i]) - amap.base("nodes")) // st.NODE_BYTES
+                assert starts[k] <= r < ends[k], "a node fetched outside the current treelet"
+                assert k == 0 or r >= ends[k - 1]
+                visited.append(r)
+            elif pc == st.DEFER:
+                assert slots[i] == top - n_def
+                n_def += 1
+            elif pc == st.PUSH:
+                assert slots[i] == sp
+                sp += 1
+            elif pc == st.POP:
+                sp -= 1
+                assert slots[i] == sp
+            assert sp + n_def <= entries
+            i += 1
+        assert sp == 0 and n_def == 0, "every deferred node was taken up"
+        assert len(visited) == len(set(visited)), "a node fetched twice"
+        assert res.max_stack[lane] <= entries
+    # same hits as the plain stack traversal, near-child-first order inside each treelet
+    ref = run("stack-lds", acc, rays, traced=False)
+    cmp = compare_hits(res.hits, ref.hits, rays, acc.scene.triangles)
+    assert cmp.n_unexplained == 0
+
+
+@pytest.mark.parametrize("variant", SINGLE_RAY)
+def test_lane_slices_equal_the_cut_of_the_whole_run(variant):
+    acc = accel_of("bumpy")
+    rays = make_rays(acc.scene, "bounce1", 32, 24, seed=2)
+    whole = run(variant, acc, rays, treelet_nodes=500, chunk_rays=128)
+    lo, hi = 128, 128 + 3 * 64 + 17
+    part = run(variant, acc, rays, treelet_nodes=500, lanes=(lo, hi))
+    cut = whole.events.lanes(lo, hi)
+    for f in ("lane", "pc", "addr", "depth"):
+        np.testing.assert_array_equal(getattr(part.events, f), getattr(cut, f))
+    np.testing.assert_array_equal(part.hits.tri, whole.hits.tri[lo:hi])
+    np.testing.assert_array_equal(part.hits.t, whole.hits.t[lo:hi])
+    np.testing.assert_array_equal(part.nodes, whole.nodes[lo:hi])
+    assert part.address_map == whole.address_map
+
+
+def test_sixteen_bit_stack_entries():
+    acc = accel_of("bumpy")
+    rays = make_rays(acc.scene, "primary", 32, 24)
+    four = run("stack-lds", acc, rays, stack_entries=32)
+    two = run("stack-lds", acc, rays, stack_entries=32, stack_entry_bytes=2)
+    np.testing.assert_array_equal(two.hits.tri, four.hits.tri)
+    # half the LDS (so more waves fit a CU), 2-byte accesses, two lanes' entries in one bank word
+    assert two.program.lds_bytes_per_wave * 2 == four.program.lds_bytes_per_wave == 32 * 4 * 64
+    assert two.program.instr(st.PUSH).size == 2 and two.program.instr(st.POP).size == 2
+    push2 = two.events.addr[two.events.pc == st.PUSH]
+    push4 = four.events.addr[four.events.pc == st.PUSH]
+    np.testing.assert_array_equal(push2 * 2, push4)
+    for placement in ("stack-global", "stack-scratch"):
+        g2 = run(placement, acc, rays, stack_entries=32, stack_entry_bytes=2)
+        g4 = run(placement, acc, rays, stack_entries=32)
+        assert g2.address_map["stack"].size * 2 == g4.address_map["stack"].size
+        region, names = _regions(g2)
+        assert np.all(region[np.isin(g2.events.pc, (st.PUSH, st.POP))] == names.index("stack"))
+    with pytest.raises(ValueError, match="stack_entry_bytes must be 2 or 4"):
+        run("stack-lds", acc, rays, stack_entry_bytes=3)
+
+
+def test_sixteen_bit_entries_are_refused_when_references_do_not_fit(monkeypatch):
+    acc = accel_of("bumpy")
+    rays = make_rays(acc.scene, "primary", 8, 8)
+    # bumpy's references fit; pretend an entry held fewer bits to see the refusal without a large scene
+    monkeypatch.setattr(st, "MAX_REF_16", 1000)
+    for variant in ("stack-lds", "implicit-stack-lds"):
+        with pytest.raises(ValueError, match="need more than 16 bits"):
+            run(variant, acc, rays, stack_entry_bytes=2)
+
+
+@pytest.mark.skipif(scene_dir() is None or not (scene_dir() / "sponza.ply").exists(), reason="sponza.ply not found")
+def test_sixteen_bit_entries_are_refused_on_sponza():
+    acc = accel_of("sponza")
+    assert len(acc.nodes.refs) > 65536
+    rays = make_rays(acc.scene, "primary", 8, 8)
+    with pytest.raises(ValueError, match="66,453 node records"):
+        run("stack-lds", acc, rays, stack_entry_bytes=2)
+    assert main(["trace-dump", "--scene", "sponza", "--resolution", "8x8", "--stack-entry-bytes", "2",
+                 "--out", "/nonexistent/x.npz", "--no-progress"]) == 2
+
+
+def test_lds_bytes_count_in_the_occupancy():
+    acc = accel_of("bumpy")
+    rays = make_rays(acc.scene, "primary", 16, 8)
+    for variant in ("stack-lds", "implicit-stack-lds"):
+        for b in (2, 4):
+            res = run(variant, acc, rays, stack_entries=128, stack_entry_bytes=b, traced=False)
+            assert res.program.lds_bytes_per_wave == 128 * b * 64
+    occ4 = simulate(run("implicit-stack-lds", acc, rays, stack_entries=128).program,
+                    run("implicit-stack-lds", acc, rays, stack_entries=128).events).occupancy
+    occ2 = simulate(run("implicit-stack-lds", acc, rays, stack_entries=128, stack_entry_bytes=2).program,
+                    run("implicit-stack-lds", acc, rays, stack_entries=128, stack_entry_bytes=2).events).occupancy
+    assert occ2 > occ4  # 32 KB a wave against 16 KB: LDS bounds the waves of a CU
+    for variant in ("stackless", "implicit", "stack-global", "stack-scratch"):
+        assert run(variant, acc, rays, traced=False).program.lds_bytes_per_wave == 0
+
+
+def test_default_treelet_size_follows_the_measurements():
+    assert default_treelet_nodes(9207) == 4096 and default_treelet_nodes(16383) == 4096
+    assert default_treelet_nodes(16384) == 65536 and default_treelet_nodes(132905) == 65536
+    acc = accel_of("bumpy")
+    res = run("implicit", acc, make_rays(acc.scene, "primary", 8, 8), traced=False)
+    assert res.params["treelet_nodes"] == 4096 and res.params["treelets"] == -(-acc.bvh.n_nodes // 4096)
+    with pytest.raises(ValueError, match="treelet_nodes must be >= 1"):
+        run("implicit", acc, make_rays(acc.scene, "primary", 8, 8), treelet_nodes=0)
+
+
+def test_treelet_statistics_from_the_replay():
+    acc = accel_of("bumpy")
+    rays = make_rays(acc.scene, "bounce1", 32, 32, seed=1)
+    for variant in ("implicit", "implicit-stack-lds"):
+        res = run(variant, acc, rays, treelet_nodes=700)
+        sim = simulate(res.program, res.events)
+        stats = variant_stats(res.program, sim)
+        # counted independently from the events: a wave makes as many passes as its longest lane
+        ev = res.events
+        per_lane = np.bincount(ev.lane[ev.pc == res.program.pc("TREELET")], minlength=len(rays))
+        waves = np.pad(per_lane, (0, -len(per_lane) % 64)).reshape(-1, 64)
+        assert stats["treelets_per_wave"] == pytest.approx(waves.max(axis=1).mean())
+        assert stats["lanes_per_treelet"] == pytest.approx(per_lane.sum() / waves.max(axis=1).sum())
+        entered = np.count_nonzero(ev.pc == res.program.pc("TREELET_ENTER"))
+        assert entered == res.stats["treelets_entered_sum"]
+        assert stats["treelets_worked_per_wave"] <= stats["treelets_per_wave"] <= res.params["treelets"]
+        assert 1 <= stats["lanes_working_per_treelet"] <= stats["lanes_per_treelet"] <= 64
+    # stackless: nodes fetched against the stack kernel's on the same rays
+    res = run("stackless", acc, rays)
+    plain = run("stack-lds", acc, rays, traced=False, stack_entries=128)
+    assert res.stats["stack_lds_nodes_fetched"] == int(plain.nodes.sum())
+    assert res.stats["nodes_vs_stack_lds"] == pytest.approx(res.nodes.sum() / plain.nodes.sum())
+
+
+def test_cli_trace_dump_with_an_alias_and_simulate_json(tmp_path, capsys):
+    out = tmp_path / "i.npz"
+    assert main(["trace-dump", "--scene", "bumpy", "--variant", "singular_implicit_localStack", "--rays", "ao",
+                 "--resolution", "32x24", "--treelet-nodes", "900", "--stack-entry-bytes", "2", "--out", str(out),
+                 "--no-progress"]) == 0
+    assert "DISAGREE" not in capsys.readouterr().out
+    lt = load_trace(out)
+    assert lt.meta["variant"]["name"] == "implicit-stack-lds"
+    assert lt.meta["variant"]["treelet_nodes"] == 900 and lt.meta["variant"]["stack_entry_bytes"] == 2
+    sc = load_scene("bumpy")
+    cmp = compare_hits(lt.hits, EmbreeReference(sc).intersect(lt.rays), lt.rays, sc.triangles)
+    assert cmp.n_unexplained == 0
+    js = tmp_path / "s.json"
+    assert main(["simulate", str(out), "--json", str(js), "--no-progress"]) == 0
+    data = json.loads(js.read_text())
+    assert 1 <= data["variant_stats"]["treelets_per_wave"] <= -(-2 * sc.n_triangles // 900)
+
+
+def test_cli_run_lists_every_single_ray_variant(tmp_path, capsys):
+    js = tmp_path / "r.json"
+    assert main(["run", "--scene", "bumpy", "--variants", ",".join(SINGLE_RAY), "--rays", "primary",
+                 "--resolution", "32x16", "--treelet-nodes", "2048", "--json", str(js), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    for v in SINGLE_RAY:
+        assert f" {v} " in text
+    assert "differ" not in text
+    runs = json.loads(js.read_text())["runs"]
+    by = {r["variant"]: r for r in runs}
+    assert by["implicit"]["variant_stats"]["treelet_nodes"] == 2048
+    assert by["stackless"]["variant_stats"]["nodes_vs_stack_lds"] > 1
+    assert "treelets_per_wave" in by["implicit-stack-lds"]["variant_stats"]
