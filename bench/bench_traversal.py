@@ -1,14 +1,17 @@
-"""Benchmark the Warp stack traversal against Embree on a catalogued scene.
+"""Benchmark the Warp single-ray traversals against Embree on a catalogued scene.
 
 Usage::
 
     python bench/bench_traversal.py [--resolution 1024x768] [--scene sponza] [--repeats 3]
+                                    [--variants stack-lds,stackless,...]
 
-For primary and bounce1 rays of the scene's camera, prints a markdown table:
-rays, Warp uninstrumented Mrays/s (two launching threads), Warp instrumented
-Mrays/s and events/s (the events kept, as a caller gets them), embreex Mrays/s
-(its own thread pool over all cores) and the two ratios the traversal aims for:
-uninstrumented >= 0.6 x Embree and instrumented >= 0.7 x uninstrumented.
+For primary and bounce1 rays of the scene's camera and every single-ray
+variant (default: all six, side by side), prints a markdown table: rays,
+variant, Warp uninstrumented Mrays/s (two launching threads), Warp
+instrumented Mrays/s and events/s (the events kept, as a caller gets them),
+embreex Mrays/s (its own thread pool over all cores) and the two ratios the
+traversal aims for: uninstrumented >= 0.6 x Embree and instrumented >= 0.7 x
+uninstrumented.
 Each figure is the best of ``--repeats`` runs, since other processes may
 share the cores. Targets are reported, not asserted: the script exits 0.
 
@@ -65,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolution", type=_resolution, default=(1024, 768), help="image size WxH")
     ap.add_argument("--scene", default="sponza", help="catalogued scene name")
     ap.add_argument("--repeats", type=int, default=3, help="runs per figure; the fastest is reported")
-    ap.add_argument("--variant", default="stack-lds", help="traversal variant")
+    ap.add_argument("--variants", default="single-ray",
+                    help="comma-separated traversal variants, or 'single-ray' for every single-ray variant")
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error("--repeats must be >= 1")
@@ -73,7 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     from simt_raycast import catalogue
     from simt_raycast.rays import make_rays
     from simt_raycast.reference import EmbreeReference
-    from simt_raycast.traverse import build_accel, run
+    from simt_raycast.traverse import VARIANTS, build_accel, get_variant, release_buffers, run
+
+    if args.variants == "single-ray":
+        variants = [v for v, spec in VARIANTS.items() if spec.family in ("stack", "stackless")]
+    else:
+        variants = [get_variant(v.strip()).name for v in args.variants.split(",") if v.strip()]
 
     folder = catalogue.scene_dir()
     if folder is None:
@@ -93,28 +102,35 @@ def main(argv: list[str] | None = None) -> int:
     for kind in KINDS:
         rays = make_rays(scene, kind, w, h, reference=embree)
         n = len(rays)
-        t0 = time.perf_counter()
-        first = run(args.variant, accel, rays, allow_overflow=True)  # compiles or loads the kernels too
-        cold = time.perf_counter() - t0
-        n_events = first.n_events
-        del first
-        t_plain = _best(lambda: run(args.variant, accel, rays, traced=False, allow_overflow=True), args.repeats)
-        t_traced = _best(lambda: run(args.variant, accel, rays, allow_overflow=True), args.repeats)
         t_embree = _best(lambda: embree.intersect(rays), args.repeats)
-        plain, traced, emb = n / t_plain / 1e6, n / t_traced / 1e6, n / t_embree / 1e6
-        rows.append((kind, n, plain, traced, n_events / t_traced / 1e6, emb, plain / emb, traced / plain))
-        print(f"{kind}: first traced run {n / cold / 1e6:.2f} Mrays/s (fresh event memory, kernel load), "
-              f"{n_events / n:.1f} events per ray")
+        emb = n / t_embree / 1e6
+        for variant in variants:
+            t0 = time.perf_counter()
+            # (no stats-only side runs: stack_comparison=False)
+            first = run(variant, accel, rays, allow_overflow=True, stack_comparison=False)  # compiles or loads kernels
+            cold = time.perf_counter() - t0
+            n_events = first.n_events
+            del first
+            t_plain = _best(lambda: run(variant, accel, rays, traced=False, allow_overflow=True), args.repeats)
+            t_traced = _best(lambda: run(variant, accel, rays, allow_overflow=True, stack_comparison=False),
+                             args.repeats)
+            release_buffers()  # the next variant's events may need blocks of another size
+            plain, traced = n / t_plain / 1e6, n / t_traced / 1e6
+            rows.append((kind, variant, n, plain, traced, n_events / n, n_events / t_traced / 1e6, emb, plain / emb,
+                         traced / plain))
+            print(f"{kind} {variant}: first traced run {n / cold / 1e6:.2f} Mrays/s (fresh event memory, kernel "
+                  f"load), {n_events / n:.1f} events per ray", flush=True)
 
     print()
-    print(f"| rays ({w}x{h}) | n | Warp plain Mrays/s | Warp traced Mrays/s | events M/s | embreex Mrays/s "
-          f"| plain / embree (>= {TARGET_PLAIN_VS_EMBREE}) | traced / plain (>= {TARGET_TRACED_VS_PLAIN}) |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for kind, n, plain, traced, evs, emb, r1, r2 in rows:
+    print(f"| rays ({w}x{h}) | variant | n | Warp plain Mrays/s | Warp traced Mrays/s | events/ray | events M/s "
+          f"| embreex Mrays/s | plain / embree (>= {TARGET_PLAIN_VS_EMBREE}) "
+          f"| traced / plain (>= {TARGET_TRACED_VS_PLAIN}) |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for kind, variant, n, plain, traced, epr, evs, emb, r1, r2 in rows:
         ok1 = "met" if r1 >= TARGET_PLAIN_VS_EMBREE else "missed"
         ok2 = "met" if r2 >= TARGET_TRACED_VS_PLAIN else "missed"
-        print(f"| {kind} | {n:,} | {plain:.2f} | {traced:.2f} | {evs:.0f} | {emb:.2f} | {r1:.2f} ({ok1}) "
-              f"| {r2:.2f} ({ok2}) |")
+        print(f"| {kind} | {variant} | {n:,} | {plain:.2f} | {traced:.2f} | {epr:.1f} | {evs:.0f} | {emb:.2f} "
+              f"| {r1:.2f} ({ok1}) | {r2:.2f} ({ok2}) |")
     return 0
 
 

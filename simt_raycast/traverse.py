@@ -431,8 +431,12 @@ def _treelet_nodes(accel: Accel, treelet_nodes) -> int:
 
 def _run_stack(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_events, stack_entries, lds_layout, threads,
                chunk_rays, events_per_ray_hint, allow_overflow, progress, lanes, treelet_nodes=None,
-               stack_entry_bytes=None, **params) -> TraversalResult:
-    """Runner of the stack family: stack-lds, stack-global, stack-scratch, implicit-stack-lds."""
+               stack_entry_bytes=None, stack_comparison: bool = True, **params) -> TraversalResult:
+    """Runner of the stack family: stack-lds, stack-global, stack-scratch, implicit-stack-lds.
+
+    ``stack_comparison``: a traced treelet run also runs ``stack-lds`` uninstrumented on the
+    same rays for the nodes-fetched comparison in ``stats`` (benchmarks turn it off).
+    """
     _check_common(v, threads, params)
     if not 1 <= stack_entries <= st.MAX_STACK_ENTRIES:
         raise ValueError(f"stack_entries must be in 1..{st.MAX_STACK_ENTRIES}, got {stack_entries}")
@@ -484,7 +488,7 @@ def _run_stack(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_events, s
     if v.treelets:
         run_params.update(treelet_nodes=tn, treelets=int(len(ends)))
         stats = _treelet_stats(outs, tn, len(ends))
-        if traced:
+        if traced and stack_comparison:
             stats.update(_compare_with_stack(accel, rays, lane0, lane1, outs, st.NODE_BYTES, threads))
     return TraversalResult(variant=v.name, program=prog, hits=Hits(tri=outs["tri"], t=outs["t"]), events=events,
                            address_map=amap, status=status, nodes=outs["nodes"], tris=outs["tris"],
@@ -494,8 +498,13 @@ def _run_stack(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_events, s
 
 def _run_stackless(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_events, stack_entries, lds_layout,
                    threads, chunk_rays, events_per_ray_hint, allow_overflow, progress, lanes, treelet_nodes=None,
-                   stack_entry_bytes=None, **params) -> TraversalResult:
-    """Runner of the stackless family: stackless and implicit (no stack: the stack parameters do not apply)."""
+                   stack_entry_bytes=None, stack_comparison: bool = True, **params) -> TraversalResult:
+    """Runner of the stackless family: stackless and implicit (no stack: the stack parameters do not apply).
+
+    ``stack_comparison``: a traced run also runs ``stack-lds`` uninstrumented on the same rays
+    for the nodes-fetched comparison in ``stats`` (the cost of the fixed order; benchmarks
+    turn it off).
+    """
     _check_common(v, threads, params)
     if stack_entry_bytes is not None and int(stack_entry_bytes) not in st.STACK_ENTRY_CHOICES:
         raise ValueError(f"stack_entry_bytes must be 2 or 4, got {stack_entry_bytes}")
@@ -524,7 +533,7 @@ def _run_stackless(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_event
         n_treelets = -(-m // tn)
         run_params.update(treelet_nodes=tn, treelets=int(n_treelets))
         stats = _treelet_stats(outs, tn, n_treelets)
-    if traced:  # the statistics of a run that is to be simulated
+    if traced and stack_comparison:  # the statistics of a run that is to be simulated
         stats.update(_compare_with_stack(accel, rays, lane0, lane1, outs, sl.NODE_BYTES, threads))
     return TraversalResult(variant=v.name, program=prog, hits=Hits(tri=outs["tri"], t=outs["t"]), events=events,
                            address_map=amap, status=outs["status"], nodes=outs["nodes"], tris=outs["tris"],
