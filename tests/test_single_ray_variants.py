@@ -371,3 +371,19 @@ def test_cli_run_lists_every_single_ray_variant(tmp_path, capsys):
     assert by["implicit"]["variant_stats"]["treelet_nodes"] == 2048
     assert by["stackless"]["variant_stats"]["nodes_vs_stack_lds"] > 1
     assert "treelets_per_wave" in by["implicit-stack-lds"]["variant_stats"]
+
+
+@pytest.mark.parametrize("tn", [1, 7, 100, 4096, 10**6])
+def test_treelet_table_cuts_the_records_as_the_tree(tn):
+    bvh = accel_of("bumpy").bvh
+    ends = treelet_record_ends(bvh, tn)
+    inner = np.flatnonzero(bvh.left >= 0)  # record r is tree node inner[r] (pre-order among inner nodes)
+    assert len(ends) == -(-bvh.n_nodes // tn) and ends[-1] == len(inner)
+    treelet_of_record = inner // tn
+    np.testing.assert_array_equal(ends, np.searchsorted(treelet_of_record, np.arange(len(ends)), side="right"))
+    # a child record never lies in an earlier treelet than its parent: deferral only goes forward
+    refs = accel_of("bumpy").nodes.refs
+    parent, child = np.nonzero(refs >= 0)[0], refs[refs >= 0]
+    assert np.all(treelet_of_record[child] >= treelet_of_record[parent])
+    with pytest.raises(ValueError, match="treelet_nodes must be >= 1"):
+        treelet_record_ends(bvh, 0)
