@@ -238,12 +238,17 @@ def cmd_simulate(args) -> int:
     rays = meta.get("rays", {}).get("kind", "?")
     print(f"trace        {args.trace}: scene {scene}, {rays} rays")
     print(res.report())
-    if args.json:
-        from .traverse import variant_stats
+    from .traverse import variant_stats
 
+    vstats = variant_stats(trace.program, res)
+    if "treelets_per_wave" in vstats:
+        print(f"treelets          {vstats['treelets_per_wave']:.2f} passes per wave with "
+              f"{vstats['lanes_per_treelet']:.1f} lanes each; {vstats['treelets_worked_per_wave']:.2f} with work, "
+              f"{vstats['lanes_working_per_treelet']:.1f} lanes working in each")
+    if args.json:
         data = res.to_dict()
         data["trace"] = {"path": str(args.trace), "scene": meta.get("scene"), "rays": meta.get("rays")}
-        data["variant_stats"] = dict(meta.get("variant_stats", {}), **variant_stats(trace.program, res))
+        data["variant_stats"] = dict(meta.get("variant_stats", {}), **vstats)
         write_json(args.json, data)
         print(f"written      {args.json}")
     return 0

@@ -354,6 +354,7 @@ def test_cli_trace_dump_with_an_alias_and_simulate_json(tmp_path, capsys):
     assert cmp.n_unexplained == 0
     js = tmp_path / "s.json"
     assert main(["simulate", str(out), "--json", str(js), "--no-progress"]) == 0
+    assert "passes per wave" in capsys.readouterr().out
     data = json.loads(js.read_text())
     assert 1 <= data["variant_stats"]["treelets_per_wave"] <= -(-2 * sc.n_triangles // 900)
 
