@@ -69,8 +69,9 @@ def _add_treelet_and_entry_args(g) -> None:
     g.add_argument("--treelet-nodes", type=int, default=None,
                    help="tree nodes per treelet of the treelet variants (default: 4096 below 16384 nodes, "
                         "else 65536, as the Fury X measurements)")
-    g.add_argument("--stack-entry-bytes", type=int, choices=(2, 4), default=4,
-                   help="bytes of a stack entry (2: 16-bit node references, refused when they do not fit)")
+    g.add_argument("--stack-entry-bytes", type=int, choices=(2, 4), default=None,
+                   help="bytes of a stack entry, 4 when not given (2: 16-bit node references, refused when they "
+                        "do not fit)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -74,7 +74,8 @@ class Comparison:
 
 def compare(scene="bumpy", *, variants=None, kinds=("primary", "ao", "bounce1"), resolution=(128, 96),
             order: str = "tile8", seed: int = 0, ao_samples: int = 1, stack_entries: int = 64,
-            treelet_nodes: int | None = None, stack_entry_bytes: int | None = None, leaf_size: int = 1, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None,
+            treelet_nodes: int | None = None, stack_entry_bytes: int | None = None,
+            leaf_size: int = 1, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None,
             chunk_lanes: int = 1 << 18, progress=None) -> Comparison:
     """Trace and simulate every variant on every ray type of a scene.
 
