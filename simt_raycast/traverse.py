@@ -180,10 +180,14 @@ class Accel:
 
     def params(self) -> dict:
         """BVH and layout parameters, for trace metadata."""
-        return {"bvh": {"builder": "binned-sah", "leaf_size": int(self.bvh.leaf_size), "bins": int(self.bvh.bins), "nodes": int(self.bvh.n_nodes),
+        return {"bvh": {"builder": "binned-sah", "leaf_size": int(self.bvh.leaf_size), "bins": int(self.bvh.bins),
+                        "nodes": int(self.bvh.n_nodes),
                         "leaves": int(self.bvh.n_leaves), "max_depth": int(self.bvh.max_depth)},
                 "layout": {"nodes": "bvh2-64", "node_bytes": st.NODE_BYTES, "records": int(len(self.nodes.refs)),
-                           "triangles": "tri-48", "tri_bytes": st.TRI_BYTES}}
+                           "triangles": "tri-48", "tri_bytes": st.TRI_BYTES,
+                           # the stackless variants read these instead (the run's params say which)
+                           "skip_nodes": "skip-32", "skip_node_bytes": sl.NODE_BYTES,
+                           "skip_records": int(self.bvh.n_nodes)}}
 
 
 def build_accel(scene: Scene, *, leaf_size: int = 1, bins: int = 16) -> Accel:
@@ -204,10 +208,11 @@ class TraversalResult:
         events: the per-lane trace, or None for an untraced run.
         address_map: where every buffer lives in the simulated address space.
         status: per ray, ``STATUS_OK`` or ``STATUS_OVERFLOW``.
-        nodes, tris, max_stack: per ray, inner nodes fetched, triangles tested,
-            deepest stack use (entries).
+        nodes, tris, max_stack: per ray, node records fetched (inner nodes of the
+            64-byte layout; every visited node of the skip-link layout), triangles
+            tested, deepest stack use (entries, the deferred ones included).
         seconds: wall time of the kernel launches and of assembling the events.
-        params: the run's parameters (stack entries and layout), for metadata.
+        params: the run's parameters (stack entries, entry bytes, layout, treelets), for metadata.
         stats: variant-specific statistics of the run, JSON-ready (e.g. treelets
             per wave, ray-list length by depth); saved with the trace.
     """

@@ -195,7 +195,7 @@ def test_implicit_stack_lds_trace_invariants(entry_bytes):
                     else:
                         follows.append(None)
                 quiet = follows.count(None)
-                assert quiet >= 1 and all(f is None for f in follows[:quiet]), "the first taken entry ends the quiet run"
+                assert quiet >= 1 and all(f is None for f in follows[:quiet]), "the first taken entry ends it"
                 kept = quiet - 1
                 for f_pc, f_slot in follows[quiet:]:
                     if f_pc == st.DEFER_KEEP:
