@@ -64,6 +64,7 @@ import warp as wp
 
 from cachemodel.program import Instr, Kind, Loop, If, Op, Program, Seq, Space
 
+from . import resources
 from .emitter import TraceBuffers, emit
 from .intersect import precompute, ray_box, ray_triangle_at
 
@@ -93,33 +94,21 @@ LOAD_RAY, FETCH_NODE, FETCH_TRI, PUSH, POP, STORE_HIT = range(6)
 # ... and those of the treelet schedule (see the module docstring).
 TREELET, TREELET_ENTER, RESUME_LOAD, RESUME_PUSH, DEFER_KEEP, DEFER = range(6, 12)
 
-# --- kernel resources: the numbers the timing model takes from this family ----------------
-# (one place, so that the table compiled from the OpenCL rendering, kernels/resources.py,
-# can replace them)
+# --- kernel resources ---------------------------------------------------------------
+# VGPRs per lane and the VALU work of the box and triangle tests come from the
+# compiled OpenCL rendering of each variant (kernels/resources.toml, measured
+# with clang's AMDGPU backend for Fiji; see kernels/resources.py). The tests run
+# with exactly the lanes of the fetch before them, so the fetch carries their
+# cost and the trace needs no marker events for them (which would add 40% to
+# its size and say nothing new). Two small blocks have no probe of their own;
+# they are counted from the kernel below and flagged as estimates:
 #
-# VALU instructions a wave issues for the arithmetic that follows a fetch in the
-# same basic block, counted from the kernel below: after FETCH_NODE two slab
-# tests with their min/max reductions and the near/far ordering (about 2 x 15);
-# after FETCH_TRI the sheared watertight test with its edge functions, sign
-# tests and plane distance (about 30). The tests run with exactly the lanes of
-# the fetch before them, so the fetch carries their cost and the trace needs no
-# marker events for them (which would add 40% to its size and say nothing new).
-BOX_TEST_VALU_OPS = 32
-TRI_TEST_VALU_OPS = 30
 # The treelet loop's head: compare the lane's next reference with the treelet's
 # end and reduce the wave's votes (v_cmp + the scalar branch on its mask).
-TREELET_TEST_VALU_OPS = 2
+TREELET_TEST_VALU_OPS = 2  # estimate (no probe)
 # Deferring or resuming a reference: one compare and select against the
 # smallest deferred reference, and the slot arithmetic.
-DEFER_VALU_OPS = 2
-# VGPRs per lane: ray (8), shear constants (6), best hit (2), node record (16),
-# traversal state and temporaries; an estimate in line with the 40 to 64
-# registers reported for such kernels (Aila and Laine 2009, sec. 3). The treelet
-# schedule adds the deferred count, the smallest deferred reference and the
-# treelet's end (3 more, rounded up to GCN's allocation granule of 4 VGPRs,
-# AMD GCN3 ISA guide, sec. 3.3).
-VGPRS_PER_LANE = 64
-VGPRS_PER_LANE_TREELETS = 68
+DEFER_VALU_OPS = 2  # estimate (no probe)
 
 PLACEMENT_SPACE = {"lds": Space.LDS, "global": Space.GLOBAL, "scratch": Space.SCRATCH}
 
@@ -136,10 +125,12 @@ def program(placement: str, stack_entries: int, name: str | None = None, *, entr
         treelets: the treelet schedule of ``implicit-stack-lds`` (see the module docstring).
     """
     space = PLACEMENT_SPACE[placement]
+    name = name or (f"implicit-stack-{placement}" if treelets else f"stack-{placement}")
+    res = resources.get(name)
     instrs = [
         Instr(LOAD_RAY, "LOAD_RAY", Kind.LOAD, Space.GLOBAL, RAY_BYTES),
-        Instr(FETCH_NODE, "FETCH_NODE", Kind.LOAD, Space.GLOBAL, NODE_BYTES, valu_ops=BOX_TEST_VALU_OPS),
-        Instr(FETCH_TRI, "FETCH_TRI", Kind.LOAD, Space.GLOBAL, TRI_BYTES, valu_ops=TRI_TEST_VALU_OPS),
+        Instr(FETCH_NODE, "FETCH_NODE", Kind.LOAD, Space.GLOBAL, NODE_BYTES, valu_ops=res.box_test_valu_ops),
+        Instr(FETCH_TRI, "FETCH_TRI", Kind.LOAD, Space.GLOBAL, TRI_BYTES, valu_ops=res.tri_test_valu_ops),
         Instr(PUSH, "PUSH", Kind.STORE, space, entry_bytes),
         Instr(POP, "POP", Kind.LOAD, space, entry_bytes),
         Instr(STORE_HIT, "STORE_HIT", Kind.STORE, Space.GLOBAL, HIT_BYTES),
@@ -163,8 +154,7 @@ def program(placement: str, stack_entries: int, name: str | None = None, *, entr
         traversal = Loop(Seq(Op(TREELET), If(Seq(Op(TREELET_ENTER), resume, Loop(node_body)))))
     body = Seq(Op(LOAD_RAY), traversal, Op(STORE_HIT))
     lds = stack_entries * entry_bytes * 64 if placement == "lds" else 0
-    vgprs = VGPRS_PER_LANE_TREELETS if treelets else VGPRS_PER_LANE
-    return Program(name or f"stack-{placement}", tuple(instrs), body, vgprs_per_lane=vgprs,
+    return Program(name, tuple(instrs), body, vgprs_per_lane=res.vgprs_per_lane,
                    lds_bytes_per_wave=lds, waves_per_workgroup=1)
 
 

@@ -40,6 +40,7 @@ import warp as wp
 
 from cachemodel.program import Instr, Kind, If, Loop, Op, Program, Seq, Space
 
+from . import resources
 from .emitter import TraceBuffers, emit
 from .intersect import precompute, ray_box, ray_triangle_at
 from .stack_traversal import (HIT_BYTES, RAY_BYTES, STATUS_OK, TRI_BYTES, LaneOut, Rays)
@@ -50,32 +51,23 @@ LEAF_COUNT_BITS = 4  #: leaf word = first * 16 + count (simt_raycast.layout.Skip
 # Program counters (the same numbers as the stack family's where the meaning is the same).
 LOAD_RAY, FETCH_NODE, FETCH_TRI, STORE_HIT, TREELET, TREELET_ENTER = 0, 1, 2, 5, 6, 7
 
-# --- kernel resources: the numbers the timing model takes from this family ----------------
-# (one place, so that the table compiled from the OpenCL rendering, kernels/resources.py,
-# can replace them)
-#
-# VALU work after FETCH_NODE: one slab test (about 15 instructions: six
-# subtract-multiplies, the min/max reductions, the interval compare) and the
-# select of the next record; after FETCH_TRI the watertight test, as in the
-# stack kernel (kernels.stack_traversal.TRI_TEST_VALU_OPS).
-BOX_TEST_VALU_OPS = 17
-TRI_TEST_VALU_OPS = 30
-# The treelet loop's head: the compare of the next record with the treelet's end
-# and the wave's vote (v_cmp, then a scalar branch on its mask).
-TREELET_TEST_VALU_OPS = 2
-# VGPRs per lane: ray (8), shear constants (6), best hit (2), node record (8),
-# next record and temporaries: fewer than the stack kernel's 64 (it holds two
-# boxes), an estimate until the compiled table replaces it.
-VGPRS_PER_LANE = 48
-VGPRS_PER_LANE_TREELETS = 52  # + the treelet's end and index, rounded to GCN's 4-VGPR granule
+# --- kernel resources ---------------------------------------------------------------
+# VGPRs per lane and the VALU work of the box and triangle tests come from the
+# compiled OpenCL rendering (kernels/resources.toml, see kernels/resources.py).
+# The treelet loop's head has no probe of its own: the compare of the next
+# record with the treelet's end and the wave's vote (v_cmp, then a scalar
+# branch on its mask), counted from the kernel below.
+TREELET_TEST_VALU_OPS = 2  # estimate (no probe)
 
 
 def program(name: str | None = None, *, treelets: bool = False) -> Program:
     """The declared program of the stackless traversal (``treelets``: the implicit schedule)."""
+    name = name or ("implicit" if treelets else "stackless")
+    res = resources.get(name)
     instrs = [
         Instr(LOAD_RAY, "LOAD_RAY", Kind.LOAD, Space.GLOBAL, RAY_BYTES),
-        Instr(FETCH_NODE, "FETCH_NODE", Kind.LOAD, Space.GLOBAL, NODE_BYTES, valu_ops=BOX_TEST_VALU_OPS),
-        Instr(FETCH_TRI, "FETCH_TRI", Kind.LOAD, Space.GLOBAL, TRI_BYTES, valu_ops=TRI_TEST_VALU_OPS),
+        Instr(FETCH_NODE, "FETCH_NODE", Kind.LOAD, Space.GLOBAL, NODE_BYTES, valu_ops=res.box_test_valu_ops),
+        Instr(FETCH_TRI, "FETCH_TRI", Kind.LOAD, Space.GLOBAL, TRI_BYTES, valu_ops=res.tri_test_valu_ops),
         Instr(STORE_HIT, "STORE_HIT", Kind.STORE, Space.GLOBAL, HIT_BYTES),
     ]
     walk = Loop(Seq(Op(FETCH_NODE), Loop(Op(FETCH_TRI))))
@@ -83,9 +75,9 @@ def program(name: str | None = None, *, treelets: bool = False) -> Program:
         instrs += [Instr(TREELET, "TREELET", Kind.MARKER, valu_ops=TREELET_TEST_VALU_OPS),
                    Instr(TREELET_ENTER, "TREELET_ENTER", Kind.MARKER)]
         walk = Loop(Seq(Op(TREELET), If(Seq(Op(TREELET_ENTER), walk))))
-    return Program(name or ("implicit" if treelets else "stackless"), tuple(instrs),
+    return Program(name, tuple(instrs),
                    Seq(Op(LOAD_RAY), walk, Op(STORE_HIT)),
-                   vgprs_per_lane=VGPRS_PER_LANE_TREELETS if treelets else VGPRS_PER_LANE,
+                   vgprs_per_lane=res.vgprs_per_lane,
                    lds_bytes_per_wave=0, waves_per_workgroup=1)
 
 
