@@ -234,6 +234,9 @@ class MemorySystem:
         self._issue = (gpu.valu_cycles * (1 + program.table("valu_ops").astype(np.int64))).astype(np.int64)
         self._first_wave = 0
         self._buffers: dict = {}
+        # per wave in dispatch order, one array per chunk (see :meth:`per_wave`)
+        self._wave_l1_requests: list = []
+        self._wave_l1_misses: list = []
 
     def _buffer(self, name: str, n: int, dtype) -> np.ndarray:
         # Chunks reuse their stream buffers: first writes to fresh memory cost
@@ -382,6 +385,17 @@ class MemorySystem:
         t.lds_cycles += int(lds.cycles.sum())
         t.lds_conflict_cycles += int(lds.conflict_cycles.sum())
         t.lds_active_halves += int(lds.active_halves.sum())
+        v_wave = k_wave[v["k"]]
+        self._wave_l1_requests.append(np.bincount(v_wave, minlength=rep.n_waves).astype(np.int64))
+        self._wave_l1_misses.append(np.bincount(v_wave[~l1_res.hit.astype(bool)], minlength=rep.n_waves)
+                                    .astype(np.int64))
+
+    def per_wave(self) -> dict:
+        """Per wave in dispatch order: ``l1_requests`` (vector line requests) and ``l1_misses``."""
+        def cat(parts):
+            return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+        return {"l1_requests": cat(self._wave_l1_requests), "l1_misses": cat(self._wave_l1_misses)}
 
     def finish(self) -> MemoryTotals:
         """Close the run: dirty L2 lines left at the end are written back to DRAM."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +45,8 @@ class SimulationResult:
         loop_iterations: loop bodies run, summed over waves.
         memory: the hierarchy's counts.
         timing: the timing estimate.
+        per_wave: one array per statistic, one entry per wave in dispatch order:
+            ``instructions``, ``active_lanes``, ``l1_requests``, ``l1_misses``, ``cycles``.
     """
 
     program: Program
@@ -60,6 +62,7 @@ class SimulationResult:
     loop_iterations: int
     memory: MemoryTotals
     timing: TimingEstimate
+    per_wave: dict = field(default_factory=dict)
 
     @property
     def simd_efficiency(self) -> float:
@@ -186,6 +189,8 @@ class Simulator:
         self._by_pc_l = np.zeros(64, np.int64)
         self._d_lanes = np.zeros(256, np.int64)
         self._d_instr = np.zeros(256, np.int64)
+        self._wave_instr: list = []
+        self._wave_active: list = []
         self._closed = False
 
     @property
@@ -221,6 +226,9 @@ class Simulator:
         self._loops += int(rep.loop_iterations.sum())
         self._by_pc_n += np.bincount(rep.winstr_pc, minlength=64)
         self._by_pc_l += np.bincount(rep.winstr_pc, weights=rep.winstr_active, minlength=64).astype(np.int64)
+        self._wave_instr.append(np.diff(rep.wave_winstr_start).astype(np.int64))
+        self._wave_active.append(np.bincount(rep.winstr_wave, weights=rep.winstr_active, minlength=rep.n_waves)
+                                 .astype(np.int64))
         dl, di = rep.depth_counts(ev)
         self._d_lanes += dl
         self._d_instr += di
@@ -230,10 +238,14 @@ class Simulator:
         totals = self._mem.finish()
         timing = estimate(self.gpu, totals, self.occupancy, self._n_lanes, self.calibration)
         by_pc = {int(pc): (int(self._by_pc_n[pc]), int(self._by_pc_l[pc])) for pc in np.flatnonzero(self._by_pc_n)}
+        instr = np.concatenate(self._wave_instr) if self._wave_instr else np.zeros(0, np.int64)
+        # cycles per wave are the detailed timing model's; this first-order model has none
+        per_wave = dict(instructions=instr, active_lanes=np.concatenate(self._wave_active) if self._wave_active
+                        else np.zeros(0, np.int64), **self._mem.per_wave(), cycles=np.zeros(len(instr), np.int64))
         return SimulationResult(program=self.program, gpu=self.gpu, n_lanes=self._n_lanes, n_events=self._n_events,
                                 occupancy=self.occupancy, wave_instructions=self._n_k, active_lanes=self._active,
                                 by_pc=by_pc, depth_lane_events=self._d_lanes, depth_instructions=self._d_instr,
-                                loop_iterations=self._loops, memory=totals, timing=timing)
+                                loop_iterations=self._loops, memory=totals, timing=timing, per_wave=per_wave)
 
 
 def simulate(program: Program, events: Events, gpu: GpuConfig = FURY_X, *, calibration: Calibration | None = None,
