@@ -121,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="calibration.toml", help="calibration file to write")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_calibrate)
+    _add_study_parsers(sub, fmt)
     return parser
 
 
@@ -300,6 +301,131 @@ def cmd_calibrate(args) -> int:
           f"latency_scale {k:.4g} reproduces {args.measured} Mrays/s")
     print(f"written      {out}")
     return 0
+
+
+def _add_study_parsers(sub, fmt) -> None:
+    """The study commands: table, picture, sweep."""
+    from .table import METRICS
+
+    p = sub.add_parser("table", formatter_class=fmt,
+                       help="the measurements' layout: per scene, variants by total and each ray type")
+    g = p.add_argument_group("grid")
+    g.add_argument("--scenes", default="bumpy", help="comma-separated scenes (names or mesh paths)")
+    g.add_argument("--variants", default="all", help="comma-separated variants or measurement names, or 'all'")
+    g.add_argument("--rays", default=",".join(RAY_KINDS), help="comma-separated ray types, in column order")
+    g.add_argument("--resolution", type=_resolution, default=(256, 192), help="primary ray resolution WxH")
+    g.add_argument("--order", choices=ORDERS, default="tile8", help="dispatch order of primary rays")
+    g.add_argument("--seed", type=int, default=0, help="seed of AO and bounce sampling")
+    g.add_argument("--ao-samples", type=int, default=1, help="AO rays per primary hit")
+    g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
+    g.add_argument("--leaf-size", type=int, default=1, help="maximum triangles per BVH leaf")
+    _add_hw_args(p)
+    g = p.add_argument_group("output")
+    g.add_argument("--metric", default=None,
+                   help=f"comma-separated metrics from {', '.join(METRICS)}, or 'all' (default: mrays_per_s for "
+                        "text and md, all for csv and json)")
+    g.add_argument("--format", choices=("text", "md", "csv", "json"), default="text", help="output format")
+    g.add_argument("--out", help="write the table to this file instead of printing it")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_table)
+
+    p = sub.add_parser("picture", formatter_class=fmt,
+                       help="per-pixel picture of a run: nodes, triangles, SIMD efficiency of its wave, L1 misses")
+    _add_scene_args(p)
+    _add_ray_args(p, order="tile8")
+    g = p.add_argument_group("traversal")
+    g.add_argument("--variant", default="stack-lds",
+                   help="variant, or two comma-separated variants drawn side by side on one colour scale")
+    g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
+    _add_hw_args(p)
+    g = p.add_argument_group("output")
+    from .plots import PIXEL_METRICS
+
+    g.add_argument("--metric", choices=tuple(PIXEL_METRICS), default="nodes", help="what each pixel shows")
+    g.add_argument("--out", required=True, help="PNG file to write")
+    p.set_defaults(func=cmd_picture)
+
+    p = sub.add_parser("sweep", formatter_class=fmt,
+                       help="run a parameter grid from a TOML file as independent tasks on dask.distributed")
+    p.add_argument("spec", help="sweep file (TOML; see the README's Studies section)")
+    p.add_argument("--out", help="results folder (default: the sweep file's name without .toml, + '.results')")
+    p.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://host:8786 "
+                   "(default: a LocalCluster on this machine)")
+    p.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: one a core)")
+    p.add_argument("--in-process", action="store_true",
+                   help="one worker thread inside this process (no worker processes to start; small sweeps)")
+    p.add_argument("--dry-run", action="store_true", help="list the grid's cells and which are done; run nothing")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sweep)
+
+
+def _split(text: str) -> list:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def cmd_table(args) -> int:
+    from cachemodel.atomicio import atomic_write
+
+    from .table import METRICS, check_metrics, measure
+    from .traverse import VARIANTS, get_variant
+
+    gpu, cal = _gpu_and_calibration(args)
+    scenes = _split(args.scenes)
+    kinds = _split(args.rays)
+    for k in kinds:
+        if k not in RAY_KINDS:
+            raise CliError(f"unknown ray type {k!r}; choose from {', '.join(RAY_KINDS)}")
+    if not scenes or not kinds:
+        raise CliError("--scenes and --rays need at least one entry each")
+    variants = list(VARIANTS) if args.variants == "all" else [get_variant(v).name for v in _split(args.variants)]
+    metrics = None if args.metric is None else (list(METRICS) if args.metric == "all" else _split(args.metric))
+    if metrics is not None:
+        check_metrics(metrics)
+    with _progress(len(scenes) * len(kinds) * len(variants), "table", args.no_progress) as bar:
+        bar.unit = "run"
+        table = measure(scenes, variants=variants, kinds=kinds, resolution=args.resolution, gpu=gpu,
+                        calibration=cal, progress=bar.update, order=args.order, seed=args.seed,
+                        ao_samples=args.ao_samples, stack_entries=args.stack_entries, leaf_size=args.leaf_size,
+                        chunk_lanes=args.chunk_lanes)
+    text = table.format(args.format, metrics)
+    if args.out:
+        with atomic_write(args.out, "w") as f:
+            f.write(text if text.endswith("\n") else text + "\n")
+        print(f"written      {args.out}")
+    else:
+        print(text.rstrip("\n"))
+    return 0
+
+
+def cmd_picture(args) -> int:
+    from .plots import save_pixel_picture
+
+    gpu, cal = _gpu_and_calibration(args)
+    variants = _split(args.variant)
+    if not 1 <= len(variants) <= 2:
+        raise CliError(f"--variant takes one variant or two separated by a comma, got {args.variant!r}")
+    w, h = args.resolution
+    path = save_pixel_picture(args.out, args.scene, variants, kind=args.rays, metric=args.metric, resolution=(w, h),
+                              order=args.order, seed=args.seed, ao_samples=args.ao_samples,
+                              stack_entries=args.stack_entries, leaf_size=args.leaf_size, gpu=gpu, calibration=cal,
+                              chunk_lanes=args.chunk_lanes)
+    print(f"written      {path}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .sweep import load_sweep, run_sweep
+
+    spec = load_sweep(args.spec)
+    out = args.out
+    if out is None:
+        from pathlib import Path
+
+        p = Path(args.spec)
+        out = p.with_name(p.stem + ".results")
+    summary = run_sweep(spec, out, scheduler=args.scheduler, workers=args.workers, in_process=args.in_process,
+                        dry_run=args.dry_run, progress=not args.no_progress, log=print)
+    return 0 if summary.failed == 0 else 1
 
 
 def _toml_str(s: str) -> str:

@@ -50,3 +50,164 @@ def metric_by_variant(comparison, metric: str = "mrays_per_s", ax=None):
     ax.set_title(f"{comparison.scene} on {comparison.gpu.name}")
     ax.legend()
     return ax
+
+
+# --- per-pixel pictures ---------------------------------------------------------------------------------------
+
+#: Per-pixel metric -> its colour-bar label. Per-ray counts come from the traversal; per-wave
+#: numbers from the simulation's ``per_wave`` statistics, given to every ray of the wave.
+PIXEL_METRICS = {
+    "nodes": "inner nodes fetched",
+    "tris": "triangles tested",
+    "simd_efficiency": "SIMD efficiency of the wave that traced the pixel",
+    "l1_misses": "L1 misses of the pixel's wave, per ray of the wave",
+}
+
+
+def per_ray(run, metric: str) -> np.ndarray:
+    """One value per ray (dispatch order) of a :class:`~simt_raycast.experiment.Run`.
+
+    Args:
+        run: the run (its ``traversal`` per-ray counters and its ``sim.per_wave`` statistics).
+        metric: a key of :data:`PIXEL_METRICS`.
+
+    Raises:
+        ValueError: unknown metric, or a simulation without per-wave statistics.
+    """
+    if metric not in PIXEL_METRICS:
+        raise ValueError(f"unknown per-pixel metric {metric!r}; choose from {', '.join(PIXEL_METRICS)}")
+    if metric == "nodes":
+        return np.asarray(run.traversal.nodes, dtype=np.float64)
+    if metric == "tris":
+        return np.asarray(run.traversal.tris, dtype=np.float64)
+    pw = getattr(run.sim, "per_wave", None) or {}
+    n = len(run.traversal.nodes)
+    ws = run.sim.gpu.wave_size
+    n_waves = -(-n // ws)
+    need = ("instructions", "active_lanes") if metric == "simd_efficiency" else ("l1_misses",)
+    if any(k not in pw or len(pw[k]) != n_waves for k in need):
+        raise ValueError(f"the simulation of {run.variant} has no per-wave {'/'.join(need)} for its {n_waves} waves")
+    wave = np.arange(n, dtype=np.int64) // ws
+    if metric == "simd_efficiency":
+        instr = np.asarray(pw["instructions"], dtype=np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            eff = np.where(instr > 0, np.asarray(pw["active_lanes"], np.float64) / (ws * instr), np.nan)
+        return eff[wave]
+    rays_in_wave = np.bincount(wave, minlength=n_waves).astype(np.float64)
+    return (np.asarray(pw["l1_misses"], np.float64) / rays_in_wave)[wave]
+
+
+def pixel_image(values: np.ndarray, rays) -> np.ndarray:
+    """Per-ray values as a ``(height, width)`` image: the mean over each pixel's rays.
+
+    Pixels without a ray (secondary ray sets have fewer rays than pixels) are NaN.
+
+    Args:
+        values: ``(n,)`` one value per ray of ``rays``, in dispatch order.
+        rays: the :class:`~simt_raycast.rays.RaySet` (its ``pixel`` maps rays to pixels).
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape != (len(rays),):
+        raise ValueError(f"{values.shape[0] if values.ndim else 0} values for {len(rays)} rays")
+    npx = rays.width * rays.height
+    total = np.bincount(rays.pixel, weights=values, minlength=npx)
+    count = np.bincount(rays.pixel, minlength=npx)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        img = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+    return img.reshape(rays.height, rays.width)
+
+
+def pixel_picture(runs, rays, metric: str = "nodes", axes=None, titles=None):
+    """Per-pixel images of one metric for one or more runs of the same rays, on one colour scale.
+
+    Args:
+        runs: runs (:class:`~simt_raycast.experiment.Run`) of ``rays``, drawn side by side.
+        rays: their ray set.
+        metric: a key of :data:`PIXEL_METRICS`.
+        axes: as many Axes as runs (default: a new figure).
+        titles: one title per run (default: variant and ray type).
+
+    Returns:
+        The Figure.
+    """
+    import matplotlib.pyplot as plt
+
+    runs = list(runs)
+    if not runs:
+        raise ValueError("no run to draw")
+    images = [pixel_image(per_ray(r, metric), rays) for r in runs]
+    if axes is None:
+        aspect = rays.height / max(rays.width, 1)
+        fig, axes = plt.subplots(1, len(runs), figsize=(4.2 * len(runs) + 1.2, 4.2 * aspect + 0.8), squeeze=False,
+                                 layout="constrained")
+        axes = list(axes[0])
+    else:
+        axes = list(np.atleast_1d(axes))
+        fig = axes[0].figure
+    if len(axes) != len(runs):
+        raise ValueError(f"{len(axes)} axes for {len(runs)} runs")
+    finite = np.concatenate([im[np.isfinite(im)] for im in images])
+    if metric == "simd_efficiency":
+        lo, hi = 0.0, 1.0
+    else:
+        lo, hi = (0.0, float(finite.max())) if len(finite) else (0.0, 1.0)
+    cmap = plt.get_cmap("viridis").copy()
+    cmap.set_bad("0.85")
+    for ax, im, r, i in zip(axes, images, runs, range(len(runs))):
+        shown = ax.imshow(np.ma.masked_invalid(im), cmap=cmap, vmin=lo, vmax=hi if hi > lo else lo + 1,
+                          interpolation="nearest")
+        ax.set_title(titles[i] if titles else f"{r.variant}, {r.kind}", fontsize=10)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.colorbar(shown, ax=axes, shrink=0.85, label=PIXEL_METRICS[metric])
+    return fig
+
+
+def save_pixel_picture(path, scene, variants, *, kind: str = "primary", metric: str = "nodes",
+                       resolution=(256, 192), order: str = "tile8", seed: int = 0, ao_samples: int = 1,
+                       dpi: int = 120, **compare_kwargs):
+    """Trace and simulate one or two variants on one ray type and write their per-pixel picture as PNG.
+
+    Args:
+        path: the PNG file (written atomically).
+        scene: a scene name, path or Scene.
+        variants: one or two variant names, drawn side by side on a shared colour scale.
+        kind, resolution, order, seed, ao_samples: the rays (see :func:`simt_raycast.rays.make_rays`).
+        metric: a key of :data:`PIXEL_METRICS`.
+        dpi: resolution of the PNG.
+        **compare_kwargs: passed to :func:`~simt_raycast.experiment.compare` (gpu, calibration, ...).
+
+    Returns:
+        The path written.
+    """
+    import io
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: no display needed
+    import matplotlib.pyplot as plt
+
+    from cachemodel.atomicio import atomic_write
+
+    from .catalogue import load_scene
+    from .experiment import compare
+    from .rays import make_rays
+    from .reference import reference_for
+
+    if metric not in PIXEL_METRICS:
+        raise ValueError(f"unknown per-pixel metric {metric!r}; choose from {', '.join(PIXEL_METRICS)}")
+    sc = load_scene(scene) if isinstance(scene, str) else scene
+    w, h = resolution
+    cmp = compare(sc, variants=list(variants), kinds=(kind,), resolution=(w, h), order=order, seed=seed,
+                  ao_samples=ao_samples, **compare_kwargs)
+    # the same deterministic rays compare traced, for their pixels
+    rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=reference_for(sc))
+    fig = pixel_picture(cmp.runs, rays, metric)
+    fig.suptitle(f"{sc.name}, {w}x{h}, {cmp.gpu.name} model", fontsize=10)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    with atomic_write(path, "wb") as f:
+        f.write(buf.getvalue())
+    return Path(path)

@@ -1,0 +1,390 @@
+"""The variant table in the layout of the Fury X measurements.
+
+Per scene, one row per traversal variant (registry order, with the
+measurement names it answers to) and one column per ray type, preceded by
+``total``: the rate of the whole frame's rays, i.e. all ray types' rays over
+the sum of their simulated times. The same grid is available for every
+metric of :data:`METRICS`; totals of the other metrics are pooled the same
+way (SIMD efficiency = all active lanes over all lane slots, hit rates = all
+hits over all accesses, ...), never averaged over ray types.
+
+A cell whose hits disagree with Embree (unexplained differences, not ties on
+shared edges) is marked with ``*`` in text and Markdown and carries its count
+in CSV and JSON::
+
+    from simt_raycast.table import measure
+    t = measure(["bumpy"], kinds=("primary", "ao"), resolution=(64, 48))
+    print(t.text("mrays_per_s"))
+    t.csv()    # tidy: one row per scene x variant x ray type x metric
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass, field
+
+#: Metric name -> (title, format of a value). ``bound`` is the timing term that bounds the run.
+METRICS = {
+    "mrays_per_s": ("Mrays/s", "{:.1f}"),
+    "simd_efficiency": ("SIMD efficiency", "{:.1%}"),
+    "lines_per_request": ("lines per request", "{:.2f}"),
+    "l1_hit_rate": ("L1 hit rate", "{:.1%}"),
+    "l2_hit_rate": ("L2 hit rate", "{:.1%}"),
+    "bound": ("bounding term", "{}"),
+}
+
+#: The column that pools every ray type of a row.
+TOTAL = "total"
+
+#: Marks a cell whose hits disagree with Embree.
+MARK = "*"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """The sums one run (or several, pooled) contributes to a table cell.
+
+    Attributes:
+        rays: rays traced.
+        seconds: simulated frame time.
+        lane_slots, active_lanes: wave size x wave instructions, and the active lanes among them.
+        request_instructions, requests: memory wave instructions and the line requests they made.
+        l1_accesses, l1_hits, l2_accesses, l2_hits: cache counts.
+        bound_seconds: timing term -> simulated seconds of the runs it bounds.
+        embree_unexplained: rays whose hit disagrees with Embree (ties excluded).
+    """
+
+    rays: int = 0
+    seconds: float = 0.0
+    lane_slots: int = 0
+    active_lanes: int = 0
+    request_instructions: int = 0
+    requests: int = 0
+    l1_accesses: int = 0
+    l1_hits: int = 0
+    l2_accesses: int = 0
+    l2_hits: int = 0
+    bound_seconds: dict = field(default_factory=dict)
+    embree_unexplained: int = 0
+
+    @classmethod
+    def of_run(cls, run) -> "Cell":
+        """The cell of one :class:`~simt_raycast.experiment.Run` (its simulation and its Embree check)."""
+        d = run.sim.to_dict()
+        rays = int(d["rays"])
+        rate = d["mrays_per_s"]
+        seconds = rays / (rate * 1e6) if rate and rate > 0 else float("nan")
+        wi = int(d["wave_instructions"])
+        eff = d["simd_efficiency"]
+        slots = run.sim.gpu.wave_size * wi
+        return cls(rays=rays, seconds=seconds, lane_slots=slots,
+                   active_lanes=int(round(eff * slots)) if eff is not None else 0,
+                   request_instructions=int(d["memory_instructions"]), requests=int(d["requests"]),
+                   l1_accesses=int(d["l1"]["accesses"]), l1_hits=int(d["l1"]["hits"]),
+                   l2_accesses=int(d["l2"]["accesses"]), l2_hits=int(d["l2"]["hits"]),
+                   bound_seconds={d["bound"]: seconds}, embree_unexplained=int(run.check.n_unexplained))
+
+    def __add__(self, other: "Cell") -> "Cell":
+        bound = dict(self.bound_seconds)
+        for k, v in other.bound_seconds.items():
+            bound[k] = bound.get(k, 0.0) + v
+        return Cell(rays=self.rays + other.rays, seconds=self.seconds + other.seconds,
+                    lane_slots=self.lane_slots + other.lane_slots, active_lanes=self.active_lanes + other.active_lanes,
+                    request_instructions=self.request_instructions + other.request_instructions,
+                    requests=self.requests + other.requests, l1_accesses=self.l1_accesses + other.l1_accesses,
+                    l1_hits=self.l1_hits + other.l1_hits, l2_accesses=self.l2_accesses + other.l2_accesses,
+                    l2_hits=self.l2_hits + other.l2_hits, bound_seconds=bound,
+                    embree_unexplained=self.embree_unexplained + other.embree_unexplained)
+
+    def value(self, metric: str):
+        """The metric's value (float, NaN when undefined; a string for ``bound``)."""
+        def ratio(a, b):
+            return a / b if b else float("nan")
+
+        if metric == "mrays_per_s":
+            return ratio(self.rays, self.seconds * 1e6) if self.seconds == self.seconds else float("nan")
+        if metric == "simd_efficiency":
+            return ratio(self.active_lanes, self.lane_slots)
+        if metric == "lines_per_request":
+            return ratio(self.requests, self.request_instructions)
+        if metric == "l1_hit_rate":
+            return ratio(self.l1_hits, self.l1_accesses)
+        if metric == "l2_hit_rate":
+            return ratio(self.l2_hits, self.l2_accesses)
+        if metric == "bound":
+            # pooled runs: the term that bounds the largest share of their time
+            return max(self.bound_seconds.items(), key=lambda kv: kv[1])[0] if self.bound_seconds else ""
+        raise ValueError(f"unknown metric {metric!r}; choose from {', '.join(METRICS)}")
+
+
+def check_metrics(metrics) -> list:
+    """The metric names asked for (default: all), checked; raises ValueError naming an unknown one."""
+    metrics = list(METRICS) if metrics is None else list(metrics)
+    for m in metrics:
+        if m not in METRICS:
+            raise ValueError(f"unknown metric {m!r}; choose from {', '.join(METRICS)}")
+    if not metrics:
+        raise ValueError("no metric asked for")
+    return metrics
+
+
+@dataclass
+class SceneBlock:
+    """One scene's grid: variants (registry order) by ray types."""
+
+    scene: str
+    triangles: int
+    variants: list
+    kinds: list
+    cells: dict = field(default_factory=dict)  #: (variant, kind) -> Cell
+
+    def cell(self, variant: str, kind: str) -> Cell:
+        """The cell of a variant and a ray type, or of its pooled row for ``kind == "total"``."""
+        if kind == TOTAL:
+            return sum((self.cells[(variant, k)] for k in self.kinds if (variant, k) in self.cells), Cell())
+        return self.cells[(variant, kind)]
+
+
+@dataclass
+class VariantTable:
+    """The measurements' layout for one or more scenes, for every metric.
+
+    Attributes:
+        hardware: the GPU model's name.
+        resolution: primary ray resolution (width, height).
+        blocks: one :class:`SceneBlock` per scene, in the order measured.
+    """
+
+    hardware: str
+    resolution: tuple
+    blocks: list = field(default_factory=list)
+
+    @classmethod
+    def from_comparison(cls, comparison, resolution=None) -> "VariantTable":
+        """The table of one :class:`~simt_raycast.experiment.Comparison` (one scene)."""
+        t = cls(hardware=comparison.gpu.name, resolution=tuple(resolution) if resolution else ())
+        t.add_runs(comparison.accel.scene, comparison.runs)
+        return t
+
+    def add_runs(self, scene, runs) -> None:
+        """Add runs of ``scene`` (a Scene) to its block (made on first use)."""
+        block = next((b for b in self.blocks if b.scene == scene.name), None)
+        if block is None:
+            block = SceneBlock(scene=scene.name, triangles=scene.n_triangles, variants=[], kinds=[])
+            self.blocks.append(block)
+        for r in runs:
+            block.cells[(r.variant, r.kind)] = Cell.of_run(r)
+            if r.kind not in block.kinds:
+                block.kinds.append(r.kind)
+            if r.variant not in block.variants:
+                block.variants.append(r.variant)
+        block.variants = _registry_order(block.variants)
+
+    def value(self, scene: str, variant: str, kind: str, metric: str):
+        """One cell's value; ``kind`` may be ``"total"``."""
+        return self._block(scene).cell(variant, kind).value(metric)
+
+    def _block(self, scene: str) -> SceneBlock:
+        for b in self.blocks:
+            if b.scene == scene:
+                return b
+        raise ValueError(f"scene {scene!r} is not in the table; it has {', '.join(b.scene for b in self.blocks)}")
+
+    # --- formats ------------------------------------------------------------------------------------------
+
+    def _grid(self, block: SceneBlock, metric: str):
+        cols = [TOTAL] + list(block.kinds)
+        rows = []
+        for v in block.variants:
+            cells = []
+            for k in cols:
+                if k != TOTAL and (v, k) not in block.cells:
+                    cells.append("")
+                    continue
+                c = block.cell(v, k)
+                cells.append(_fmt(metric, c.value(metric)) + (MARK if c.embree_unexplained else ""))
+            rows.append([v, ", ".join(_aliases(v))] + cells)
+        return ["variant", "measurement name"] + cols, rows
+
+    def _title(self, block: SceneBlock, metric: str) -> str:
+        res = f", {self.resolution[0]}x{self.resolution[1]}" if self.resolution else ""
+        return f"{block.scene} ({block.triangles:,} triangles), {self.hardware} model{res}: {METRICS[metric][0]}"
+
+    def _footnote(self, block: SceneBlock) -> str:
+        bad = sum(c.embree_unexplained for c in block.cells.values())
+        return f"{MARK} hits differ from Embree ({bad:,} rays, ties on shared edges excluded)" if bad else ""
+
+    def text(self, metric: str = "mrays_per_s") -> str:
+        """Plain-text blocks, one per scene, of one metric."""
+        check_metrics([metric])
+        out = []
+        for b in self.blocks:
+            header, rows = self._grid(b, metric)
+            out += [self._title(b, metric), _aligned(header, rows)]
+            if self._footnote(b):
+                out.append(self._footnote(b))
+            out.append("")
+        return "\n".join(out).rstrip("\n")
+
+    def markdown(self, metric: str = "mrays_per_s") -> str:
+        """GitHub Markdown tables, one per scene, of one metric."""
+        check_metrics([metric])
+        out = []
+        for b in self.blocks:
+            header, rows = self._grid(b, metric)
+            out += [f"**{self._title(b, metric)}**", "",
+                    "| " + " | ".join(header) + " |",
+                    "|" + "|".join(["---", "---"] + ["---:"] * (len(header) - 2)) + "|"]
+            out += ["| " + " | ".join([f"`{r[0]}`"] + [x.replace("*", "\\*") for x in r[1:]]) + " |" for r in rows]
+            if self._footnote(b):
+                out += ["", self._footnote(b).replace("*", "\\*", 1)]
+            out.append("")
+        return "\n".join(out).rstrip("\n")
+
+    def records(self, metrics=None) -> list:
+        """Tidy rows: one per scene x variant x ray type (``total`` first) x metric.
+
+        Numeric metrics fill ``value``; ``bound`` fills ``label`` (``value`` is NaN), so a
+        value column stays numeric for pandas.
+        """
+        metrics = check_metrics(metrics)
+        res = f"{self.resolution[0]}x{self.resolution[1]}" if self.resolution else ""
+        out = []
+        for b in self.blocks:
+            for v in b.variants:
+                for k in [TOTAL] + list(b.kinds):
+                    if k != TOTAL and (v, k) not in b.cells:
+                        continue
+                    c = b.cell(v, k)
+                    for m in metrics:
+                        x = c.value(m)
+                        out.append({"scene": b.scene, "variant": v, "aliases": " ".join(_aliases(v)), "rays": k,
+                                    "metric": m, "value": float("nan") if m == "bound" else float(x),
+                                    "label": x if m == "bound" else "", "n_rays": c.rays,
+                                    "embree_unexplained": c.embree_unexplained, "hardware": self.hardware,
+                                    "resolution": res})
+        return out
+
+    def csv(self, metrics=None) -> str:
+        """The tidy rows of :meth:`records` as CSV (NaN as an empty field)."""
+        rows = self.records(metrics)
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]) if rows else ["scene"], lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if isinstance(x, float) and math.isnan(x) else x) for k, x in r.items()})
+        return buf.getvalue()
+
+    def to_dict(self, metrics=None) -> dict:
+        """JSON-ready: per scene, per variant, per column (``total`` first) the metrics and Embree count."""
+        metrics = check_metrics(metrics)
+        scenes = []
+        for b in self.blocks:
+            variants = []
+            for v in b.variants:
+                cols = {}
+                for k in [TOTAL] + list(b.kinds):
+                    if k != TOTAL and (v, k) not in b.cells:
+                        continue
+                    c = b.cell(v, k)
+                    cols[k] = {m: _json_num(c.value(m)) for m in metrics}
+                    cols[k].update(rays=c.rays, embree_unexplained=c.embree_unexplained)
+                variants.append({"name": v, "aliases": list(_aliases(v)), "columns": cols})
+            scenes.append({"name": b.scene, "triangles": b.triangles, "ray_types": list(b.kinds),
+                           "variants": variants})
+        return {"hardware": self.hardware, "resolution": list(self.resolution), "metrics": metrics,
+                "scenes": scenes}
+
+    def format(self, fmt: str = "text", metrics=None) -> str:
+        """The table as ``text``, ``md``, ``csv`` or ``json``.
+
+        Args:
+            fmt: the format.
+            metrics: metric names; text and md print one grid per metric (default
+                ``mrays_per_s``), csv and json hold them all (default: every metric).
+        """
+        if fmt in ("text", "md"):
+            ms = check_metrics(metrics if metrics else ["mrays_per_s"])
+            draw = self.text if fmt == "text" else self.markdown
+            return "\n\n".join(draw(m) for m in ms)
+        if fmt == "csv":
+            return self.csv(metrics)
+        if fmt == "json":
+            return json.dumps(self.to_dict(metrics), indent=2, allow_nan=False) + "\n"
+        raise ValueError(f"unknown table format {fmt!r}; choose from text, md, csv, json")
+
+
+def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce2", "bounce3"),
+            resolution=(256, 192), gpu=None, calibration=None, progress=None, **params) -> VariantTable:
+    """Trace and simulate every variant on every ray type of each scene, and lay the results out.
+
+    Each (scene, ray type) is one :func:`~simt_raycast.experiment.compare` call, whose runs
+    are reduced to table cells at once, so memory holds one ray type's runs at a time.
+
+    Args:
+        scenes: scene names, paths or Scenes.
+        variants: variant names or aliases (default: every registered variant).
+        kinds: ray types.
+        resolution: primary ray resolution (width, height).
+        gpu, calibration: the GPU model (default: Fury X, shipped calibration).
+        progress: called with 1 after each run finished (the grid has scenes x kinds x variants runs).
+        **params: passed to :func:`~simt_raycast.experiment.compare` (order, seed, ao_samples,
+            stack_entries, leaf_size, kernel parameters).
+
+    Returns:
+        A :class:`VariantTable`.
+    """
+    from cachemodel.hardware import FURY_X
+
+    from .catalogue import load_scene
+    from .experiment import compare
+
+    gpu = FURY_X if gpu is None else gpu
+    table = VariantTable(hardware=gpu.name, resolution=tuple(resolution))
+    tick = None if progress is None else (lambda _rays: progress(1))
+    for s in scenes:
+        sc = load_scene(s) if isinstance(s, str) else s
+        for kind in kinds:
+            cmp = compare(sc, variants=variants, kinds=(kind,), resolution=tuple(resolution), gpu=gpu,
+                          calibration=calibration, progress=tick, **params)
+            table.add_runs(sc, cmp.runs)
+            del cmp
+    return table
+
+
+def _registry_order(names) -> list:
+    from .traverse import VARIANTS
+
+    known = [n for n in VARIANTS if n in names]
+    return known + [n for n in names if n not in VARIANTS]
+
+
+def _aliases(name: str) -> tuple:
+    from .traverse import VARIANTS
+
+    v = VARIANTS.get(name)
+    return tuple(v.aliases) if v is not None else ()
+
+
+def _fmt(metric: str, x) -> str:
+    if isinstance(x, float) and math.isnan(x):
+        return "-"
+    return METRICS[metric][1].format(x)
+
+
+def _json_num(x):
+    return None if isinstance(x, float) and math.isnan(x) else x
+
+
+def _aligned(header: list, rows: list) -> str:
+    # first two columns (names) left-aligned, numbers right-aligned
+    cols = list(zip(header, *rows)) if rows else [(h,) for h in header]
+    widths = [max(len(str(c)) for c in col) for col in cols]
+
+    def line(r):
+        return "  ".join(str(c).ljust(w) if i < 2 else str(c).rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+
+    return "\n".join([line(header), "  ".join("-" * w for w in widths)] + [line(r) for r in rows])

@@ -1,0 +1,141 @@
+"""The variant table: layout, pooled totals, formats, Embree marks, growth with the registry, the command."""
+
+import csv
+import dataclasses
+import io
+import json
+import math
+
+import pytest
+
+from simt_raycast import traverse
+from simt_raycast.cli import main
+from simt_raycast.experiment import compare
+from simt_raycast.table import METRICS, MARK, Cell, VariantTable, measure
+from simt_raycast.traverse import VARIANTS, Variant, register_variant
+
+RES = (32, 24)
+KINDS = ("primary", "ao")
+
+
+@pytest.fixture(scope="module")
+def extra_variant():
+    """A fourth registered variant (the LDS stack again, under a new name), removed afterwards."""
+    v = register_variant(Variant("test-extra-lds", "lds", "a registered copy of stack-lds", ("test_extraStack",)))
+    yield v
+    del VARIANTS[v.name]
+
+
+@pytest.fixture(scope="module")
+def cmp(extra_variant):
+    return compare("bumpy", kinds=KINDS, resolution=RES)
+
+
+@pytest.fixture(scope="module")
+def table(cmp):
+    return VariantTable.from_comparison(cmp, resolution=RES)
+
+
+def test_rows_are_every_registered_variant_in_registry_order(table, extra_variant):
+    block = table.blocks[0]
+    assert block.variants == list(VARIANTS)
+    assert block.variants[-1] == extra_variant.name and block.kinds == list(KINDS)
+    text = table.text()
+    lines = text.splitlines()
+    assert lines[0].startswith("bumpy (4,604 triangles), fury-x model, 32x24: Mrays/s")
+    assert lines[1].split()[:5] == ["variant", "measurement", "name", "total", "primary"]
+    body = [ln.split()[0] for ln in lines[3:3 + len(VARIANTS)]]
+    assert body == list(VARIANTS)
+    assert "singular_localStack" in text and "test_extraStack" in text
+
+
+def test_total_is_all_rays_over_the_sum_of_their_times(cmp, table):
+    for v in VARIANTS:
+        rows = [r.row() for r in cmp.runs if r.variant == v]
+        rays = sum(r["count"] for r in rows)
+        seconds = sum(r["count"] / (r["mrays_per_s"] * 1e6) for r in rows)
+        assert table.value("bumpy", v, "total", "mrays_per_s") == pytest.approx(rays / seconds / 1e6, rel=1e-9)
+        for r in rows:
+            assert table.value("bumpy", v, r["rays"], "mrays_per_s") == pytest.approx(r["mrays_per_s"], rel=1e-9)
+            assert table.value("bumpy", v, r["rays"], "simd_efficiency") == pytest.approx(r["simd_efficiency"])
+            assert table.value("bumpy", v, r["rays"], "l1_hit_rate") == pytest.approx(r["l1_hit_rate"])
+            assert table.value("bumpy", v, r["rays"], "bound") == r["bound"]
+        # pooled, not averaged: the total lies between the ray types' values
+        effs = [r["simd_efficiency"] for r in rows]
+        assert min(effs) <= table.value("bumpy", v, "total", "simd_efficiency") <= max(effs)
+
+
+def test_pooled_bound_is_the_term_of_most_time():
+    a = Cell(rays=10, seconds=1.0, bound_seconds={"latency": 1.0})
+    b = Cell(rays=10, seconds=3.0, bound_seconds={"l2_bandwidth": 3.0})
+    assert (a + b).value("bound") == "l2_bandwidth"
+    assert (a + b).value("mrays_per_s") == pytest.approx(20 / 4.0 / 1e6)
+    assert math.isnan(Cell().value("l1_hit_rate"))
+
+
+def test_tidy_csv_has_one_row_per_scene_variant_ray_type_metric(table):
+    rows = list(csv.DictReader(io.StringIO(table.csv())))
+    assert len(rows) == len(VARIANTS) * (len(KINDS) + 1) * len(METRICS)
+    keys = {(r["scene"], r["variant"], r["rays"], r["metric"]) for r in rows}
+    assert len(keys) == len(rows)
+    bound = [r for r in rows if r["metric"] == "bound"]
+    assert all(r["value"] == "" and r["label"] for r in bound)
+    assert all(float(r["value"]) > 0 for r in rows if r["metric"] == "mrays_per_s")
+    pd = pytest.importorskip("pandas")
+    df = pd.read_csv(io.StringIO(table.csv()))
+    assert df["value"].dtype.kind == "f"
+    assert set(df["rays"]) == {"total", *KINDS}
+
+
+def test_json_and_markdown(table):
+    d = json.loads(table.format("json"))
+    assert d["metrics"] == list(METRICS)
+    var = d["scenes"][0]["variants"]
+    assert [v["name"] for v in var] == list(VARIANTS)
+    assert list(var[0]["columns"]) == ["total", *KINDS]
+    assert var[0]["aliases"] == ["singular_localStack"]
+    md = table.format("md", ["simd_efficiency", "bound"])
+    assert md.count("| variant | measurement name | total | primary | ao |") == 2
+    assert "SIMD efficiency" in md and "bounding term" in md
+
+
+def test_a_cell_that_disagrees_with_embree_is_marked(cmp):
+    runs = list(cmp.runs)
+    bad = runs[1]
+    check = dataclasses.replace(bad.check, tri_mismatch=bad.check.tri_mismatch + 3)
+    runs[1] = dataclasses.replace(bad, check=check)
+    t = VariantTable(hardware="fury-x", resolution=RES)
+    t.add_runs(cmp.accel.scene, runs)
+    text = t.text()
+    line = next(ln for ln in text.splitlines() if ln.startswith(bad.variant + " "))
+    cells = line.split()
+    col = ["total", *KINDS].index(bad.kind)
+    assert cells[-3 + col].endswith(MARK) and cells[-3].endswith(MARK)  # its cell and its row's total
+    assert "hits differ from Embree (3 rays" in text
+    assert sum(ln.count(MARK) for ln in text.splitlines()[3:3 + len(VARIANTS)]) == 2
+    rec = [r for r in t.records(["mrays_per_s"]) if r["variant"] == bad.variant and r["rays"] == bad.kind]
+    assert rec[0]["embree_unexplained"] == 3
+
+
+def test_bad_metric_and_format(table):
+    with pytest.raises(ValueError, match="unknown metric 'speed'"):
+        table.text("speed")
+    with pytest.raises(ValueError, match="unknown table format"):
+        table.format("xml")
+
+
+def test_measure_and_the_command(tmp_path, capsys):
+    t = measure(["bumpy"], variants=["stack-global", "singular_localStack"], kinds=("primary",), resolution=(16, 16))
+    # registry order, whatever order they were asked in
+    assert t.blocks[0].variants == ["stack-lds", "stack-global"]
+    out = tmp_path / "t.csv"
+    assert main(["table", "--scenes", "bumpy", "--variants", "stack-lds", "--rays", "primary,bounce1",
+                 "--resolution", "16x16", "--format", "csv", "--metric", "mrays_per_s,bound", "--out", str(out),
+                 "--no-progress"]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert {r["rays"] for r in rows} == {"total", "primary", "bounce1"} and len(rows) == 6
+    assert main(["table", "--scenes", "bumpy", "--rays", "primary,bounce7", "--no-progress"]) == 2
+    assert "unknown ray type 'bounce7'" in capsys.readouterr().err
+    assert main(["table", "--scenes", "bumpy", "--rays", "primary", "--metric", "speed", "--resolution", "8x8",
+                 "--variants", "stack-lds", "--no-progress"]) == 2
+    assert "unknown metric" in capsys.readouterr().err
