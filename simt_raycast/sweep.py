@@ -1,0 +1,517 @@
+"""Parameter sweeps: a grid from a TOML file, run as independent tasks on dask.distributed.
+
+A sweep file names the grid. Every list is an axis; the grid is their product::
+
+    scenes = ["bumpy"]                    # names or mesh paths
+    variants = ["stack-lds", "stack-global"]   # or "all"
+    rays = ["primary", "bounce1"]
+    resolution = "128x96"                 # or a list of them
+    order = "tile8"                       # also: seed, ao_samples (scalars or lists)
+    hardware = "fury-x"                   # the base GPU: a preset or a TOML file
+
+    [hardware_params]                     # GpuConfig fields, nested ones by dotted name
+    l1.size_bytes = [8192, 16384, 32768]
+    cus = 64
+
+    [kernel]                              # keyword parameters of compare() / the variants' runners
+    stack_entries = [32, 64]
+
+Each cell (one scene, variant, ray type and setting of every parameter) is a
+task that loads the scene, traces and simulates on the worker that runs it
+(traces never travel between workers) and returns a few numbers. The client
+writes each result atomically as it completes, to ``OUT/cells/KEY.json``,
+where ``KEY`` hashes the cell's inputs: the scene's SHA-256, the variant,
+ray set, the full hardware description and calibration, the kernel
+parameters and the code version. Rerunning a sweep, interrupted or extended,
+computes only the cells whose file is missing. ``OUT/results.csv`` (and
+``results.parquet`` when pyarrow is installed) is the tidy table: one row a
+cell, its inputs and its metrics as columns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import inspect
+import itertools
+import json
+import math
+import os
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+#: Top-level keys of a sweep file and their defaults (each may also be a list: an axis).
+RAY_SETTINGS = {"resolution": "128x96", "order": "tile8", "seed": 0, "ao_samples": 1}
+
+#: Metrics of a cell's result, in column order.
+RESULT_COLUMNS = ("n_rays", "mrays_per_s", "simd_efficiency", "lines_per_request", "l1_hit_rate", "l2_hit_rate",
+                  "bank_conflict_rate", "waves_per_cu", "bound", "dram_read_bytes", "embree_unexplained",
+                  "elapsed_s")
+
+
+class SweepError(ValueError):
+    """A sweep file or grid that cannot run; the message names the entry."""
+
+
+@dataclass(frozen=True)
+class SweepCell:
+    """One task of a sweep.
+
+    Attributes:
+        inputs: the cell's inputs, flat: scene, scene_sha256, variant, rays, the ray settings,
+            hardware (the base), ``hw.<field>`` overrides, kernel parameters.
+        key: hash of every input that decides the result (see the module docstring).
+        task: what the worker needs to run it (scene source, overrides, kernel parameters).
+    """
+
+    inputs: dict
+    key: str
+    task: dict
+
+
+@dataclass
+class SweepSpec:
+    """A parsed sweep file."""
+
+    name: str
+    scenes: list
+    variants: list
+    rays: list
+    settings: dict  #: ray settings name -> list of values
+    hardware: str
+    calibration: str | None
+    hardware_params: dict  #: dotted GpuConfig field -> list of values
+    kernel: dict  #: keyword parameter -> list of values
+    base_dir: Path = field(default_factory=Path.cwd)
+
+    def cells(self) -> list:
+        """Expand the grid (scenes x variants x rays x settings x hardware x kernel), checking every cell.
+
+        Raises:
+            SweepError: an unknown scene, variant, ray type or hardware field, or a hardware
+                combination the model rejects (the message names it).
+        """
+        from cachemodel.hardware import load_hardware
+        from cachemodel.timing import load_calibration
+
+        from .catalogue import load_scene
+        from .rays import RAY_KINDS
+        from .traverse import VARIANTS, get_variant
+
+        scenes = []
+        for s in self.scenes:
+            src = self._path_or_name(s)
+            try:
+                sc = load_scene(src)
+            except (ValueError, FileNotFoundError) as exc:
+                raise SweepError(f"sweep {self.name}: scene {s!r}: {exc}") from None
+            scenes.append((sc.name, src, sc.sha256))
+        variants = list(VARIANTS) if self.variants == ["all"] else []
+        if not variants:
+            try:
+                variants = list(dict.fromkeys(get_variant(v).name for v in self.variants))
+            except ValueError as exc:
+                raise SweepError(f"sweep {self.name}: {exc}") from None
+        for k in self.rays:
+            if k not in RAY_KINDS:
+                raise SweepError(f"sweep {self.name}: unknown ray type {k!r}; choose from {', '.join(RAY_KINDS)}")
+        try:
+            base = load_hardware(self._path_or_name(self.hardware))
+            cal = load_calibration(self._path_or_name(self.calibration) if self.calibration else None)
+        except (ValueError, FileNotFoundError) as exc:
+            raise SweepError(f"sweep {self.name}: {exc}") from None
+        _check_kernel_params(self.name, self.kernel)
+        hw_names, hw_axes = list(self.hardware_params), list(self.hardware_params.values())
+        gpus = {}
+        for combo in itertools.product(*hw_axes):
+            over = dict(zip(hw_names, combo))
+            gpus[combo] = (over, apply_hardware(base, over, where=f"sweep {self.name}"))
+        code = code_version()
+        cal_d = dataclasses.asdict(cal)
+        k_names, k_axes = list(self.kernel), list(self.kernel.values())
+        s_names, s_axes = list(self.settings), list(self.settings.values())
+        cells = []
+        for (name, src, sha), variant, kind, s_combo, hw_combo, k_combo in itertools.product(
+                scenes, variants, self.rays, itertools.product(*s_axes), gpus, itertools.product(*k_axes)):
+            settings = dict(zip(s_names, s_combo))
+            w, h = _resolution(settings["resolution"], self.name)
+            settings["resolution"] = f"{w}x{h}"
+            over, gpu = gpus[hw_combo]
+            kernel = dict(zip(k_names, k_combo))
+            ident = {"scene_sha256": sha, "variant": variant, "rays": kind, **settings,
+                     "gpu": dataclasses.asdict(gpu), "calibration": cal_d, "kernel": kernel, "code": code}
+            key = hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()[:24]
+            inputs = {"scene": name, "scene_sha256": sha, "variant": variant, "rays": kind, **settings,
+                      "hardware": base.name, **{f"hw.{k}": v for k, v in over.items()}, **kernel,
+                      "code_version": code}
+            task = {"key": key, "scene_source": src, "scene_sha256": sha, "variant": variant, "rays": kind,
+                    "resolution": (w, h), "order": settings["order"], "seed": settings["seed"],
+                    "ao_samples": settings["ao_samples"], "hardware": self._path_or_name(self.hardware),
+                    "hardware_params": over, "calibration": self._path_or_name(self.calibration)
+                    if self.calibration else None, "kernel": kernel}
+            cells.append(SweepCell(inputs=inputs, key=key, task=task))
+        return cells
+
+    def _path_or_name(self, s: str) -> str:
+        # a relative file path is relative to the sweep file; a bare name is a preset or scene name
+        p = Path(s)
+        if not p.is_absolute() and (self.base_dir / p).exists() and (p.suffix or os.sep in s):
+            return str(self.base_dir / p)
+        return s
+
+
+def _listify(value) -> list:
+    return list(value) if isinstance(value, list) else [value]
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def parse_sweep(text: str, name: str = "sweep", base_dir=None) -> SweepSpec:
+    """Parse the text of a sweep file (see the module docstring).
+
+    Raises:
+        SweepError: bad TOML, an unknown key, or an empty axis.
+    """
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepError(f"sweep {name}: {exc}") from None
+    known = {"scenes", "variants", "rays", "hardware", "calibration", "hardware_params", "kernel", *RAY_SETTINGS}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise SweepError(f"sweep {name}: unknown keys {unknown}; known: {', '.join(sorted(known))}")
+    for section in ("hardware_params", "kernel"):
+        if section in d and not isinstance(d[section], dict):
+            raise SweepError(f"sweep {name}: {section} must be a table ([{section}])")
+    if isinstance(d.get("hardware", ""), dict):
+        raise SweepError(f"sweep {name}: 'hardware' names the base GPU; put fields to vary under [hardware_params]")
+    axes = {"scenes": _listify(d.get("scenes", ["bumpy"])), "variants": _listify(d.get("variants", ["all"])),
+            "rays": _listify(d.get("rays", ["primary"]))}
+    settings = {k: _listify(d.get(k, v)) for k, v in RAY_SETTINGS.items()}
+    hw = {k: _listify(v) for k, v in _flatten(d.get("hardware_params", {})).items()}
+    kernel = {k: _listify(v) for k, v in d.get("kernel", {}).items()}
+    for label, group in (("", axes), ("", settings), ("hardware_params.", hw), ("kernel.", kernel)):
+        for k, v in group.items():
+            if not v:
+                raise SweepError(f"sweep {name}: {label}{k} is an empty list")
+    return SweepSpec(name=name, scenes=[str(s) for s in axes["scenes"]], variants=[str(v) for v in axes["variants"]],
+                     rays=[str(r) for r in axes["rays"]], settings=settings, hardware=str(d.get("hardware", "fury-x")),
+                     calibration=d.get("calibration"), hardware_params=hw, kernel=kernel,
+                     base_dir=Path(base_dir) if base_dir is not None else Path.cwd())
+
+
+def load_sweep(path) -> SweepSpec:
+    """Read a sweep file."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise SweepError(f"sweep file {p} does not exist") from None
+    return parse_sweep(text, name=p.stem, base_dir=p.parent)
+
+
+def apply_hardware(base, overrides: dict, where: str = "hardware"):
+    """``base`` (a GpuConfig) with fields replaced, nested ones named by dotted paths (``l1.size_bytes``).
+
+    Fields of one nested config are replaced together, so its checks see the final combination.
+
+    Raises:
+        SweepError: an unknown field, a section given a value, or a combination the config rejects.
+    """
+    tree: dict = {}
+    for dotted, value in overrides.items():
+        node = tree
+        parts = dotted.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise SweepError(f"{where}: {dotted} conflicts with another override")
+        node[parts[-1]] = value
+
+    def apply(obj, sub: dict, prefix: str):
+        names = {f.name for f in dataclasses.fields(obj)}
+        changes = {}
+        for k, v in sub.items():
+            if k not in names:
+                raise SweepError(f"{where}: hardware has no field {prefix}{k}; "
+                                 f"{prefix or 'GpuConfig '}fields: {', '.join(sorted(names))}")
+            cur = getattr(obj, k)
+            if isinstance(v, dict):
+                if not dataclasses.is_dataclass(cur):
+                    raise SweepError(f"{where}: {prefix}{k} is a value, not a section")
+                changes[k] = apply(cur, v, f"{prefix}{k}.")
+            elif dataclasses.is_dataclass(cur):
+                raise SweepError(f"{where}: {prefix}{k} is a section; vary one of its fields, "
+                                 f"e.g. {prefix}{k}.{dataclasses.fields(cur)[0].name}")
+            else:
+                changes[k] = v
+        try:
+            return dataclasses.replace(obj, **changes)
+        except (ValueError, TypeError) as exc:
+            combo = ", ".join(f"{k} = {v!r}" for k, v in overrides.items())
+            raise SweepError(f"{where}: hardware {combo} is invalid: {exc}") from None
+
+    return apply(base, tree, "")
+
+
+def _check_kernel_params(name: str, kernel: dict) -> None:
+    from .experiment import compare
+
+    sig = inspect.signature(compare).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.values()):
+        return
+    reserved = {"scene", "variants", "kinds", "resolution", "order", "seed", "ao_samples", "gpu", "calibration",
+                "progress"}
+    for k in kernel:
+        if k in reserved or k not in sig:
+            raise SweepError(f"sweep {name}: kernel parameter {k!r} is not a parameter of compare(); "
+                             f"these are: {', '.join(p for p in sig if p not in reserved)}")
+
+
+def _resolution(text, where: str) -> tuple:
+    try:
+        w, h = (int(x) for x in str(text).lower().split("x"))
+    except ValueError:
+        raise SweepError(f"sweep {where}: resolution must look like 128x96, got {text!r}") from None
+    if w < 1 or h < 1:
+        raise SweepError(f"sweep {where}: resolution {text!r} is empty")
+    return w, h
+
+
+_CODE_VERSION: list = []
+
+
+def code_version() -> str:
+    """Package version and a hash of the simulator's source (every .py of the three packages, and the
+    shipped calibration): any change of the code that computes a result changes every key."""
+    if not _CODE_VERSION:
+        import simt_raycast
+
+        root = Path(__file__).resolve().parent.parent
+        h = hashlib.sha256()
+        for pkg in ("simt_raycast", "kernels", "cachemodel"):
+            for f in sorted((root / pkg).rglob("*")):
+                if f.suffix in (".py", ".toml") and "__pycache__" not in f.parts:
+                    h.update(str(f.relative_to(root)).encode())
+                    h.update(f.read_bytes())
+        _CODE_VERSION.append(f"{simt_raycast.__version__}+{h.hexdigest()[:12]}")
+    return _CODE_VERSION[0]
+
+
+def run_cell(task: dict) -> dict:
+    """Run one sweep cell (on a worker): load the scene, trace, check against Embree, simulate.
+
+    Args:
+        task: :attr:`SweepCell.task`.
+
+    Returns:
+        ``{"key", "metrics", "worker"}``; ``metrics`` has the keys of :data:`RESULT_COLUMNS`.
+
+    Raises:
+        SweepError: the scene on this worker is not the one the sweep was planned with.
+    """
+    import socket
+
+    from cachemodel.hardware import load_hardware
+    from cachemodel.timing import load_calibration
+
+    from .catalogue import load_scene
+    from .experiment import compare
+
+    t0 = time.perf_counter()
+    sc = load_scene(task["scene_source"])
+    if sc.sha256 != task["scene_sha256"]:
+        raise SweepError(f"scene {task['scene_source']!r} on {socket.gethostname()} has SHA-256 {sc.sha256[:16]}, "
+                         f"not {task['scene_sha256'][:16]} as when the sweep was planned")
+    gpu = apply_hardware(load_hardware(task["hardware"]), task["hardware_params"])
+    cal = load_calibration(task["calibration"])
+    cmp = compare(sc, variants=[task["variant"]], kinds=(task["rays"],), resolution=tuple(task["resolution"]),
+                  order=task["order"], seed=task["seed"], ao_samples=task["ao_samples"], gpu=gpu, calibration=cal,
+                  **task["kernel"])
+    (r,) = cmp.runs
+    row = r.row()
+    d = r.sim.to_dict()
+    metrics = {"n_rays": int(row["count"]), "mrays_per_s": row["mrays_per_s"],
+               "simd_efficiency": row["simd_efficiency"], "lines_per_request": row["lines_per_request"],
+               "l1_hit_rate": row["l1_hit_rate"], "l2_hit_rate": row["l2_hit_rate"],
+               "bank_conflict_rate": row["bank_conflict_rate"], "waves_per_cu": int(row["waves_per_cu"]),
+               "bound": row["bound"], "dram_read_bytes": int(d["dram"]["read_bytes"]),
+               "embree_unexplained": int(row["embree_unexplained"]), "elapsed_s": time.perf_counter() - t0}
+    metrics = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}
+    return {"key": task["key"], "metrics": metrics, "worker": socket.gethostname()}
+
+
+@dataclass
+class SweepSummary:
+    """What a sweep run did.
+
+    Attributes:
+        cells: cells of the grid.
+        cached: cells whose result was already there.
+        computed: cells computed by this run.
+        failed: (cell inputs, error message) of cells that raised.
+        table: the results table written (CSV), or None for a dry run.
+        parquet: the Parquet copy, when pyarrow is installed.
+        dashboard: the Dask dashboard address, when a cluster was used.
+    """
+
+    cells: int
+    cached: int
+    computed: int = 0
+    failed: list = field(default_factory=list)
+    table: Path | None = None
+    parquet: Path | None = None
+    dashboard: str | None = None
+
+
+def _read_result(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _connect(scheduler, workers, in_process):
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        return Client(scheduler), None
+    if in_process:
+        # One worker thread in this process: the traversal keeps per-process trace buffers,
+        # so two runs must not share a process; nothing to spawn, so it starts in a second.
+        cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0",
+                               silence_logs=logging.ERROR)
+    else:
+        n = workers or os.cpu_count() or 1
+        if n < 1:
+            raise SweepError(f"--workers must be at least 1, got {n}")
+        # one single-threaded worker process per core (see above why one thread a process)
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def run_sweep(spec: SweepSpec, out, *, scheduler: str | None = None, workers: int | None = None,
+              in_process: bool = False, dry_run: bool = False, progress: bool = False, log=None,
+              on_result=None) -> SweepSummary:
+    """Run the cells of ``spec`` that have no result in ``out`` yet, then write the results table.
+
+    Args:
+        spec: the sweep.
+        out: results folder (``cells/`` holds one JSON file per finished cell).
+        scheduler: address of a running Dask scheduler (``tcp://host:8786``); default: a LocalCluster.
+        workers: LocalCluster worker processes (default: one a core).
+        in_process: a LocalCluster of one worker thread in this process instead.
+        dry_run: only count what is done and what is missing.
+        progress: show a progress bar (stderr).
+        log: called with one line of text per event worth telling (default: silent).
+        on_result: called with each cell's inputs and result as it is written.
+
+    Returns:
+        A :class:`SweepSummary`.
+    """
+    say = log or (lambda _line: None)
+    cells = spec.cells()
+    out = Path(out)
+    cdir = out / "cells"
+    done = {c.key for c in cells if _read_result(cdir / f"{c.key}.json") is not None}
+    todo = [c for c in cells if c.key not in done]
+    summary = SweepSummary(cells=len(cells), cached=len(done))
+    say(f"sweep {spec.name}: {len(cells)} cells, {len(done)} done, {len(todo)} to run; results in {out}")
+    if dry_run:
+        for c in cells:
+            say(("done  " if c.key in done else "to run") + "  " +
+                ", ".join(f"{k}={v}" for k, v in c.inputs.items() if k not in ("scene_sha256", "code_version")))
+        return summary
+    if todo:
+        from cachemodel.simulate import write_json
+        from distributed import as_completed
+
+        client, cluster = _connect(scheduler, workers, in_process)
+        try:
+            summary.dashboard = client.dashboard_link
+            say(f"dask dashboard: {summary.dashboard}")
+            by_key = {c.key: c for c in todo}
+            futures = [client.submit(run_cell, c.task, key=f"sweep-cell-{c.key}", pure=False) for c in todo]
+            from tqdm import tqdm
+
+            with tqdm(total=len(todo), desc=f"sweep {spec.name}", unit="cell", disable=not progress,
+                      file=__import__("sys").stderr, leave=False) as bar:
+                for fut in as_completed(futures):
+                    cell = by_key[fut.key[len("sweep-cell-"):]]
+                    try:
+                        res = fut.result()
+                    except Exception as exc:  # a failed cell is reported and left missing, so a rerun retries it
+                        summary.failed.append((cell.inputs, f"{type(exc).__name__}: {exc}"))
+                        say(f"failed: {_describe(cell)}: {type(exc).__name__}: {exc}")
+                    else:
+                        record = {"inputs": cell.inputs, **res}
+                        write_json(cdir / f"{cell.key}.json", record)
+                        summary.computed += 1
+                        if on_result is not None:
+                            on_result(record)
+                    bar.update(1)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    summary.table, summary.parquet = write_table(cells, out)
+    say(f"{summary.computed} computed, {summary.cached} reused, {len(summary.failed)} failed; "
+        f"table {summary.table}" + (f" and {summary.parquet}" if summary.parquet else ""))
+    return summary
+
+
+def _describe(cell: SweepCell) -> str:
+    return ", ".join(f"{k}={v}" for k, v in cell.inputs.items() if k not in ("scene_sha256", "code_version"))
+
+
+def results(cells, out) -> list:
+    """One dict per finished cell, in grid order: its inputs then its metrics."""
+    rows = []
+    for c in cells:
+        rec = _read_result(Path(out) / "cells" / f"{c.key}.json")
+        if rec is None:
+            continue
+        rows.append({**c.inputs, **{k: rec["metrics"].get(k) for k in RESULT_COLUMNS}, "key": c.key})
+    return rows
+
+
+def write_table(cells, out):
+    """Write ``results.csv`` (and ``results.parquet`` with pyarrow) of the finished cells; returns both paths."""
+    import csv
+    import io
+
+    from cachemodel.atomicio import atomic_write
+
+    rows = results(cells, out)
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols or ["key"], lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols})
+    path = Path(out) / "results.csv"
+    with atomic_write(path, "w") as f:
+        f.write(buf.getvalue())
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return path, None
+    pq_path = Path(out) / "results.parquet"
+    table = pa.Table.from_pylist([{k: r.get(k) for k in cols} for r in rows])
+    with atomic_write(pq_path, "wb") as f:
+        pq.write_table(table, f)
+    return path, pq_path

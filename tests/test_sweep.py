@@ -1,0 +1,143 @@
+"""Sweeps: grid expansion, input hashes, hardware overrides, and resume after an interruption on a LocalCluster.
+
+The cluster tests use small bumpy cells. The interrupted run uses ``in_process`` (a LocalCluster with
+``processes=False`` and one worker thread): nothing to spawn, so it starts in well under a second, and its one
+thread runs the cells one after the other, so exactly one result is written before the interruption. The rerun
+uses the default LocalCluster of worker processes (two here), the path a user's sweep takes.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("distributed")
+
+from cachemodel.hardware import FURY_X  # noqa: E402
+from simt_raycast.sweep import SweepError, apply_hardware, load_sweep, parse_sweep, run_sweep  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+SPEC = """
+scenes = ["bumpy"]
+variants = ["stack-lds", "stack-global"]
+rays = ["primary"]
+resolution = "{res}"
+
+[hardware_params]
+l1.size_bytes = [8192, 32768]
+"""
+
+
+def test_grid_expansion_and_keys():
+    spec = parse_sweep(SPEC.format(res="32x16") + '\n[kernel]\nstack_entries = [32, 64]\n', name="g")
+    cells = spec.cells()
+    assert len(cells) == 2 * 2 * 2
+    assert len({c.key for c in cells}) == len(cells)
+    first = cells[0].inputs
+    assert first["scene"] == "bumpy" and first["variant"] == "stack-lds" and first["rays"] == "primary"
+    assert first["hw.l1.size_bytes"] == 8192 and first["stack_entries"] == 32 and first["resolution"] == "32x16"
+    # the same inputs give the same keys; another value of any input another key
+    again = parse_sweep(SPEC.format(res="32x16") + '\n[kernel]\nstack_entries = [32, 64]\n', name="other").cells()
+    assert [c.key for c in again] == [c.key for c in cells]
+    other = parse_sweep(SPEC.format(res="32x17"), name="g").cells()
+    assert not {c.key for c in other} & {c.key for c in cells}
+    # spelling the base value out does not change the hardware, so not the key
+    base = parse_sweep(SPEC.format(res="32x16").replace("[8192, 32768]", "[16384]"), name="g").cells()
+    plain = parse_sweep(SPEC.format(res="32x16").split("[hardware_params]")[0], name="g").cells()
+    assert [c.key for c in base] == [c.key for c in plain]
+
+
+def test_hardware_overrides():
+    gpu = apply_hardware(FURY_X, {"l1.size_bytes": 8192, "cus": 32, "l2.ways": 8})
+    assert gpu.l1.size_bytes == 8192 and gpu.cus == 32 and gpu.l2.ways == 8 and gpu.l1.ways == FURY_X.l1.ways
+    with pytest.raises(SweepError, match="no field l1.sizes"):
+        apply_hardware(FURY_X, {"l1.sizes": 1})
+    with pytest.raises(SweepError, match="l1 is a section"):
+        apply_hardware(FURY_X, {"l1": 1})
+    with pytest.raises(SweepError, match=r"hardware l1.size_bytes = 1000 is invalid"):
+        apply_hardware(FURY_X, {"l1.size_bytes": 1000})
+    bad = parse_sweep(SPEC.format(res="8x8").replace("[8192, 32768]", "[8192, 1000]"), name="bad")
+    with pytest.raises(SweepError, match="1000 is invalid"):
+        bad.cells()
+
+
+def test_bad_sweep_files(tmp_path):
+    with pytest.raises(SweepError, match="unknown keys"):
+        parse_sweep("scene = 'bumpy'\n")
+    with pytest.raises(SweepError, match="unknown ray type 'bounce9'"):
+        parse_sweep("rays = ['bounce9']\n").cells()
+    with pytest.raises(SweepError, match="unknown traversal variant"):
+        parse_sweep("variants = ['nope']\n").cells()
+    with pytest.raises(SweepError, match="empty list"):
+        parse_sweep("[hardware_params]\ncus = []\n")
+    with pytest.raises(SweepError, match="does not exist"):
+        load_sweep(tmp_path / "missing.toml")
+
+
+def test_interrupted_sweep_resumes_with_only_the_rest(tmp_path):
+    spec = parse_sweep(SPEC.format(res="64x32"), name="l1")
+    out = tmp_path / "res"
+    written = []
+
+    def interrupt(record):
+        written.append(record)
+        raise KeyboardInterrupt  # as a user's ^C after the first result
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(spec, out, in_process=True, on_result=interrupt)
+    files = sorted((out / "cells").glob("*.json"))
+    assert len(files) == 1 and len(written) == 1
+    before = {f.name: f.stat().st_mtime_ns for f in files}
+
+    seen = []
+    s = run_sweep(spec, out, workers=2, on_result=seen.append)
+    assert (s.cells, s.cached, s.computed, s.failed) == (4, 1, 3, [])
+    assert s.dashboard and s.dashboard.startswith("http")
+    assert written[0]["key"] not in {r["key"] for r in seen}
+    assert {f.name: f.stat().st_mtime_ns for f in files} == before  # the first result was not recomputed
+    assert len(list((out / "cells").glob("*.json"))) == 4
+
+    again = run_sweep(spec, out, in_process=True)
+    assert (again.cached, again.computed) == (4, 0)
+
+    pd = pytest.importorskip("pandas")
+    df = pd.read_csv(s.table)
+    assert len(df) == 4
+    assert set(df["variant"]) == {"stack-lds", "stack-global"}
+    assert sorted(set(df["hw.l1.size_bytes"])) == [8192, 32768]
+    assert (df["embree_unexplained"] == 0).all() and (df["mrays_per_s"] > 0).all()
+    # a bigger L1 hits at least as often on the same stream
+    by = df.pivot(index="variant", columns="hw.l1.size_bytes", values="l1_hit_rate")
+    assert (by[32768] >= by[8192]).all()
+
+
+def test_killed_command_resumes(tmp_path):
+    """SIGKILL of the command once its first result is on disk; the rerun computes only what is missing."""
+    spec = tmp_path / "l1.toml"
+    spec.write_text(SPEC.format(res="192x144").replace('["primary"]', '["bounce1"]'))
+    cells = tmp_path / "l1.results" / "cells"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, "-m", "simt_raycast.cli", "sweep", str(spec), "--in-process", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(cells.glob("*.json")) if cells.exists() else True:
+            assert proc.poll() is None, proc.stdout.read().decode()
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+        proc.stdout.close()
+    n_before = len(list(cells.glob("*.json")))
+    assert 1 <= n_before < 4  # the kill came between the first result and the last
+    for f in cells.glob("*.json"):
+        json.loads(f.read_text())  # whole files only: each was written atomically
+    s = run_sweep(load_sweep(spec), tmp_path / "l1.results", in_process=True)
+    assert (s.cached, s.computed, s.failed) == (n_before, 4 - n_before, [])
