@@ -151,8 +151,7 @@ def pixel_picture(runs, rays, metric: str = "nodes", axes=None, titles=None):
         lo, hi = 0.0, 1.0
     else:
         lo, hi = (0.0, float(finite.max())) if len(finite) else (0.0, 1.0)
-    cmap = plt.get_cmap("viridis").copy()
-    cmap.set_bad("0.85")
+    cmap = plt.get_cmap("viridis").with_extremes(bad="0.85")  # grey: pixels without a ray
     for ax, im, r, i in zip(axes, images, runs, range(len(runs))):
         shown = ax.imshow(np.ma.masked_invalid(im), cmap=cmap, vmin=lo, vmax=hi if hi > lo else lo + 1,
                           interpolation="nearest")
