@@ -1,4 +1,5 @@
-"""The notebooks run headless, top to bottom, without an error."""
+"""The study notebooks: each runs headless, top to bottom, on bumpy at a small resolution, and is shipped with
+its outputs (executed by ``notebooks/run_all.py``)."""
 
 from pathlib import Path
 
@@ -7,21 +8,52 @@ import pytest
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
-NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+HERE = Path(__file__).parent.parent / "notebooks"
+NOTEBOOKS = sorted(HERE.glob("*.ipynb"))
+
+#: What each notebook must print: the words of its answer.
+EXPECT = {
+    "variants": ("Mrays/s", "stack-lds", "singular_localStack", "bounding term", "fastest on total",
+                 "agrees with Embree"),
+    "stack_placement": ("waves/CU", "deepest stack", "16-bit", "bank-conflict", "fastest placement"),
+    "coherence": ("SIMD eff", "depth", "pixel mean", "bounce1 against primary"),
+    "treelets": ("BVH nodes", "treelet", "stack-lds"),
+    "hardware": ("wave32", "128 CUs", "bounce1 ranking", "rerun: 8 cells reused, 0 computed"),
+}
+
+
+def _text(nb) -> str:
+    return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+                   if o.get("output_type") == "stream")
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("SIMT_RAYCAST_NOTEBOOK_SCENE", "bumpy")
+    monkeypatch.setenv("SIMT_RAYCAST_NOTEBOOK_RES", "32x24")
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                                      resources={"metadata": {"path": str(path.parent)}})
     client.execute()
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert not any(o.get("output_type") == "error" for o in outputs)
-    text = "".join(o.get("text", "") for o in outputs if o.get("output_type") == "stream")
-    assert "stack-lds" in text and "Mrays/s" in text
+    text = _text(nb)
+    assert "scene bumpy" in text
+    for word in EXPECT[path.stem]:
+        assert word in text, f"{path.name} printed no {word!r}"
 
 
-def test_there_is_a_notebook():
-    assert NOTEBOOKS
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_is_a_study_shipped_with_outputs(path):
+    nb = nbformat.read(path, as_version=4)
+    first = nb.cells[0]
+    assert first.cell_type == "markdown" and first.source.startswith("# ") and "?" in first.source.splitlines()[0]
+    assert nb.cells[-1].cell_type == "markdown" and nb.cells[-1].source.startswith("## Conclusion")
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code and all(c.get("outputs") for c in code), f"{path.name} is not shipped with its outputs"
+    assert not any(o.get("output_type") == "error" for c in code for o in c.outputs)
+
+
+def test_the_five_studies_are_there():
+    assert {p.stem for p in NOTEBOOKS} == set(EXPECT)
