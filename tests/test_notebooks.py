@@ -22,6 +22,10 @@ EXPECT = {
 }
 
 
+#: Notebooks whose shipped outputs must include figures (read on a repository page without running them).
+PLOTS = ("variants", "stack_placement", "coherence")
+
+
 def _text(nb) -> str:
     return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
                    if o.get("output_type") == "stream")
@@ -53,6 +57,8 @@ def test_notebook_is_a_study_shipped_with_outputs(path):
     code = [c for c in nb.cells if c.cell_type == "code"]
     assert code and all(c.get("outputs") for c in code), f"{path.name} is not shipped with its outputs"
     assert not any(o.get("output_type") == "error" for c in code for o in c.outputs)
+    if path.stem in PLOTS:
+        assert any("image/png" in o.get("data", {}) for c in code for o in c.outputs), f"{path.name} has no figure"
 
 
 def test_the_five_studies_are_there():
