@@ -381,8 +381,10 @@ def cmd_table(args) -> int:
     metrics = None if args.metric is None else (list(METRICS) if args.metric == "all" else _split(args.metric))
     if metrics is not None:
         check_metrics(metrics)
-    with _progress(len(scenes) * len(kinds) * len(variants), "table", args.no_progress) as bar:
-        bar.unit = "run"
+    from tqdm import tqdm
+
+    with tqdm(total=len(scenes) * len(kinds) * len(variants), desc="table", unit="run", disable=args.no_progress,
+              leave=False, file=sys.stderr) as bar:
         table = measure(scenes, variants=variants, kinds=kinds, resolution=args.resolution, gpu=gpu,
                         calibration=cal, progress=bar.update, order=args.order, seed=args.seed,
                         ao_samples=args.ao_samples, stack_entries=args.stack_entries, leaf_size=args.leaf_size,
@@ -423,9 +425,16 @@ def cmd_sweep(args) -> int:
 
         p = Path(args.spec)
         out = p.with_name(p.stem + ".results")
-    summary = run_sweep(spec, out, scheduler=args.scheduler, workers=args.workers, in_process=args.in_process,
-                        dry_run=args.dry_run, progress=not args.no_progress, log=print)
-    return 0 if summary.failed == 0 else 1
+    try:
+        summary = run_sweep(spec, out, scheduler=args.scheduler, workers=args.workers, in_process=args.in_process,
+                            dry_run=args.dry_run, progress=not args.no_progress, log=print)
+    except KeyboardInterrupt:
+        print(f"simt-raycast: sweep interrupted; the results written so far are kept in {out} "
+              "(run the same command again to compute the rest)", file=sys.stderr)
+        return 130
+    for inputs, error in summary.failed:
+        print(f"simt-raycast: cell failed: {error}", file=sys.stderr)
+    return 0 if not summary.failed else 1
 
 
 def _toml_str(s: str) -> str:

@@ -442,7 +442,12 @@ def run_sweep(spec: SweepSpec, out, *, scheduler: str | None = None, workers: in
         client, cluster = _connect(scheduler, workers, in_process)
         try:
             summary.dashboard = client.dashboard_link
-            say(f"dask dashboard: {summary.dashboard}")
+            try:
+                import bokeh  # noqa: F401  (the dashboard's pages need it; the sweep does not)
+                note = ""
+            except ImportError:
+                note = " (its pages need bokeh: pip install 'bokeh>=3.1')"
+            say(f"dask dashboard: {summary.dashboard}{note}")
             by_key = {c.key: c for c in todo}
             futures = [client.submit(run_cell, c.task, key=f"sweep-cell-{c.key}", pure=False) for c in todo]
             from tqdm import tqdm
