@@ -332,7 +332,7 @@ def _add_study_parsers(sub, fmt) -> None:
     p = sub.add_parser("picture", formatter_class=fmt,
                        help="per-pixel picture of a run: nodes, triangles, SIMD efficiency of its wave, L1 misses")
     _add_scene_args(p)
-    _add_ray_args(p, order="tile8")
+    _add_ray_args(p)
     g = p.add_argument_group("traversal")
     g.add_argument("--variant", default="stack-lds",
                    help="variant, or two comma-separated variants drawn side by side on one colour scale")
