@@ -345,7 +345,7 @@ def run_cell(task: dict) -> dict:
                "simd_efficiency": row["simd_efficiency"], "lines_per_request": row["lines_per_request"],
                "l1_hit_rate": row["l1_hit_rate"], "l2_hit_rate": row["l2_hit_rate"],
                "bank_conflict_rate": row["bank_conflict_rate"], "waves_per_cu": int(row["waves_per_cu"]),
-               "bound": row["bound"], "dram_read_bytes": int(d["dram"]["read_bytes"]),
+               "bound": row["bound"], "dram_read_bytes": int(d.get("dram", {}).get("read_bytes", r.sim.memory.dram_read_bytes)),
                "embree_unexplained": int(row["embree_unexplained"]), "elapsed_s": time.perf_counter() - t0}
     metrics = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}
     return {"key": task["key"], "metrics": metrics, "worker": socket.gethostname()}

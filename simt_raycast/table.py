@@ -73,19 +73,17 @@ class Cell:
     @classmethod
     def of_run(cls, run) -> "Cell":
         """The cell of one :class:`~simt_raycast.experiment.Run` (its simulation and its Embree check)."""
-        d = run.sim.to_dict()
-        rays = int(d["rays"])
+        sim = run.sim
+        d = sim.to_dict()  # rate and bound as the study layer's stable keys; counts from the result's fields
+        rays = int(sim.n_lanes)
         rate = d["mrays_per_s"]
         seconds = rays / (rate * 1e6) if rate and rate > 0 else float("nan")
-        wi = int(d["wave_instructions"])
-        eff = d["simd_efficiency"]
-        slots = run.sim.gpu.wave_size * wi
-        return cls(rays=rays, seconds=seconds, lane_slots=slots,
-                   active_lanes=int(round(eff * slots)) if eff is not None else 0,
-                   request_instructions=int(d["memory_instructions"]), requests=int(d["requests"]),
-                   l1_accesses=int(d["l1"]["accesses"]), l1_hits=int(d["l1"]["hits"]),
-                   l2_accesses=int(d["l2"]["accesses"]), l2_hits=int(d["l2"]["hits"]),
-                   bound_seconds={d["bound"]: seconds}, embree_unexplained=int(run.check.n_unexplained))
+        m = sim.memory
+        return cls(rays=rays, seconds=seconds, lane_slots=sim.gpu.wave_size * int(sim.wave_instructions),
+                   active_lanes=int(sim.active_lanes), request_instructions=int(m.request_instructions),
+                   requests=int(m.requests), l1_accesses=int(m.l1.accesses), l1_hits=int(m.l1.hits),
+                   l2_accesses=int(m.l2.accesses), l2_hits=int(m.l2.hits), bound_seconds={d["bound"]: seconds},
+                   embree_unexplained=int(run.check.n_unexplained))
 
     def __add__(self, other: "Cell") -> "Cell":
         bound = dict(self.bound_seconds)
