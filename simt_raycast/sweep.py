@@ -394,7 +394,7 @@ def _connect(scheduler, workers, in_process):
         cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0",
                                silence_logs=logging.ERROR)
     else:
-        n = workers or os.cpu_count() or 1
+        n = (os.cpu_count() or 1) if workers is None else int(workers)
         if n < 1:
             raise SweepError(f"--workers must be at least 1, got {n}")
         # one single-threaded worker process per core (see above why one thread a process)

@@ -141,3 +141,29 @@ def test_killed_command_resumes(tmp_path):
         json.loads(f.read_text())  # whole files only: each was written atomically
     s = run_sweep(load_sweep(spec), tmp_path / "l1.results", in_process=True)
     assert (s.cached, s.computed, s.failed) == (n_before, 4 - n_before, [])
+
+
+def test_dry_run_and_errors_on_the_command_line(tmp_path, capsys):
+    from simt_raycast.cli import main
+
+    spec = tmp_path / "g.toml"
+    spec.write_text(SPEC.format(res="16x16"))
+    assert main(["sweep", str(spec), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "sweep g: 4 cells, 0 done, 4 to run" in out and out.count("to run  scene=bumpy") == 4
+    assert not (tmp_path / "g.results" / "cells").exists()
+    spec.write_text(SPEC.format(res="16x16").replace("[8192, 32768]", "[8192, 3000]"))
+    assert main(["sweep", str(spec)]) == 2
+    assert "l1.size_bytes = 3000 is invalid" in capsys.readouterr().err
+    spec.write_text(SPEC.format(res="16x16"))
+    assert main(["sweep", str(spec), "--workers", "0"]) == 2
+    assert "--workers must be at least 1" in capsys.readouterr().err
+    assert not list(tmp_path.glob("g.results/cells/*.json"))  # nothing ran
+
+
+def test_parquet_table_when_pyarrow_is_there(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    spec = parse_sweep(SPEC.format(res="16x16").split("[hardware_params]")[0], name="pq")
+    s = run_sweep(spec, tmp_path / "r", in_process=True)
+    t = pq.read_table(s.parquet)
+    assert t.num_rows == 2 and "mrays_per_s" in t.column_names
