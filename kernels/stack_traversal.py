@@ -125,8 +125,9 @@ def program(placement: str, stack_entries: int, name: str | None = None, *, entr
         treelets: the treelet schedule of ``implicit-stack-lds`` (see the module docstring).
     """
     space = PLACEMENT_SPACE[placement]
-    name = name or (f"implicit-stack-{placement}" if treelets else f"stack-{placement}")
-    res = resources.get(name)
+    kernel = f"implicit-stack-{placement}" if treelets else f"stack-{placement}"
+    name = name or kernel
+    res = resources.get(kernel)  # the compiled rendering of this kernel configuration
     instrs = [
         Instr(LOAD_RAY, "LOAD_RAY", Kind.LOAD, Space.GLOBAL, RAY_BYTES),
         Instr(FETCH_NODE, "FETCH_NODE", Kind.LOAD, Space.GLOBAL, NODE_BYTES, valu_ops=res.box_test_valu_ops),

@@ -62,8 +62,9 @@ TREELET_TEST_VALU_OPS = 2  # estimate (no probe)
 
 def program(name: str | None = None, *, treelets: bool = False) -> Program:
     """The declared program of the stackless traversal (``treelets``: the implicit schedule)."""
-    name = name or ("implicit" if treelets else "stackless")
-    res = resources.get(name)
+    kernel = "implicit" if treelets else "stackless"
+    name = name or kernel
+    res = resources.get(kernel)  # the compiled rendering of this kernel configuration
     instrs = [
         Instr(LOAD_RAY, "LOAD_RAY", Kind.LOAD, Space.GLOBAL, RAY_BYTES),
         Instr(FETCH_NODE, "FETCH_NODE", Kind.LOAD, Space.GLOBAL, NODE_BYTES, valu_ops=res.box_test_valu_ops),
