@@ -5,29 +5,65 @@ This is what the ``simt-raycast run`` command and the notebooks call::
     from simt_raycast.experiment import compare
     table = compare("bumpy", kinds=("primary", "ao", "bounce1"), resolution=(128, 96))
     print(table.text())
+
+Everything streams: each variant traces its ray set one slice of whole
+dispatch rounds at a time (``traverse.run(..., lanes=(lo, hi))``), each
+slice's events go straight into a :class:`cachemodel.simulate.Simulator` and
+its hits are checked against Embree, and the events are dropped. Peak memory
+is thus the events of one slice plus a few tens of bytes per ray (the ray set,
+Embree's hits and, unless ``keep_per_ray=False``, each run's hits and
+counters), never the trace of a whole run; :func:`memory_estimate` gives the
+figure and :func:`compare` refuses a request the machine cannot hold.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from cachemodel.hardware import FURY_X, GpuConfig
-from cachemodel.simulate import SimulationResult, _table, simulate
+from cachemodel.simulate import DEFAULT_CHUNK_LANES, SimulationResult, Simulator, _table
 from cachemodel.timing import Calibration
 
 from .catalogue import load_scene
-from .rays import RAY_KINDS, make_rays
+from .rays import DEFAULT_ORDER, DEFAULT_RESOLUTION, RAY_KINDS, Hits, make_rays
 from .reference import HitComparison, compare_hits, reference_for
 from .traverse import VARIANTS, Accel, TraversalResult, build_accel, get_variant, run
+
+#: Ray types of :func:`compare` and ``simt-raycast run`` unless asked otherwise.
+DEFAULT_KINDS = ("primary", "ao", "bounce1")
+
+# Bytes a ray costs while its set is traced, beyond the events of a slice: the
+# ray set (directions, and origins for secondary rays: 28 B; constant fields
+# are stride-0 views), Embree's hits (8 B), the previous generation kept while
+# the next is made (28 + 8 B) and Embree's and the generator's temporaries.
+# Measured peak on Sponza bounce 1 (see README, "Memory") stays below this.
+_BYTES_PER_RAY = 110
+# Bytes a ray costs in each kept run: hits (tri, t) and four int32 counters.
+_BYTES_PER_KEPT_RAY = 24
+# Bytes of a slice per lane: its events (about 100 a ray on bounce rays of the
+# shared scenes, 15 B each, held by the traversal and a second worker's copy)
+# and the simulator's per-event temporaries; measured, with a margin.
+_BYTES_PER_SLICE_LANE = 6_000
+# The interpreter, Warp, Embree's BVH and the scene: a fixed cost.
+_BASE_BYTES = 400 << 20
 
 
 @dataclass(frozen=True, eq=False)
 class Run:
-    """One variant on one ray set: its traversal, its check against Embree and its simulation."""
+    """One variant on one ray set: its traversal, its check against Embree and its simulation.
+
+    ``traversal`` holds the run's hits and per-ray counters (the whole ray set,
+    joined from its slices) with ``events=None``: the events went to the
+    simulator slice by slice. It is None when :func:`compare` ran with
+    ``keep_per_ray=False``.
+    """
 
     kind: str
     variant: str
-    traversal: TraversalResult
+    traversal: TraversalResult | None
     check: HitComparison
     sim: SimulationResult
 
@@ -72,11 +108,48 @@ class Comparison:
                 "runs": [dict(r.sim.to_dict(), rays_kind=r.kind, embree=r.check.summary()) for r in self.runs]}
 
 
-def compare(scene="bumpy", *, variants=None, kinds=("primary", "ao", "bounce1"), resolution=(128, 96),
-            order: str = "tile8", seed: int = 0, ao_samples: int = 1, stack_entries: int = 64,
+def machine_memory_bytes() -> int:
+    """Physical memory this process may use: the machine's, or a smaller cgroup limit."""
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = open(path).read().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            total = min(total, int(text))
+    return int(total)
+
+
+def memory_estimate(n_pixels: int, kinds=DEFAULT_KINDS, *, ao_samples: int = 1, n_runs: int = 1,
+                    keep_per_ray: bool = True, slice_lanes: int = DEFAULT_CHUNK_LANES) -> int:
+    """An upper estimate of the peak resident bytes of :func:`compare`.
+
+    Args:
+        n_pixels: primary rays (width x height).
+        kinds: the ray types traced.
+        ao_samples: AO rays per primary hit.
+        n_runs: runs (variants x ray types) whose per-ray results are kept.
+        keep_per_ray: whether they are kept.
+        slice_lanes: lanes traced and simulated at once.
+
+    Returns:
+        Bytes: a fixed base, the largest ray set at ``_BYTES_PER_RAY`` a ray
+        (every ray set holds at most one ray per pixel, AO sets ``ao_samples``),
+        the kept runs and one slice of events.
+    """
+    largest = int(n_pixels) * (int(ao_samples) if "ao" in kinds else 1)
+    kept = _BYTES_PER_KEPT_RAY * int(n_pixels) * max(int(ao_samples), 1) * n_runs if keep_per_ray else 0
+    slice_lanes = min(int(slice_lanes), largest)
+    return _BASE_BYTES + _BYTES_PER_RAY * largest + kept + _BYTES_PER_SLICE_LANE * slice_lanes
+
+
+def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEFAULT_RESOLUTION,
+            order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, stack_entries: int = 64,
             leaf_size: int = 1, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None,
-            chunk_lanes: int = 1 << 18, progress=None) -> Comparison:
-    """Trace and simulate every variant on every ray type of a scene.
+            chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None,
+            **params) -> Comparison:
+    """Trace and simulate every variant on every ray type of a scene, streaming.
 
     Args:
         scene: a scene name or path (see :func:`simt_raycast.catalogue.load_scene`) or a Scene.
@@ -85,29 +158,128 @@ def compare(scene="bumpy", *, variants=None, kinds=("primary", "ao", "bounce1"),
         resolution: primary ray resolution (width, height).
         order, seed, ao_samples: how rays are made (see :func:`simt_raycast.rays.make_rays`).
         stack_entries, leaf_size: traversal stack capacity and BVH leaf size.
-        gpu, calibration, chunk_lanes: the GPU model.
-        progress: called with the number of rays finished after each run.
+        gpu, calibration: the GPU model.
+        chunk_lanes: lanes traced and simulated at once (rounded to whole
+            dispatch rounds): the bound on event memory.
+        keep_per_ray: keep each run's hits and per-ray counters in ``Run.traversal``
+            (24 bytes a ray a run); False keeps only the statistics.
+        progress: called with the number of rays finished after each slice.
+        params: further parameters of the variants, passed to :func:`simt_raycast.traverse.run`.
 
     Returns:
         A :class:`Comparison`; every hit is checked against Embree (``Run.check``).
+
+    Raises:
+        ValueError: an unknown ray type or variant, a bad parameter, or a request
+            whose estimated memory (:func:`memory_estimate`) exceeds the machine's.
     """
     for k in kinds:
         if k not in RAY_KINDS:
             raise ValueError(f"unknown ray type {k!r}; choose from {', '.join(RAY_KINDS)}")
+    if int(chunk_lanes) < 1:
+        raise ValueError(f"chunk_lanes must be >= 1, got {chunk_lanes}")
     names = list(VARIANTS) if variants is None else [get_variant(v).name for v in variants]
+    w, h = resolution
+    need = memory_estimate(w * h, kinds, ao_samples=ao_samples, n_runs=len(names) * len(kinds),
+                           keep_per_ray=keep_per_ray, slice_lanes=chunk_lanes)
+    have = machine_memory_bytes()
+    if need > have:
+        raise ValueError(f"{w}x{h} rays ({', '.join(kinds)}, {ao_samples} AO samples, {len(names)} variants) "
+                         f"would need about {need / 2**30:.1f} GiB, more than this machine's "
+                         f"{have / 2**30:.1f} GiB; use a lower resolution or fewer AO samples"
+                         + (", or keep_per_ray=False" if keep_per_ray else ""))
     sc = load_scene(scene) if isinstance(scene, str) else scene
     accel = build_accel(sc, leaf_size=leaf_size)
     ref = reference_for(sc)
-    w, h = resolution
     result = Comparison(scene=sc.name, accel=accel, gpu=gpu)
     for kind in kinds:
         rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=ref)
-        ref_hits = ref.intersect(rays)
+        ref_hits = _reference_hits(ref, rays, int(chunk_lanes))
         for name in names:
-            tr = run(name, accel, rays, stack_entries=stack_entries)
-            check = compare_hits(tr.hits, ref_hits, rays, sc.triangles)
-            sim = simulate(tr.program, tr.events, gpu, calibration=calibration, chunk_lanes=chunk_lanes)
-            result.runs.append(Run(kind=kind, variant=name, traversal=tr, check=check, sim=sim))
-            if progress is not None:
-                progress(len(rays))
+            result.runs.append(_stream_run(name, kind, accel, rays, ref_hits, gpu=gpu, calibration=calibration,
+                                           chunk_lanes=int(chunk_lanes), keep_per_ray=keep_per_ray,
+                                           progress=progress, stack_entries=stack_entries, **params))
+        del rays, ref_hits
     return result
+
+
+def _reference_hits(ref, rays, step: int) -> Hits:
+    """Embree's hits of ``rays``, traced a slice at a time (its temporaries stay per slice)."""
+    n = len(rays)
+    tri = np.empty(n, np.int32)
+    t = np.empty(n, np.float32)
+    step = max(step, 1 << 16)
+    for lo in range(0, n, step):
+        hi = min(lo + step, n)
+        part = ref.intersect(rays.slice(lo, hi))
+        tri[lo:hi], t[lo:hi] = part.tri, part.t
+    return Hits(tri=tri, t=t)
+
+
+def _stream_run(name, kind, accel, rays, ref_hits, *, gpu, calibration, chunk_lanes, keep_per_ray, progress,
+                **run_params) -> Run:
+    """One variant over one ray set, a slice of whole dispatch rounds at a time."""
+    n = len(rays)
+    head = run(name, accel, rays, lanes=(0, 0), **run_params)  # the program, before any work
+    sim = Simulator(head.program, gpu, calibration=calibration)
+    lpc = sim.lanes_per_chunk
+    step = max(1, chunk_lanes // lpc) * lpc
+    tris = accel.scene.triangles
+    checks, parts = [], []
+    per_ray = {}
+    n_events = 0
+    seconds = 0.0
+    stats: dict = {}
+    for lo in range(0, n, step):
+        hi = min(lo + step, n)
+        tr = run(name, accel, rays, lanes=(lo, hi), **run_params)
+        sim.feed(tr.events)
+        n_events += tr.n_events
+        seconds += tr.seconds
+        stats = _merge_stats(stats, tr.stats)
+        checks.append(compare_hits(tr.hits, Hits(tri=ref_hits.tri[lo:hi], t=ref_hits.t[lo:hi]),
+                                   rays.slice(lo, hi), tris))
+        if keep_per_ray:
+            for key, arr in (("tri", tr.hits.tri), ("t", tr.hits.t), ("status", tr.status), ("nodes", tr.nodes),
+                             ("tris", tr.tris), ("max_stack", tr.max_stack)):
+                if key not in per_ray:
+                    per_ray[key] = np.empty(n, arr.dtype)
+                per_ray[key][lo:hi] = arr
+        del tr  # its events go back to the traversal's buffer cache
+        if progress is not None:
+            progress(hi - lo)
+    check = HitComparison.concatenate(checks) if checks else compare_hits(ref_hits, ref_hits, rays, tris)
+    traversal = None
+    if keep_per_ray:
+        if not per_ray:  # an empty ray set
+            per_ray = {"tri": head.hits.tri, "t": head.hits.t, "status": head.status, "nodes": head.nodes,
+                       "tris": head.tris, "max_stack": head.max_stack}
+        traversal = TraversalResult(
+            variant=head.variant, program=head.program, hits=Hits(tri=per_ray["tri"], t=per_ray["t"]), events=None,
+            address_map=head.address_map, status=per_ray["status"], nodes=per_ray["nodes"], tris=per_ray["tris"],
+            max_stack=per_ray["max_stack"], seconds=seconds, n_events=n_events, params=head.params, stats=stats)
+    return Run(kind=kind, variant=head.variant, traversal=traversal, check=check, sim=sim.result())
+
+
+def _merge_stats(a: dict, b: dict) -> dict:
+    """Statistics of two consecutive slices of a run joined: counts add, lists of counts add element-wise.
+
+    A family's statistics are thus expected to be counts or histograms (e.g.
+    ray-list lengths by depth), which join exactly; anything else (a string,
+    say) is kept from the first slice.
+    """
+    if not a:
+        return dict(b)
+    out = dict(a)
+    for k, v in b.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = _merge_stats(out[k], v)
+        elif isinstance(v, (int, float)) and isinstance(out[k], (int, float)) and not isinstance(v, bool):
+            out[k] = out[k] + v
+        elif isinstance(v, list) and isinstance(out[k], list) and all(
+                isinstance(x, (int, float)) for x in v + out[k]):
+            m = max(len(v), len(out[k]))
+            out[k] = [(out[k][i] if i < len(out[k]) else 0) + (v[i] if i < len(v) else 0) for i in range(m)]
+    return out

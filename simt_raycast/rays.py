@@ -55,6 +55,31 @@ SURFACE_EPSILON_REL = 1e-5
 # leaves errors of a few 1e-8; anything past 1e-5 is a caller's bug.
 _UNIT_TOL = 1e-5
 
+#: Rays generated at once: per-ray float64 temporaries are bounded by this many
+#: rays, not by the ray set (a 4096x4096 set would otherwise need ~3 GB of them).
+GEN_CHUNK = 1 << 18
+
+#: Defaults shared by the command line and :func:`simt_raycast.experiment.compare`.
+DEFAULT_RESOLUTION = (256, 192)
+DEFAULT_ORDER = "tile8"
+
+
+def _constant(value, n: int, shape_tail=()) -> np.ndarray:
+    """A read-only (n, *shape_tail) float32 array of one repeated value, using no memory per ray.
+
+    Ray sets store per-ray fields that are the same for every ray (primary
+    origins, tmin, tmax) this way, so a large set costs only its varying fields.
+    """
+    one = np.asarray(value, dtype=np.float32).reshape(shape_tail)
+    return np.broadcast_to(one, (n, *shape_tail))
+
+
+def _keep(a: np.ndarray) -> np.ndarray:
+    """``a`` as a ray set stores it: contiguous, unless it is a stride-0 (constant) view."""
+    if a.ndim and 0 in a.strides:
+        return a
+    return np.ascontiguousarray(a)
+
 
 def _kind_ok(kind) -> bool:
     return isinstance(kind, str) and kind in RAY_KINDS
@@ -118,7 +143,7 @@ class RaySet:
             if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail:
                 want = "(n, " + ", ".join(map(str, shape_tail)) + ")" if shape_tail else "(n,)"
                 raise ValueError(f"RaySet.{name} must have shape {want}, got {a.shape}")
-            a = np.ascontiguousarray(a)
+            a = _keep(a)
             object.__setattr__(self, name, a)
             return a
 
@@ -131,38 +156,24 @@ class RaySet:
         for name, a in (("directions", d), ("tmin", tmin), ("tmax", tmax), ("pixel", pixel)):
             if a.shape[0] != n:
                 raise ValueError(f"RaySet.{name} has {a.shape[0]} rays, origins has {n}")
-        bad = ~(np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1))
-        if bad.any():
-            raise ValueError(
-                f"{int(bad.sum())} rays have a non-finite origin or direction "
-                f"(first at index {int(np.flatnonzero(bad)[0])})"
-            )
-        length = np.sqrt(np.einsum("ij,ij->i", d.astype(np.float64), d.astype(np.float64)))
-        bad = np.abs(length - 1.0) > _UNIT_TOL
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                f"{int(bad.sum())} ray directions are not unit length "
-                f"(first at index {i}, length {length[i]:.9g})"
-            )
-        bad = ~(np.isfinite(tmin) & (tmin >= 0))
-        if bad.any():
-            raise ValueError(
-                f"{int(bad.sum())} rays have tmin negative or not finite "
-                f"(first at index {int(np.flatnonzero(bad)[0])})"
-            )
-        bad = ~(tmin <= tmax)  # also catches NaN tmax
-        if bad.any():
-            raise ValueError(
-                f"{int(bad.sum())} rays have tmax < tmin or NaN tmax "
-                f"(first at index {int(np.flatnonzero(bad)[0])})"
-            )
-        bad = (pixel < 0) | (pixel >= width * height)
-        if bad.any():
-            raise ValueError(
-                f"{int(bad.sum())} rays have a pixel index outside [0, {width * height}) "
-                f"(first at index {int(np.flatnonzero(bad)[0])})"
-            )
+        # checked in chunks: float64 temporaries of a whole large set would cost ~50 B a ray
+        _check_chunks(n, lambda lo, hi: ~(np.isfinite(o[lo:hi]).all(axis=1) & np.isfinite(d[lo:hi]).all(axis=1)),
+                      "rays have a non-finite origin or direction")
+        _check_chunks(n, lambda lo, hi: np.abs(_length(d[lo:hi]) - 1.0) > _UNIT_TOL,
+                      "ray directions are not unit length", detail=lambda i: f", length {_length(d[i:i + 1])[0]:.9g}")
+        _check_chunks(n, lambda lo, hi: ~(np.isfinite(tmin[lo:hi]) & (tmin[lo:hi] >= 0)),
+                      "rays have tmin negative or not finite")
+        _check_chunks(n, lambda lo, hi: ~(tmin[lo:hi] <= tmax[lo:hi]),  # also catches NaN tmax
+                      "rays have tmax < tmin or NaN tmax")
+        _check_chunks(n, lambda lo, hi: (pixel[lo:hi] < 0) | (pixel[lo:hi] >= width * height),
+                      f"rays have a pixel index outside [0, {width * height})")
+
+    def slice(self, lo: int, hi: int) -> "RaySet":
+        """Rays ``lo <= i < hi`` as a ray set of their own (views, no copy); same metadata."""
+        if not 0 <= lo <= hi <= self.n:
+            raise ValueError(f"ray range {lo}:{hi} is outside 0:{self.n}")
+        return dataclasses.replace(self, origins=self.origins[lo:hi], directions=self.directions[lo:hi],
+                                   tmin=self.tmin[lo:hi], tmax=self.tmax[lo:hi], pixel=self.pixel[lo:hi])
 
     @property
     def n(self) -> int:
@@ -228,6 +239,24 @@ class Hits:
         return int(np.count_nonzero(self.tri >= 0))
 
 
+def _length(d: np.ndarray) -> np.ndarray:
+    d64 = d.astype(np.float64)
+    return np.sqrt(np.einsum("ij,ij->i", d64, d64))
+
+
+def _check_chunks(n: int, test, phrase: str, *, detail=None) -> None:
+    """Raise ValueError with the count and first index of rays where ``test(lo, hi)`` holds, chunk by chunk."""
+    count, first = 0, -1
+    for lo in range(0, n, GEN_CHUNK):
+        bad = test(lo, min(lo + GEN_CHUNK, n))
+        c = int(np.count_nonzero(bad))
+        if c and first < 0:
+            first = lo + int(np.argmax(bad))
+        count += c
+    if count:
+        raise ValueError(f"{count} {phrase} (first at index {first}{detail(first) if detail else ''})")
+
+
 def _check_size(width, height) -> tuple[int, int]:
     for name, v in (("width", width), ("height", height)):
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Integral) or v <= 0:
@@ -283,15 +312,24 @@ def pixel_order(width: int, height: int, order: str = "scanline") -> np.ndarray:
         return np.arange(n, dtype=np.int32)
     if max(width, height) > 65536:
         raise ValueError(f"order {order!r} supports at most 65536 pixels a side, got {width}x{height}")
-    idx = np.arange(n, dtype=np.int64)
-    y, x = np.divmod(idx, width)
+    out = np.empty(n, dtype=np.int32)
     if order == "tile8":
-        tiles_x = -(-width // 8)
-        key = (((y >> 3) * tiles_x + (x >> 3)) << 6) | ((y & 7) << 3) | (x & 7)
-    else:
-        key = (_part1by1(y).astype(np.uint64) << np.uint64(1)) | _part1by1(x).astype(np.uint64)
+        # tile rows are independent: order each band of 8 pixel rows on its own
+        # (temporaries of one band, not of the image)
+        for y0 in range(0, height, 8):
+            rows = min(8, height - y0)
+            idx = np.arange(y0 * width, (y0 + rows) * width, dtype=np.int64)
+            y, x = np.divmod(idx, width)
+            key = ((x >> 3) << 6) | ((y & 7) << 3) | (x & 7)
+            out[y0 * width:(y0 + rows) * width] = idx[np.argsort(key, kind="stable")]
+        return out
+    key = np.empty(n, dtype=np.uint64)
+    for lo in range(0, n, GEN_CHUNK):
+        y, x = np.divmod(np.arange(lo, min(lo + GEN_CHUNK, n), dtype=np.int64), width)
+        key[lo:lo + len(y)] = (_part1by1(y).astype(np.uint64) << np.uint64(1)) | _part1by1(x).astype(np.uint64)
     # Keys are unique, so the sort order is unambiguous.
-    return np.argsort(key, kind="stable").astype(np.int32)
+    out[:] = np.argsort(key, kind="stable")
+    return out
 
 
 def primary_rays(camera: Camera, width: int, height: int, order: str = "scanline") -> RaySet:
@@ -317,20 +355,22 @@ def primary_rays(camera: Camera, width: int, height: int, order: str = "scanline
     forward, right, up = camera.basis()
     half_h = math.tan(math.radians(camera.fov_deg) / 2.0)
     half_w = half_h * width / height
-    y, x = np.divmod(pixel.astype(np.int64), width)
-    sx = ((x + 0.5) * (2.0 / width) - 1.0) * half_w
-    sy = (1.0 - (y + 0.5) * (2.0 / height)) * half_h
-    d = forward[None, :] + sx[:, None] * right[None, :] + sy[:, None] * up[None, :]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
     n = pixel.shape[0]
-    origins = np.empty((n, 3), dtype=np.float32)
-    origins[:] = np.asarray(camera.eye, dtype=np.float32)
+    directions = np.empty((n, 3), dtype=np.float32)
+    for lo in range(0, n, GEN_CHUNK):  # per-ray arithmetic: chunks give the same bits as one pass
+        hi = min(lo + GEN_CHUNK, n)
+        y, x = np.divmod(pixel[lo:hi].astype(np.int64), width)
+        sx = ((x + 0.5) * (2.0 / width) - 1.0) * half_w
+        sy = (1.0 - (y + 0.5) * (2.0 / height)) * half_h
+        d = forward[None, :] + sx[:, None] * right[None, :] + sy[:, None] * up[None, :]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        directions[lo:hi] = d
     return RaySet(
         kind="primary",
-        origins=origins,
-        directions=d.astype(np.float32),
-        tmin=np.zeros(n, dtype=np.float32),
-        tmax=np.full(n, np.inf, dtype=np.float32),
+        origins=_constant(camera.eye, n, (3,)),
+        directions=directions,
+        tmin=_constant(0.0, n),
+        tmax=_constant(np.inf, n),
         any_hit=False,
         pixel=pixel,
         width=width,
@@ -341,8 +381,8 @@ def primary_rays(camera: Camera, width: int, height: int, order: str = "scanline
     )
 
 
-def _surface_frames(scene: Scene, rays: RaySet, hits: Hits):
-    """Offset origins and facing unit normals (float64) of the rays that hit."""
+def _hit_rays(scene: Scene, rays: RaySet, hits: Hits) -> np.ndarray:
+    """Indices of the rays that hit, after checking the arguments."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
     if not isinstance(rays, RaySet) or not isinstance(hits, Hits):
@@ -351,9 +391,14 @@ def _surface_frames(scene: Scene, rays: RaySet, hits: Hits):
         raise ValueError(f"hits has {hits.n} entries for {rays.n} rays")
     if hits.tri.max(initial=-1) >= scene.n_triangles:
         raise ValueError(f"hits name triangle ids beyond the scene's {scene.n_triangles} triangles")
-    if scene.degenerate[hits.tri[hits.tri >= 0]].any():
-        raise ValueError("hits name a degenerate (zero-area) triangle, which has no normal")
     hit = np.flatnonzero(hits.tri >= 0)
+    if scene.degenerate[hits.tri[hit]].any():
+        raise ValueError("hits name a degenerate (zero-area) triangle, which has no normal")
+    return hit
+
+
+def _surface_frames(scene: Scene, rays: RaySet, hits: Hits, hit: np.ndarray):
+    """Offset origins and facing unit normals (float64) of the rays ``hit`` (indices of rays that hit)."""
     tri = scene.triangles[hits.tri[hit]].astype(np.float64)
     o = rays.origins[hit].astype(np.float64)
     d = rays.directions[hit].astype(np.float64)
@@ -367,7 +412,28 @@ def _surface_frames(scene: Scene, rays: RaySet, hits: Hits):
     # Snap the hit point onto the triangle's plane (float64) before offsetting.
     p -= np.einsum("ij,ij->i", p - tri[:, 0], normal)[:, None] * normal
     p += (SURFACE_EPSILON_REL * scene.diagonal) * normal
-    return hit, p, normal
+    return p, normal
+
+
+def _secondary(scene: Scene, rays: RaySet, hits: Hits, k: int, rng: np.random.Generator):
+    """Float32 origins and cosine directions of ``k`` rays per hit, made a chunk of hits at a time.
+
+    Every step is per ray and the generator is drawn in ray order, so the
+    chunks give exactly the rays of one pass over the whole set.
+    """
+    hit = _hit_rays(scene, rays, hits)
+    n = hit.size * k
+    origins = np.empty((n, 3), dtype=np.float32)
+    directions = np.empty((n, 3), dtype=np.float32)
+    step = max(1, GEN_CHUNK // k)
+    for lo in range(0, hit.size, step):
+        hi = min(lo + step, hit.size)
+        p, normal = _surface_frames(scene, rays, hits, hit[lo:hi])
+        if k > 1:
+            p, normal = np.repeat(p, k, axis=0), np.repeat(normal, k, axis=0)
+        origins[lo * k:hi * k] = p
+        directions[lo * k:hi * k] = _cosine_directions(normal, rng)
+    return hit, origins, directions
 
 
 def _cosine_directions(normal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -420,9 +486,8 @@ def ao_rays(scene: Scene, rays: RaySet, hits: Hits, n_per_hit: int, length: floa
     if not math.isfinite(length) or length <= 0.0:
         raise ValueError(f"AO length must be finite and > 0, got {length!r}")
     rng = _rng(seed, "ao")
-    hit, p, normal = _surface_frames(scene, rays, hits)
     k = int(n_per_hit)
-    directions = _cosine_directions(np.repeat(normal, k, axis=0), rng)
+    hit, origins, directions = _secondary(scene, rays, hits, k, rng)
     n = directions.shape[0]
     params = dict(rays.params)
     params.update(
@@ -432,10 +497,10 @@ def ao_rays(scene: Scene, rays: RaySet, hits: Hits, n_per_hit: int, length: floa
     )
     return RaySet(
         kind="ao",
-        origins=np.repeat(p, k, axis=0).astype(np.float32),
+        origins=origins,
         directions=directions,
-        tmin=np.zeros(n, dtype=np.float32),
-        tmax=np.full(n, length, dtype=np.float32),
+        tmin=_constant(0.0, n),
+        tmax=_constant(length, n),
         any_hit=True,
         pixel=np.repeat(rays.pixel[hit], k),
         width=rays.width,
@@ -466,8 +531,7 @@ def bounce_rays(scene: Scene, rays: RaySet, hits: Hits, seed: int, depth: int) -
     if isinstance(depth, bool) or not isinstance(depth, numbers.Integral) or not _kind_ok(kind) or depth < 1:
         raise ValueError(f"depth must be 1, 2 or 3, got {depth!r}")
     rng = _rng(seed, kind)
-    hit, p, normal = _surface_frames(scene, rays, hits)
-    directions = _cosine_directions(normal, rng)
+    hit, origins, directions = _secondary(scene, rays, hits, 1, rng)
     n = directions.shape[0]
     params = dict(rays.params)
     params.update(
@@ -476,10 +540,10 @@ def bounce_rays(scene: Scene, rays: RaySet, hits: Hits, seed: int, depth: int) -
     )
     return RaySet(
         kind=kind,
-        origins=p.astype(np.float32),
+        origins=origins,
         directions=directions,
-        tmin=np.zeros(n, dtype=np.float32),
-        tmax=np.full(n, np.inf, dtype=np.float32),
+        tmin=_constant(0.0, n),
+        tmax=_constant(np.inf, n),
         any_hit=False,
         pixel=rays.pixel[hit],
         width=rays.width,

@@ -49,6 +49,8 @@ __all__ = ["EmbreeReference", "HitComparison", "compare_hits", "reference_for"]
 
 # Below this many rays per thread, thread start-up costs more than it saves.
 _MIN_RAYS_PER_THREAD = 32768
+# Rays per query: bounds the per-ray temporaries of a large set (see intersect).
+_INTERSECT_CHUNK = 1 << 20
 
 
 def _as_triangles(scene_or_triangles) -> np.ndarray:
@@ -110,8 +112,10 @@ class EmbreeReference:
 
         def one(s: slice):
             # run() writes distances into the dists array: give it a copy.
+            # contiguous copies: ray sets keep constant fields as stride-0 views
             return self._scene.run(
-                origins[s], directions[s], dists=tfar[s].copy(), query=query, output=output
+                np.ascontiguousarray(origins[s]), np.ascontiguousarray(directions[s]),
+                dists=np.array(tfar[s], dtype=np.float32), query=query, output=output
             )
 
         if len(chunks) == 1:
@@ -130,7 +134,7 @@ class EmbreeReference:
     def _shifted(rays: RaySet):
         """Origins and tfar with tmin folded into the origin (see the module docstring)."""
         origins, tmin = rays.origins, rays.tmin
-        tfar = rays.tmax.copy()
+        tfar = np.array(rays.tmax, dtype=np.float32)
         shift = tmin > 0
         if shift.any():
             origins = origins.copy()
@@ -164,6 +168,22 @@ class EmbreeReference:
         """
         if not isinstance(rays, RaySet):
             raise ValueError(f"rays must be a RaySet, got {type(rays).__name__}")
+        n = rays.n
+        if n <= _INTERSECT_CHUNK:
+            return self._intersect(rays)
+        # a slice at a time: the temporaries of a query cost ~40 B a ray
+        tri = np.empty(n, np.int32)
+        t = np.empty(n, np.float32)
+        inconsistent = 0
+        for lo in range(0, n, _INTERSECT_CHUNK):
+            hi = min(lo + _INTERSECT_CHUNK, n)
+            part = self._intersect(rays.slice(lo, hi))
+            tri[lo:hi], t[lo:hi] = part.tri, part.t
+            inconsistent += self.last_inconsistent
+        self.last_inconsistent = inconsistent
+        return Hits(tri=tri, t=t)
+
+    def _intersect(self, rays: RaySet) -> Hits:
         n = rays.n
         if n == 0:
             return Hits(tri=np.zeros(0, np.int32), t=np.zeros(0, np.float32))
@@ -266,6 +286,29 @@ class HitComparison:
     def ok(self) -> bool:
         """True when every ray agrees or is a tie."""
         return self.n_unexplained == 0
+
+    @staticmethod
+    def concatenate(parts: list["HitComparison"]) -> "HitComparison":
+        """Join the comparisons of consecutive ray ranges (part k's rays follow part k-1's).
+
+        Indices are shifted to the joined set, so a set checked slice by slice
+        gives exactly the comparison of one check of the whole set.
+        """
+        if not parts:
+            raise ValueError("HitComparison.concatenate needs at least one part")
+        if len({p.any_hit for p in parts}) != 1:
+            raise ValueError("HitComparison.concatenate: parts mix any-hit and closest-hit rays")
+        base = np.cumsum([0] + [p.n for p in parts[:-1]])
+
+        def idx(name):
+            return np.concatenate([getattr(p, name) + int(b) for p, b in zip(parts, base)]).astype(np.int64)
+
+        total = {k: sum(getattr(p, k) for p in parts)
+                 for k in ("n", "agree", "ties", "tri_mismatch", "t_mismatch", "miss_vs_hit")}
+        return HitComparison(any_hit=parts[0].any_hit, **total, tie_indices=idx("tie_indices"),
+                             tri_mismatch_indices=idx("tri_mismatch_indices"),
+                             t_mismatch_indices=idx("t_mismatch_indices"),
+                             miss_vs_hit_indices=idx("miss_vs_hit_indices"))
 
     def summary(self) -> dict:
         """The counts as a plain dict (for reports and trace metadata)."""
