@@ -20,12 +20,13 @@ from .program import If, Instr, Kind, Loop, Op, Program, Seq, Space
 from .replay import ReplayError, ReplayResult, replay
 from .simulate import SimulationResult, Simulator, simulate, simulate_trace
 from .timing import Calibration, TimingEstimate, load_calibration
-from .trace import Events, Trace, TraceFormatError, read_meta, read_trace, write_trace
+from .trace import (Events, Trace, TraceFormatError, TraceReader, TraceWriter, open_trace, read_meta, read_trace,
+                    validate_events, write_trace)
 
 __all__ = [
     "CacheConfig", "CacheResult", "CacheState", "CacheStats", "Calibration", "DramConfig", "Events", "FURY_X",
     "GpuConfig", "If", "Instr", "Kind", "LdsConfig", "Loop", "NO_LINE", "Op", "PRESETS", "Program", "RX_480",
     "ReplayError", "ReplayResult", "Seq", "SimulationResult", "Simulator", "Space", "TimingEstimate", "Trace",
-    "TraceFormatError", "load_calibration", "load_hardware", "next_level_requests", "read_meta", "read_trace",
-    "replay", "simulate", "simulate_cache", "simulate_trace", "write_trace",
+    "TraceFormatError", "TraceReader", "TraceWriter", "load_calibration", "load_hardware", "next_level_requests", "open_trace", "read_meta", "read_trace",
+    "replay", "simulate", "simulate_cache", "simulate_trace", "validate_events", "write_trace",
 ]

@@ -9,17 +9,43 @@ print one line on stderr and exit with status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 import time
+from pathlib import Path
 
 from cachemodel.trace import TraceFormatError
 
 RAY_KINDS = ("primary", "ao", "bounce1", "bounce2", "bounce3")
 ORDERS = ("scanline", "tile8", "morton")
+from .rays import DEFAULT_ORDER
+from .rays import DEFAULT_RESOLUTION as _RESOLUTION
+
+# The API's defaults, written as on the command line.
+DEFAULT_RESOLUTION = f"{_RESOLUTION[0]}x{_RESOLUTION[1]}"
+DEFAULT_CHUNK_LANES = 1 << 16  # simt_raycast.experiment.DEFAULT_CHUNK_LANES (not imported: it loads Warp)
 
 
 class CliError(Exception):
     """A user error: reported as one line, exit status 2."""
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults in the help as a user types them; none shown where there is none (None, a flag)."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "default" in h or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return h
+        return h + " (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (the usage is in --help)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _resolution(text: str) -> tuple[int, int]:
@@ -28,18 +54,68 @@ def _resolution(text: str) -> tuple[int, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"resolution must look like 256x192, got {text!r}") from None
     if w < 1 or h < 1 or w * h > 16_777_216:
-        raise argparse.ArgumentTypeError(f"resolution {w}x{h} is outside 1x1 .. 16 M pixels")
+        raise argparse.ArgumentTypeError(f"resolution {w}x{h} is outside 1x1 .. 16 M pixels (4096x4096)")
     return w, h
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be at least {lo}, got {v}")
+        return v
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return v
+
+
+def check_output_path(path, option: str) -> Path:
+    """Refuse, before any work, an output path that cannot be written; returns it as a Path.
+
+    Raises:
+        CliError: the path is a directory, lies under a regular file, or its
+            folder cannot be written (checked by creating and removing a file).
+    """
+    import tempfile
+
+    p = Path(path)
+    if p.is_dir():
+        raise CliError(f"{option} {p}: is a directory; give a file name")
+    if p.exists() and not p.is_file():
+        raise CliError(f"{option} {p}: exists and is not a regular file")
+    folder = p.parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise CliError(f"{option} {p}: {folder} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".simt-raycast-probe.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise CliError(f"{option} {p}: cannot write in {folder} ({exc.strerror or exc})") from None
+    return p
 
 
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scene and BVH")
     g.add_argument("--scene", default="bumpy",
                    help="built-in scene, catalogued scene name (see 'simt-raycast scenes') or mesh file path")
-    g.add_argument("--leaf-size", type=int, default=1, help="maximum triangles per BVH leaf")
+    g.add_argument("--leaf-size", type=_int_at_least(1), default=1, help="maximum triangles per BVH leaf")
 
 
-def _add_ray_args(p: argparse.ArgumentParser, *, several: bool = False, order: str = "scanline",
+def _add_ray_args(p: argparse.ArgumentParser, *, several: bool = False,
                   resolution_help: str = "primary ray resolution WxH") -> None:
     g = p.add_argument_group("rays")
     if several:
@@ -47,10 +123,10 @@ def _add_ray_args(p: argparse.ArgumentParser, *, several: bool = False, order: s
                        help=f"comma-separated ray types from {', '.join(RAY_KINDS)}")
     else:
         g.add_argument("--rays", choices=RAY_KINDS, default="primary", help="ray type")
-    g.add_argument("--resolution", type=_resolution, default=(256, 192), help=resolution_help)
-    g.add_argument("--order", choices=ORDERS, default=order, help="dispatch order of primary rays")
-    g.add_argument("--seed", type=int, default=0, help="seed of AO and bounce sampling")
-    g.add_argument("--ao-samples", type=int, default=1, help="AO rays per primary hit")
+    g.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, help=resolution_help)
+    g.add_argument("--order", choices=ORDERS, default=DEFAULT_ORDER, help="dispatch order of primary rays")
+    g.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of AO and bounce sampling")
+    g.add_argument("--ao-samples", type=_int_at_least(1), default=1, help="AO rays per primary hit")
 
 
 def _add_variant_args(p: argparse.ArgumentParser) -> None:
@@ -59,14 +135,14 @@ def _add_variant_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("traversal")
     g.add_argument("--variant", default="stack-lds",
                    help=f"traversal variant: {', '.join(VARIANTS)} (or a Fury X measurement name)")
-    g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
+    g.add_argument("--stack-entries", type=_int_at_least(1), default=64, help="traversal stack capacity per lane")
     g.add_argument("--lds-layout", choices=("interleaved", "contiguous"), default="interleaved",
                    help="LDS stack layout: entry i of all lanes together, or each lane's entries together")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    fmt = argparse.ArgumentDefaultsHelpFormatter
-    parser = argparse.ArgumentParser(prog="simt-raycast", formatter_class=fmt,
+    fmt = _HelpFormatter
+    parser = _Parser(prog="simt-raycast", formatter_class=fmt,
                                      description="Simulate GPU SIMT memory behaviour of BVH ray casting.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -82,6 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="trace file to write (.npz)")
     g.add_argument("--compress", action="store_true", help="deflate the trace file")
     g.add_argument("--no-check", action="store_true", help="skip checking every hit against Embree")
+    g.add_argument("--chunk-lanes", type=_int_at_least(1), default=DEFAULT_CHUNK_LANES,
+                   help="lanes traced at once and per chunk of the file (bounds memory)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_trace_dump)
 
@@ -97,11 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", formatter_class=fmt,
                        help="the main job: trace every variant over several ray types and compare them")
     _add_scene_args(p)
-    _add_ray_args(p, several=True, order="tile8",
+    _add_ray_args(p, several=True,
                   resolution_help="primary ray resolution WxH (a 64-CU GPU needs about 512x384 to be full)")
     g = p.add_argument_group("traversal")
     g.add_argument("--variants", default="all", help="comma-separated variants, or 'all'")
-    g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
+    g.add_argument("--stack-entries", type=_int_at_least(1), default=64, help="traversal stack capacity per lane")
     _add_hw_args(p)
     g = p.add_argument_group("output")
     g.add_argument("--json", metavar="OUT", help="also write every run's statistics as JSON")
@@ -111,9 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", formatter_class=fmt,
                        help="fit the timing model's latency scale to the Fury X measurement")
     p.add_argument("--scene", default="sponza", help="scene of the measurement")
-    p.add_argument("--resolution", type=_resolution, default=(1024, 768), help="primary ray resolution WxH")
+    p.add_argument("--resolution", type=_resolution, default="1024x768",
+                   help="primary ray resolution WxH (scanline order, as fitted)")
     p.add_argument("--variant", default="stack-lds", help="variant of the measurement")
-    p.add_argument("--measured", type=float, default=53.8, help="measured Mrays/s")
+    p.add_argument("--measured", type=_positive_float, default=53.8, help="measured Mrays/s (finite, > 0)")
     p.add_argument("--source", default="AMD Radeon R9 Fury X, singular_localStack kernel, primary rays of "
                    "Sponza (66,454 triangles): 53.8 Mrays/s (the measurement of the project design)",
                    help="provenance of the measurement")
@@ -128,20 +207,41 @@ def _add_hw_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("GPU model")
     g.add_argument("--hw", default="fury-x", help="hardware preset (fury-x, rx-480) or a TOML file")
     g.add_argument("--calibration", metavar="FILE", help="timing calibration TOML (default: the shipped fit)")
-    g.add_argument("--chunk-lanes", type=int, default=1 << 18, help="lanes simulated at once (bounds memory)")
+    g.add_argument("--chunk-lanes", type=_int_at_least(1), default=DEFAULT_CHUNK_LANES,
+                   help="lanes traced and simulated at once, rounded to whole dispatch rounds (bounds memory)")
 
 
 def main(argv=None) -> int:
-    """Run the command line; returns the exit status."""
+    """Run the command line; returns the exit status.
+
+    Every error a user can cause ends in one line on stderr and status 2:
+    bad arguments, scenes, trace files, hardware and calibration files,
+    unwritable outputs (checked before the work), a lack of memory (refused up
+    front with the figure where it can be known, else caught here).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     from .traverse import StackOverflowError
 
+    def fail(text: str) -> int:
+        print(f"simt-raycast: error: {text}", file=sys.stderr)
+        return 2
+
     try:
         return args.func(args)
-    except (CliError, TraceFormatError, ValueError, FileNotFoundError, StackOverflowError) as exc:
-        print(f"simt-raycast: error: {exc}", file=sys.stderr)
-        return 2
+    except (CliError, TraceFormatError, ValueError, StackOverflowError) as exc:
+        return fail(str(exc))
+    except OSError as exc:
+        where = exc.filename if exc.filename is not None else ""
+        if exc.filename2 is not None:
+            where = f"{where} -> {exc.filename2}"
+        return fail(f"{where}: {exc.strerror}" if where and exc.strerror else str(exc) or type(exc).__name__)
+    except MemoryError as exc:
+        return fail(f"out of memory{(': ' + str(exc)) if str(exc) else ''}; use a lower resolution, fewer AO "
+                    "samples or a smaller --chunk-lanes")
+    except KeyboardInterrupt:
+        print("simt-raycast: interrupted", file=sys.stderr)
+        return 130
 
 
 def cmd_scenes(args) -> int:
@@ -167,25 +267,32 @@ def cmd_trace_dump(args) -> int:
     import numpy as np
 
     from .catalogue import load_scene
+    from .experiment import _reference_hits, machine_memory_bytes, memory_estimate
     from .rays import make_rays
-    from .reference import EmbreeReference, compare_hits
-    from .tracefile import save_trace
-    from .traverse import build_accel, get_variant, run
+    from .reference import reference_for
+    from .tracefile import dump_trace
+    from .traverse import build_accel, get_variant
 
+    out = check_output_path(args.out, "--out")
     get_variant(args.variant)
+    w, h = args.resolution
+    need = memory_estimate(w * h, (args.rays,), ao_samples=args.ao_samples, slice_lanes=args.chunk_lanes)
+    if need > machine_memory_bytes():
+        raise CliError(f"{w}x{h} {args.rays} rays ({args.ao_samples} AO samples) would need about "
+                       f"{need / 2**30:.1f} GiB, more than this machine's {machine_memory_bytes() / 2**30:.1f} GiB")
     scene = load_scene(args.scene)
     t0 = time.perf_counter()
     accel = build_accel(scene, leaf_size=args.leaf_size)
     t_build = time.perf_counter() - t0
-    ref = EmbreeReference(scene)
-    w, h = args.resolution
+    ref = reference_for(scene)
     rays = make_rays(scene, args.rays, w, h, order=args.order, seed=args.seed, ao_samples=args.ao_samples,
                      reference=ref)
+    ref_hits = None if args.no_check else _reference_hits(ref, rays, args.chunk_lanes)
     with _progress(len(rays), f"{args.variant} {args.rays}", args.no_progress) as bar:
-        res = run(args.variant, accel, rays, stack_entries=args.stack_entries, lds_layout=args.lds_layout,
-                  progress=bar.update)
-    path = save_trace(args.out, res, accel, rays, compress=args.compress)
-
+        dump = dump_trace(out, args.variant, accel, rays, compress=args.compress, chunk_lanes=args.chunk_lanes,
+                          reference=ref_hits, progress=bar.update, stack_entries=args.stack_entries,
+                          lds_layout=args.lds_layout)
+    res = dump.traversal
     hits = int(np.count_nonzero(res.hits.tri >= 0))
     n = len(rays)
     print(f"scene        {scene.name}: {scene.n_triangles:,} triangles ({scene.n_degenerate:,} degenerate)")
@@ -194,16 +301,16 @@ def cmd_trace_dump(args) -> int:
     print(f"rays         {n:,} {rays.kind} ({'any hit' if rays.any_hit else 'closest hit'}, {args.order} order)")
     print(f"hits         {hits:,} ({hits / max(n, 1):.1%})")
     print(f"variant      {res.variant}: {res.seconds:.2f} s traced, {n / max(res.seconds, 1e-9) / 1e6:.2f} Mrays/s")
-    print(f"events       {len(res.events):,} ({len(res.events) / max(n, 1):.1f} per ray, "
-          f"{res.events.nbytes / 2**20:.1f} MiB)")
-    print("per ray      " + "  ".join(f"{k} {v:.2f}" for k, v in res.events_per_ray_by_pc().items()))
+    print(f"events       {res.n_events:,} ({res.n_events / max(n, 1):.1f} per ray, "
+          f"{res.n_events * 15 / 2**20:.1f} MiB)")
+    print("per ray      " + "  ".join(f"{k} {v:.2f}" for k, v in dump.events_per_ray_by_pc().items()))
     print(f"stack        max depth {int(res.max_stack.max(initial=0))} of {args.stack_entries} entries")
-    if not args.no_check:
-        cmp = compare_hits(res.hits, ref.intersect(rays), rays, scene.triangles)
+    if dump.check is not None:
+        cmp = dump.check
         print(f"embree       {cmp.agree:,} of {cmp.n:,} agree" +
               (f", {cmp.ties} ties on shared edges" if cmp.ties else "") +
-              (f", {cmp.n - cmp.agree - cmp.ties} DISAGREE" if cmp.n - cmp.agree - cmp.ties else ""))
-    print(f"written      {path}")
+              (f", {cmp.n_unexplained} DISAGREE" if cmp.n_unexplained else ""))
+    print(f"written      {out}")
     return 0
 
 
@@ -211,28 +318,67 @@ def _gpu_and_calibration(args):
     from cachemodel.hardware import load_hardware
     from cachemodel.timing import load_calibration
 
+    if args.calibration is not None:
+        _check_calibration_file(args.calibration)
     return load_hardware(args.hw), load_calibration(args.calibration)
 
 
-def cmd_simulate(args) -> int:
-    from cachemodel.simulate import simulate, write_json
-    from cachemodel.trace import read_trace
+def _check_calibration_file(path) -> None:
+    """Refuse a calibration file whose keys have the wrong type, naming the key (before any work)."""
+    import dataclasses
+    import tomllib
 
+    from cachemodel.timing import Calibration
+
+    p = Path(path)
+    if p.is_dir():
+        raise CliError(f"--calibration {p}: is a directory, not a TOML file")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise CliError(f"calibration file {p}: invalid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise CliError(f"calibration file {p}: not UTF-8 text") from None
+    for f in dataclasses.fields(Calibration):
+        if f.name not in data:
+            continue
+        v = data[f.name]
+        if isinstance(f.default, (int, float)) and not isinstance(f.default, bool):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise CliError(f"calibration file {p}: key {f.name!r} must be a number, got {v!r}")
+            if not math.isfinite(v):
+                raise CliError(f"calibration file {p}: key {f.name!r} must be finite, got {v!r}")
+        elif isinstance(f.default, str) and not isinstance(v, str):
+            raise CliError(f"calibration file {p}: key {f.name!r} must be a string, got {v!r}")
+
+
+def cmd_simulate(args) -> int:
+    from cachemodel.simulate import Simulator, write_json
+    from cachemodel.trace import open_trace
+
+    from .tracefile import check_variant
+
+    js = check_output_path(args.json, "--json") if args.json else None
     gpu, cal = _gpu_and_calibration(args)
-    trace = read_trace(args.trace)
-    with _progress(trace.n_lanes, "simulate", args.no_progress) as bar:
-        res = simulate(trace.program, trace.events, gpu, calibration=cal, chunk_lanes=args.chunk_lanes,
-                       progress=bar.update)
-    meta = trace.meta
+    with open_trace(args.trace) as reader:
+        check_variant(reader.meta, reader.program, str(args.trace))
+        sim = Simulator(reader.program, gpu, calibration=cal)
+        step = max(1, args.chunk_lanes // sim.lanes_per_chunk) * sim.lanes_per_chunk
+        with _progress(reader.n_lanes, "simulate", args.no_progress) as bar:
+            for ev in reader.iter_lanes(step):
+                sim.feed(ev)
+                bar.update(ev.n_lanes)
+        res = sim.result()
+        meta = reader.meta
     scene = meta.get("scene", {}).get("name", "?")
     rays = meta.get("rays", {}).get("kind", "?")
     print(f"trace        {args.trace}: scene {scene}, {rays} rays")
     print(res.report())
-    if args.json:
+    if js is not None:
         data = res.to_dict()
         data["trace"] = {"path": str(args.trace), "scene": meta.get("scene"), "rays": meta.get("rays")}
-        write_json(args.json, data)
-        print(f"written      {args.json}")
+        write_json(js, data)
+        print(f"written      {js}")
     return 0
 
 
@@ -240,60 +386,69 @@ def cmd_run(args) -> int:
     from cachemodel.simulate import write_json
 
     from .experiment import compare
-    from .traverse import VARIANTS
+    from .traverse import VARIANTS, get_variant
 
+    js = check_output_path(args.json, "--json") if args.json else None
     gpu, cal = _gpu_and_calibration(args)
     kinds = tuple(k.strip() for k in args.rays.split(",") if k.strip())
+    if not kinds:
+        raise CliError("--rays names no ray type")
     for k in kinds:
         if k not in RAY_KINDS:
             raise CliError(f"unknown ray type {k!r}; choose from {', '.join(RAY_KINDS)}")
     variants = None if args.variants == "all" else [v.strip() for v in args.variants.split(",") if v.strip()]
+    if variants is not None:
+        if not variants:
+            raise CliError("--variants names no variant")
+        for v in variants:
+            get_variant(v)
     w, h = args.resolution
     n_var = len(VARIANTS) if variants is None else len(variants)
     with _progress(None, "trace + simulate", args.no_progress) as bar:
         cmp = compare(args.scene, variants=variants, kinds=kinds, resolution=(w, h), order=args.order,
                       seed=args.seed, ao_samples=args.ao_samples, stack_entries=args.stack_entries,
                       leaf_size=args.leaf_size, gpu=gpu, calibration=cal, chunk_lanes=args.chunk_lanes,
-                      progress=bar.update)
+                      keep_per_ray=False, progress=bar.update)
     sc = cmp.accel.scene
     print(f"{sc.name}: {sc.n_triangles:,} triangles, BVH {cmp.accel.bvh.n_nodes:,} nodes; {gpu.name} model, "
           f"{w}x{h} {args.order} primary rays, {n_var} variants")
     print(cmp.text())
-    if args.json:
-        write_json(args.json, cmp.to_dict())
-        print(f"written      {args.json}")
+    if js is not None:
+        write_json(js, cmp.to_dict())
+        print(f"written      {js}")
     return 0
 
 
 def cmd_calibrate(args) -> int:
-    from pathlib import Path
-
     from cachemodel.atomicio import atomic_write
     from cachemodel.hardware import load_hardware
-    from cachemodel.simulate import simulate
     from cachemodel.timing import Calibration, fit_latency_scale
 
     from .catalogue import load_scene
+    from .experiment import _reference_hits, _stream_run
     from .rays import make_rays
-    from .traverse import build_accel, get_variant, run
+    from .reference import reference_for
+    from .traverse import build_accel, get_variant
 
+    out = check_output_path(args.out, "--out")
     gpu = load_hardware(args.hw)
     variant = get_variant(args.variant).name
     scene = load_scene(args.scene)
     accel = build_accel(scene)
     w, h = args.resolution
-    rays = make_rays(scene, "primary", w, h)
+    rays = make_rays(scene, "primary", w, h, order="scanline")
+    ref_hits = _reference_hits(reference_for(scene), rays, DEFAULT_CHUNK_LANES)
     with _progress(len(rays), "trace", args.no_progress) as bar:
-        res = run(variant, accel, rays, progress=bar.update)
-    sim = simulate(res.program, res.events, gpu, calibration=Calibration())
+        r = _stream_run(variant, "primary", accel, rays, ref_hits, gpu=gpu, calibration=Calibration(),
+                        chunk_lanes=DEFAULT_CHUNK_LANES, keep_per_ray=True, progress=bar.update)
+    sim = r.sim
     k = fit_latency_scale(gpu, sim.memory, sim.occupancy, len(rays), args.measured)
+    params = r.traversal.params
     fitted = (f"{scene.name} sha256 {scene.sha256[:16]}, {w}x{h} scanline primary rays, {variant} "
-              f"({res.params['stack_entries']} entries, {res.params['lds_layout']}), {gpu.name}, "
-              f"simt-raycast {__import__('simt_raycast').__version__}")
+              f"({params['stack_entries']} entries, {params['lds_layout']}), {gpu.name}, simt-raycast {__import__('simt_raycast').__version__}")
     text = (f"# Written by `simt-raycast calibrate`: the timing model's one fitted constant.\n"
             f"latency_scale = {k!r}\nmeasured_mrays_per_s = {args.measured!r}\n"
             f"source = {_toml_str(args.source)}\nfitted_on = {_toml_str(fitted)}\n")
-    out = Path(args.out)
     with atomic_write(out, "w") as f:
         f.write(text)
     print(f"uncalibrated {sim.timing.mrays_per_s:.1f} Mrays/s ({sim.timing.bound}-bound); "

@@ -24,13 +24,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cachemodel.hardware import FURY_X, GpuConfig
-from cachemodel.simulate import DEFAULT_CHUNK_LANES, SimulationResult, Simulator, _table
+from cachemodel.simulate import SimulationResult, Simulator, _table
 from cachemodel.timing import Calibration
 
 from .catalogue import load_scene
 from .rays import DEFAULT_ORDER, DEFAULT_RESOLUTION, RAY_KINDS, Hits, make_rays
 from .reference import HitComparison, compare_hits, reference_for
 from .traverse import VARIANTS, Accel, TraversalResult, build_accel, get_variant, run
+
+#: Lanes traced and simulated at once (rounded to whole dispatch rounds): on the
+#: shared scenes a slice of 65,536 lanes peaks at a few hundred MB; larger
+#: slices are no faster (measured: Sponza bounce 1 at 1024x768, 5.3 s at 65,536
+#: against 8.1 s at 262,144 lanes, whose temporaries outgrow the caches).
+DEFAULT_CHUNK_LANES = 1 << 16
 
 #: Ray types of :func:`compare` and ``simt-raycast run`` unless asked otherwise.
 DEFAULT_KINDS = ("primary", "ao", "bounce1")

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cachemodel.trace import Trace, TraceFormatError, read_trace, write_trace
+from cachemodel.program import Program
+from cachemodel.trace import DEFAULT_FILE_CHUNK_LANES, Trace, TraceFormatError, TraceWriter, read_trace, write_trace
 
 from .addressmap import AddressMap
 from .rays import Hits, RaySet
@@ -48,27 +49,174 @@ class LoadedTrace:
         return self.trace.meta
 
 
+def trace_meta(variant: str, params: dict, address_map: AddressMap, accel, rays: RaySet) -> dict:
+    """The metadata of a traversal trace: scene, BVH and layout, variant, address map, ray set."""
+    scene = accel.scene
+    return {
+        "scene": {"name": scene.name, "source": scene.source, "sha256": scene.sha256,
+                  "triangles": int(scene.n_triangles)},
+        **accel.params(),
+        "variant": {"name": variant, **_jsonable(params)},
+        "address_map": address_map.to_dict(),
+        "rays": {"kind": rays.kind, "count": len(rays), "any_hit": bool(rays.any_hit), "width": rays.width,
+                 "height": rays.height, "order": rays.order, "seed": rays.seed, "params": _jsonable(rays.params)},
+    }
+
+
+def _ray_extras(rays: RaySet, hits: Hits) -> dict:
+    return {
+        "ray_origins": rays.origins, "ray_directions": rays.directions, "ray_tmin": rays.tmin,
+        "ray_tmax": rays.tmax, "ray_any_hit": np.full(len(rays), int(rays.any_hit), np.uint8),
+        "ray_pixel": rays.pixel, "hit_tri": hits.tri, "hit_t": hits.t,
+    }
+
+
 def save_trace(path, result, accel, rays: RaySet, *, compress: bool = False) -> Path:
     """Write a traced run (a :class:`~simt_raycast.traverse.TraversalResult`) to ``path`` atomically."""
     if result.events is None:
         raise ValueError("this run kept no events: run it traced, with keep_events=True")
-    scene = accel.scene
-    meta = {
-        "scene": {"name": scene.name, "source": scene.source, "sha256": scene.sha256,
-                  "triangles": int(scene.n_triangles)},
-        **accel.params(),
-        "variant": {"name": result.variant, **result.params},
-        "address_map": result.address_map.to_dict(),
-        "rays": {"kind": rays.kind, "count": len(rays), "any_hit": bool(rays.any_hit), "width": rays.width,
-                 "height": rays.height, "order": rays.order, "seed": rays.seed, "params": _jsonable(rays.params)},
-    }
-    extras = {
-        "ray_origins": rays.origins, "ray_directions": rays.directions, "ray_tmin": rays.tmin,
-        "ray_tmax": rays.tmax, "ray_any_hit": np.full(len(rays), int(rays.any_hit), np.uint8),
-        "ray_pixel": rays.pixel, "hit_tri": result.hits.tri, "hit_t": result.hits.t,
-    }
-    return write_trace(path, Trace(program=result.program, events=result.events, meta=meta, extras=extras),
-                       compress=compress)
+    meta = trace_meta(result.variant, result.params, result.address_map, accel, rays)
+    if result.stats:
+        meta["stats"] = _jsonable(result.stats)
+    return write_trace(path, Trace(program=result.program, events=result.events, meta=meta,
+                                   extras=_ray_extras(rays, result.hits)), compress=compress)
+
+
+@dataclass(frozen=True, eq=False)
+class DumpResult:
+    """What :func:`dump_trace` traced and wrote.
+
+    Attributes:
+        path: the file written.
+        traversal: the run's hits and per-ray counters, joined from its slices (``events=None``).
+        events_by_pc: events recorded per pc (int64, indexed by pc).
+        check: the comparison with the reference hits, when they were given.
+    """
+
+    path: Path
+    traversal: object
+    events_by_pc: np.ndarray
+    check: object = None
+
+    def events_per_ray_by_pc(self) -> dict:
+        """Mean events per ray for each instruction name."""
+        n = max(len(self.traversal.hits.tri), 1)
+        return {i.name: self.events_by_pc[i.pc] / n for i in self.traversal.program.instrs}
+
+
+def dump_trace(path, variant: str, accel, rays: RaySet, *, compress: bool = False,
+               chunk_lanes: int = DEFAULT_FILE_CHUNK_LANES, reference: Hits | None = None, progress=None,
+               **run_params) -> DumpResult:
+    """Trace ``rays`` with ``variant`` a slice at a time, writing each slice's events straight to ``path``.
+
+    Memory holds one slice of events (``chunk_lanes`` lanes), not the trace:
+    a trace of any size is written in bounded memory. The file is the one
+    :func:`save_trace` would write for the whole run (same events, metadata
+    and extras), chunked.
+
+    Args:
+        path: the trace file (written atomically).
+        variant, accel, rays: what to trace (see :func:`simt_raycast.traverse.run`).
+        compress: deflate the file's members.
+        chunk_lanes: lanes per slice (and per chunk of the file); rounded up to whole wavefronts.
+        reference: Embree's hits of ``rays``: each slice's hits are checked against them.
+        progress: called with the rays finished after each slice.
+        run_params: further arguments of :func:`~simt_raycast.traverse.run` (stack_entries, ...).
+
+    Raises:
+        StackOverflowError: a ray overflowed its stack (nothing is written).
+    """
+    from .reference import HitComparison, compare_hits
+    from .traverse import WAVE, TraversalResult, run
+
+    n = len(rays)
+    step = max(WAVE, -(-int(chunk_lanes) // WAVE) * WAVE)
+    head = run(variant, accel, rays, lanes=(0, 0), **run_params)
+    by_pc = np.zeros(65536, np.int64)
+    per_ray = {k: np.empty(n, a.dtype) for k, a in (("tri", head.hits.tri), ("t", head.hits.t),
+                                                    ("status", head.status), ("nodes", head.nodes),
+                                                    ("tris", head.tris), ("max_stack", head.max_stack))}
+    checks = []
+    n_events, seconds, stats = 0, 0.0, {}
+    from .experiment import _merge_stats
+
+    with TraceWriter(path, head.program, compress=compress) as w:
+        for lo in range(0, n, step):
+            hi = min(lo + step, n)
+            tr = run(variant, accel, rays, lanes=(lo, hi), **run_params)
+            w.append(tr.events)
+            by_pc += np.bincount(tr.events.pc, minlength=65536)
+            n_events += tr.n_events
+            seconds += tr.seconds
+            stats = _merge_stats(stats, tr.stats)
+            for k, a in (("tri", tr.hits.tri), ("t", tr.hits.t), ("status", tr.status), ("nodes", tr.nodes),
+                         ("tris", tr.tris), ("max_stack", tr.max_stack)):
+                per_ray[k][lo:hi] = a
+            if reference is not None:
+                checks.append(compare_hits(tr.hits, Hits(tri=reference.tri[lo:hi], t=reference.t[lo:hi]),
+                                           rays.slice(lo, hi), accel.scene.triangles))
+            del tr
+            if progress is not None:
+                progress(hi - lo)
+        hits = Hits(tri=per_ray["tri"], t=per_ray["t"])
+        meta = trace_meta(head.variant, head.params, head.address_map, accel, rays)
+        if stats:
+            meta["stats"] = _jsonable(stats)
+        w.finish(meta, _ray_extras(rays, hits))
+    traversal = TraversalResult(variant=head.variant, program=head.program, hits=hits, events=None,
+                                address_map=head.address_map, status=per_ray["status"], nodes=per_ray["nodes"],
+                                tris=per_ray["tris"], max_stack=per_ray["max_stack"], seconds=seconds,
+                                n_events=n_events, params=head.params, stats=stats)
+    check = None
+    if reference is not None:
+        check = HitComparison.concatenate(checks) if checks else compare_hits(hits, reference, rays,
+                                                                              accel.scene.triangles)
+    return DumpResult(path=Path(path), traversal=traversal, events_by_pc=by_pc[:64], check=check)
+
+
+def check_variant(meta: dict, program: Program, where="trace") -> None:
+    """Refuse a trace whose program is not the one the variant it names declares.
+
+    The program travels in the file, so an edited instruction size or space
+    would otherwise be trusted. Variants of the stack family are checked
+    against the program their kernel declares for the file's parameters.
+
+    Raises:
+        TraceFormatError: an unknown variant, or the first instruction that differs.
+    """
+    from .traverse import get_variant
+
+    v = meta.get("variant")
+    if not isinstance(v, dict) or "name" not in v:
+        return
+    try:
+        variant = get_variant(str(v["name"]))
+    except ValueError as exc:
+        raise TraceFormatError(f"{where}: {exc}") from None
+    if program.name != variant.name:
+        raise TraceFormatError(f"{where}: the program is {program.name!r} but the metadata names variant "
+                               f"{variant.name!r}")
+    if variant.family != "stack":
+        return
+    from kernels import stack_traversal as st
+
+    try:
+        expected = st.program(variant.placement, int(v["stack_entries"]), variant.name)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise TraceFormatError(f"{where}: variant parameters {v} do not describe a {variant.name} run ({exc})") from None
+    if program.to_dict() == expected.to_dict():
+        return
+    want = {i.pc: i for i in expected.instrs}
+    for ins in program.instrs:
+        ref = want.get(ins.pc)
+        if ref is None:
+            raise TraceFormatError(f"{where}: pc {ins.pc} ({ins.name}) is not an instruction of {variant.name}")
+        for attr in ("name", "kind", "space", "size", "valu_ops"):
+            if getattr(ins, attr) != getattr(ref, attr):
+                raise TraceFormatError(f"{where}: instruction {ref.name} has {attr} {getattr(ins, attr)!r} in the "
+                                       f"file, but {variant.name} declares {getattr(ref, attr)!r}")
+    raise TraceFormatError(f"{where}: the program's structure or resources differ from those {variant.name} declares "
+                           f"with {v.get('stack_entries')} stack entries")
 
 
 def load_trace(path) -> LoadedTrace:
@@ -78,6 +226,7 @@ def load_trace(path) -> LoadedTrace:
         TraceFormatError: not a traversal trace, truncated, damaged or from a newer version.
     """
     trace = read_trace(path)
+    check_variant(trace.meta, trace.program, str(path))
     missing = [k for k in RAY_EXTRAS if k not in trace.extras]
     if missing or "rays" not in trace.meta or "address_map" not in trace.meta:
         raise TraceFormatError(f"{path}: a trace, but not of a traversal run (lacks {missing or 'ray metadata'})")
