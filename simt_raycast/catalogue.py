@@ -81,21 +81,40 @@ CATALOGUE: dict[str, CatalogueEntry] = {
 }
 
 
-def _default_scene_dir() -> pathlib.Path:
-    repo_root = pathlib.Path(__file__).resolve().parent.parent
-    return repo_root.parent / "shared" / "scenes"
+def _candidate_dirs() -> list:
+    """Where the scene folder may be, in order: ``shared/scenes`` in the current directory or any
+    folder above it, then beside the package (an editable install or a checkout) and above."""
+    out = []
+    for start in (pathlib.Path.cwd(), pathlib.Path(__file__).resolve().parent.parent):
+        for d in (start, *start.parents):
+            c = d / "shared" / "scenes"
+            if c not in out:
+                out.append(c)
+    return out
+
+
+def _default_scene_dir() -> pathlib.Path | None:
+    for c in _candidate_dirs():
+        if c.is_dir():
+            return c
+    return None
 
 
 def scene_dir() -> pathlib.Path | None:
     """The folder holding the catalogued mesh files.
 
     Returns:
-        ``$SIMT_RAYCAST_SCENES`` if that variable is set, else
-        ``<repo root>/../shared/scenes``; None when that folder does not exist.
+        ``$SIMT_RAYCAST_SCENES`` if that variable is set; else the first
+        ``shared/scenes`` folder found in the current directory or a folder
+        above it (so ``../shared/scenes`` from a checkout, whether the package
+        is installed editable or not), then beside the installed package and
+        above; None when no such folder exists.
     """
     env = os.environ.get(SCENES_ENV_VAR)
-    path = pathlib.Path(env).expanduser() if env else _default_scene_dir()
-    return path if path.is_dir() else None
+    if env:
+        path = pathlib.Path(env).expanduser()
+        return path if path.is_dir() else None
+    return _default_scene_dir()
 
 
 def list_scenes() -> list[str]:
@@ -116,7 +135,8 @@ def _where_looked() -> str:
     env = os.environ.get(SCENES_ENV_VAR)
     if env:
         return f"${SCENES_ENV_VAR}={env}"
-    return f"{_default_scene_dir()} (set ${SCENES_ENV_VAR} to use another folder)"
+    return (f"shared/scenes in {pathlib.Path.cwd()} and the folders above it, and beside the package "
+            f"(set ${SCENES_ENV_VAR} to use another folder)")
 
 
 @functools.lru_cache(maxsize=32)
@@ -194,6 +214,8 @@ def load_scene(name_or_path) -> Scene:
         return _load_file(str(resolved), (st.st_size, st.st_mtime_ns), key)
     p = pathlib.Path(key).expanduser()
     if p.suffix.lower() in MESH_EXTENSIONS or os.sep in key or p.exists():
+        if p.is_dir():
+            raise SceneError(f"scene {key!r} is a directory, not a mesh file ({', '.join(MESH_EXTENSIONS)})")
         if not p.is_file():
             raise SceneError(f"mesh file not found: {p}")
         resolved = p.resolve()

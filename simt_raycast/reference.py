@@ -235,9 +235,11 @@ def reference_for(scene: Scene) -> EmbreeReference:
 class HitComparison:
     """How our hits compare with the reference's, ray by ray.
 
-    Every ray falls in exactly one class: ``agree + ties + tri_mismatch +
-    t_mismatch + miss_vs_hit == n``. For any-hit rays only hit versus miss is
-    compared, so only ``agree`` and ``miss_vs_hit`` occur.
+    Every ray falls in exactly one class: ``agree + ties + grazes +
+    tri_mismatch + t_mismatch + miss_vs_hit == n``. Ties and grazes are the
+    explained disagreements, each re-checked in float64; the other three are
+    errors (``unexplained``). For any-hit rays only hit versus miss is
+    compared, so only ``agree``, ``grazes`` and ``miss_vs_hit`` occur.
 
     Attributes:
         n: Rays compared.
@@ -246,7 +248,14 @@ class HitComparison:
         ties: Explained disagreements: different triangles at the same
             distance, our triangle verified to be hit there in float64
             (typically a ray through a shared edge or vertex).
-        tri_mismatch: Different triangles, not explained as a tie.
+        grazes: Explained disagreements: the ray passes within float32
+            rounding of an edge where the surface ends or folds away (a
+            silhouette or a ridge), so one side hits the triangle there and
+            the other does not and sees what lies behind (or nothing). Checked
+            in float64: the nearer hit's point lies within ``8 x 2**-24 x
+            (extent + t)`` of its triangle's boundary, and the farther hit, if
+            any, is a genuine hit of its triangle at its distance.
+        tri_mismatch: Different triangles, not explained as a tie or a graze.
         t_mismatch: Same triangle, distances differ beyond tolerance.
         miss_vs_hit: One side hit, the other missed.
         tie_indices, tri_mismatch_indices, t_mismatch_indices,
@@ -264,27 +273,33 @@ class HitComparison:
     tri_mismatch_indices: np.ndarray
     t_mismatch_indices: np.ndarray
     miss_vs_hit_indices: np.ndarray
+    grazes: int = 0
+    graze_indices: np.ndarray = None
+
+    def __post_init__(self):
+        if self.graze_indices is None:
+            object.__setattr__(self, "graze_indices", np.zeros(0, np.int64))
 
     @property
     def disagreements(self) -> np.ndarray:
-        """Indices of every ray that does not agree, ties included (sorted)."""
-        return np.sort(np.concatenate([self.tie_indices, self.unexplained]))
+        """Indices of every ray that does not agree, ties and grazes included (sorted)."""
+        return np.sort(np.concatenate([self.tie_indices, self.graze_indices, self.unexplained]))
 
     @property
     def unexplained(self) -> np.ndarray:
-        """Indices of disagreements that are not ties (sorted)."""
+        """Indices of disagreements that are neither ties nor grazes (sorted)."""
         return np.sort(
             np.concatenate([self.tri_mismatch_indices, self.t_mismatch_indices, self.miss_vs_hit_indices])
         )
 
     @property
     def n_unexplained(self) -> int:
-        """Number of disagreements that are not ties."""
+        """Number of disagreements that are neither ties nor grazes."""
         return self.tri_mismatch + self.t_mismatch + self.miss_vs_hit
 
     @property
     def ok(self) -> bool:
-        """True when every ray agrees or is a tie."""
+        """True when every ray agrees or is a tie or a graze."""
         return self.n_unexplained == 0
 
     @staticmethod
@@ -304,8 +319,9 @@ class HitComparison:
             return np.concatenate([getattr(p, name) + int(b) for p, b in zip(parts, base)]).astype(np.int64)
 
         total = {k: sum(getattr(p, k) for p in parts)
-                 for k in ("n", "agree", "ties", "tri_mismatch", "t_mismatch", "miss_vs_hit")}
+                 for k in ("n", "agree", "ties", "grazes", "tri_mismatch", "t_mismatch", "miss_vs_hit")}
         return HitComparison(any_hit=parts[0].any_hit, **total, tie_indices=idx("tie_indices"),
+                             graze_indices=idx("graze_indices"),
                              tri_mismatch_indices=idx("tri_mismatch_indices"),
                              t_mismatch_indices=idx("t_mismatch_indices"),
                              miss_vs_hit_indices=idx("miss_vs_hit_indices"))
@@ -314,7 +330,7 @@ class HitComparison:
         """The counts as a plain dict (for reports and trace metadata)."""
         return {
             "n": self.n, "any_hit": self.any_hit, "agree": self.agree, "ties": self.ties,
-            "tri_mismatch": self.tri_mismatch, "t_mismatch": self.t_mismatch,
+            "grazes": self.grazes, "tri_mismatch": self.tri_mismatch, "t_mismatch": self.t_mismatch,
             "miss_vs_hit": self.miss_vs_hit,
         }
 
@@ -322,7 +338,10 @@ class HitComparison:
 def _ray_triangle_float64(o, d, tri):
     """Distance along each ray to its triangle's plane and the plane point's distance to the triangle.
 
-    All float64. Returns ``(t, outside)``; ``t`` is NaN for rays parallel to the plane.
+    All float64. Returns ``(t, outside, edge)``: ``t`` is NaN for rays parallel
+    to the plane; ``outside`` is 0 for a plane point inside the triangle, else
+    its distance to the triangle; ``edge`` is its distance to the triangle's
+    boundary, inside or out.
     """
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     normal = np.cross(v1 - v0, v2 - v0)
@@ -342,7 +361,7 @@ def _ray_triangle_float64(o, d, tri):
             s = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
         s = np.nan_to_num(s)
         dist = np.minimum(dist, np.linalg.norm(p - (a + s[:, None] * ab), axis=1))
-    return t, np.where(inside, 0.0, dist)
+    return t, np.where(inside, 0.0, dist), dist
 
 
 def compare_hits(ours: Hits, ref: Hits, rays: RaySet, triangles, rtol: float = 1e-4) -> HitComparison:
@@ -379,15 +398,24 @@ def compare_hits(ours: Hits, ref: Hits, rays: RaySet, triangles, rtol: float = 1
         if h.tri.max(initial=-1) >= n_tris:
             raise ValueError(f"{label} names triangle ids beyond the {n_tris} triangles given")
     empty = np.zeros(0, dtype=np.int64)
+    extent = float(np.abs(tris).max())
     oh, rh = ours.tri >= 0, ref.tri >= 0
     mvh = np.flatnonzero(oh != rh)
+    # a miss against a hit is a graze when the hit is at an edge (silhouette against the background)
+    mvh_graze = np.zeros(mvh.size, dtype=bool)
+    if mvh.size:
+        side = np.where(oh[mvh], ours.tri[mvh], ref.tri[mvh])
+        t_side = np.where(oh[mvh], ours.t[mvh], ref.t[mvh]).astype(np.float64)
+        mvh_graze = _at_edge(rays, mvh, tris, side, t_side, extent, rtol)
+    grazes_mvh = mvh[mvh_graze]
+    mvh = mvh[~mvh_graze]
     if rays.any_hit:
         return HitComparison(
-            n=rays.n, any_hit=True, agree=rays.n - mvh.size, ties=0, tri_mismatch=0,
+            n=rays.n, any_hit=True, agree=rays.n - mvh.size - grazes_mvh.size, ties=0, tri_mismatch=0,
             t_mismatch=0, miss_vs_hit=int(mvh.size), tie_indices=empty,
-            tri_mismatch_indices=empty, t_mismatch_indices=empty, miss_vs_hit_indices=mvh,
+            tri_mismatch_indices=empty, t_mismatch_indices=empty, miss_vs_hit_indices=mvh.astype(np.int64),
+            grazes=int(grazes_mvh.size), graze_indices=grazes_mvh.astype(np.int64),
         )
-    extent = float(np.abs(tris).max())
     both = oh & rh
     t_o = ours.t.astype(np.float64)
     t_r = ref.t.astype(np.float64)
@@ -398,11 +426,12 @@ def compare_hits(ours: Hits, ref: Hits, rays: RaySet, triangles, rtol: float = 1
     t_mismatch = np.flatnonzero(both & same_tri & ~t_close)
     candidates = np.flatnonzero(both & ~same_tri)
     is_tie = np.zeros(candidates.size, dtype=bool)
+    is_graze = np.zeros(candidates.size, dtype=bool)
     if candidates.size:
         o = rays.origins[candidates].astype(np.float64)
         d = rays.directions[candidates].astype(np.float64)
         our_tri = tris[ours.tri[candidates]].astype(np.float64)
-        t64, outside = _ray_triangle_float64(o, d, our_tri)
+        t64, outside, _ = _ray_triangle_float64(o, d, our_tri)
         tol_c = tol[candidates]
         with np.errstate(invalid="ignore"):
             is_tie = (
@@ -410,13 +439,49 @@ def compare_hits(ours: Hits, ref: Hits, rays: RaySet, triangles, rtol: float = 1
                 & (np.abs(t64 - t_o[candidates]) <= tol_c)
                 & (outside <= tol_c)
             )
+        # not a tie: the nearer hit at an edge, the farther a genuine hit
+        ours_nearer = t_o[candidates] < t_r[candidates]
+        near_tri = np.where(ours_nearer, ours.tri[candidates], ref.tri[candidates])
+        far_tri = np.where(ours_nearer, ref.tri[candidates], ours.tri[candidates])
+        near_t = np.minimum(t_o[candidates], t_r[candidates])
+        far_t = np.maximum(t_o[candidates], t_r[candidates])
+        is_graze = (~is_tie & _at_edge(rays, candidates, tris, near_tri, near_t, extent, rtol)
+                    & _genuine_hit(rays, candidates, tris, far_tri, far_t, extent, rtol))
     ties = candidates[is_tie]
-    tri_mismatch = candidates[~is_tie]
-    n_bad = ties.size + tri_mismatch.size + t_mismatch.size + mvh.size
+    grazes = np.sort(np.concatenate([candidates[is_graze], grazes_mvh]))
+    tri_mismatch = candidates[~is_tie & ~is_graze]
+    n_bad = ties.size + grazes.size + tri_mismatch.size + t_mismatch.size + mvh.size
     return HitComparison(
         n=rays.n, any_hit=False, agree=rays.n - n_bad, ties=int(ties.size),
         tri_mismatch=int(tri_mismatch.size), t_mismatch=int(t_mismatch.size),
         miss_vs_hit=int(mvh.size), tie_indices=ties.astype(np.int64),
         tri_mismatch_indices=tri_mismatch.astype(np.int64),
         t_mismatch_indices=t_mismatch.astype(np.int64), miss_vs_hit_indices=mvh.astype(np.int64),
+        grazes=int(grazes.size), graze_indices=grazes.astype(np.int64),
     )
+
+
+def _graze_tol(t: np.ndarray, extent: float) -> np.ndarray:
+    """How close to an edge a float32 hit/miss decision is rounding: a few ulps of the
+    largest magnitudes in play (vertex coordinates, and the hit point's distance)."""
+    return 8.0 * 2.0**-24 * (extent + np.abs(t))
+
+
+def _at_edge(rays, idx, tris, tri_ids, t, extent, rtol) -> np.ndarray:
+    """Rays ``idx`` meet triangles ``tri_ids`` at distance ``t`` (float64 check) within rounding of an edge."""
+    o = rays.origins[idx].astype(np.float64)
+    d = rays.directions[idx].astype(np.float64)
+    t64, _, edge = _ray_triangle_float64(o, d, tris[tri_ids].astype(np.float64))
+    tol_t = rtol * np.abs(t) + 16.0 * 2.0**-24 * extent
+    with np.errstate(invalid="ignore"):
+        return (np.abs(t64 - t) <= tol_t) & (edge <= _graze_tol(t, extent))
+
+
+def _genuine_hit(rays, idx, tris, tri_ids, t, extent, rtol) -> np.ndarray:
+    """Rays ``idx`` really hit triangles ``tri_ids`` at distance ``t`` (float64 check)."""
+    o = rays.origins[idx].astype(np.float64)
+    d = rays.directions[idx].astype(np.float64)
+    t64, outside, _ = _ray_triangle_float64(o, d, tris[tri_ids].astype(np.float64))
+    tol_t = rtol * np.abs(t) + 16.0 * 2.0**-24 * extent
+    with np.errstate(invalid="ignore"):
+        return (np.abs(t64 - t) <= tol_t) & (outside <= _graze_tol(t, extent))

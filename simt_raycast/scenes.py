@@ -41,6 +41,16 @@ DEFAULT_AO_FRACTION = 0.1
 DEFAULT_FOV_DEG = 45.0
 
 
+#: Largest absolute vertex coordinate a scene may have, as (lowest, highest).
+#: The float32 watertight ray/triangle test multiplies up to three coordinates,
+#: so it overflows or underflows outside a band: on the built-in scene scaled
+#: to a largest coordinate of 5e12 and 5e-12 every hit still agrees with
+#: Embree, at 1.5e13 and 5e-15 some do not, at 5e13 and 5e-20 hits are lost
+#: (measured). The band keeps three orders of magnitude from either failure;
+#: a mesh outside it must be rescaled.
+SUPPORTED_COORDINATES = (1e-9, 1e9)
+
+
 class SceneError(ValueError):
     """A scene could not be built or loaded (bad file, bad geometry, unknown name)."""
 
@@ -161,6 +171,16 @@ class Scene:
             raise SceneError(
                 f"scene {self.name!r}: {int(bad.sum())} triangles have non-finite "
                 f"vertices (first is triangle {first})"
+            )
+        largest = float(np.abs(tris).max())
+        lo_ok, hi_ok = SUPPORTED_COORDINATES
+        if not lo_ok <= largest <= hi_ok:
+            lo, hi = tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)
+            raise SceneError(
+                f"scene {self.name!r}: its extent ({', '.join(f'{v:.3g}' for v in lo)}) .. "
+                f"({', '.join(f'{v:.3g}' for v in hi)}) (largest coordinate "
+                f"{largest:.3g}) is outside the supported {lo_ok:g} .. {hi_ok:g}, where float32 ray/triangle "
+                f"tests stay exact enough to agree with Embree; rescale the mesh"
             )
         tris.setflags(write=False)
         object.__setattr__(self, "triangles", tris)
@@ -352,6 +372,9 @@ def load_mesh(
         kwargs.update(group_material=False, maintain_order=True)
     try:
         loaded = trimesh.load_scene(str(p), **kwargs)
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"cannot read mesh file {p}: damaged or not a {ext[1:].upper()} file "
+                         f"(bytes that are not text at offset {exc.start} of a text part)") from None
     except Exception as exc:  # trimesh raises anything from struct.error to KeyError
         raise SceneError(
             f"cannot read mesh file {p}: {type(exc).__name__}: {exc}".rstrip(": ")
