@@ -229,3 +229,118 @@ def test_reference_rejects_bad_input():
         EmbreeReference(np.zeros((3, 3), np.float32))
     with pytest.raises(ValueError, match="RaySet"):
         EmbreeReference(TWO).intersect(np.zeros((3, 3)))
+
+
+# --- grazes: a ray within float32 rounding of a silhouette edge -------------------------
+
+
+def _graze_setup():
+    # Triangle 0 at z = 1 with an edge on x = 0 that nothing else shares (a
+    # silhouette); triangle 1, a wall at z = 2 behind it.
+    tris = np.array([[[0, 0, 1], [1, 0, 1], [0, 1, 1]], [[-4, -4, 2], [4, -4, 2], [0, 4, 2]]], np.float32)
+    # x just outside the edge: 1e-7 (float32 rounding of coordinates ~1) and 1e-3 (far more)
+    rays = _rays([[-1e-7, 0.5, 0], [-1e-3, 0.5, 0]], [[0, 0, 1]])
+    return tris, rays
+
+
+def test_a_hit_at_a_silhouette_edge_is_a_graze_not_an_error():
+    tris, rays = _graze_setup()
+    # Embree itself hits triangle 0 with the first ray (a graze of its own): say both pass to the wall
+    ref = Hits(tri=np.array([1, 1], np.int32), t=np.array([2.0, 2.0], np.float32))
+    ours = Hits(tri=np.array([0, 0], np.int32), t=np.array([1.0, 1.0], np.float32))
+    c = compare_hits(ours, ref, rays, tris)
+    assert (c.grazes, c.tri_mismatch, c.agree) == (1, 1, 0)
+    np.testing.assert_array_equal(c.graze_indices, [0])
+    np.testing.assert_array_equal(c.unexplained, [1])
+    assert c.summary()["grazes"] == 1 and not c.ok
+    # the other way round: the reference at the edge, ours behind it
+    c = compare_hits(ref, Hits(tri=np.array([0, 0], np.int32), t=np.array([1.0, 1.0], np.float32)), rays, tris)
+    assert (c.grazes, c.tri_mismatch) == (1, 1)
+    # a graze needs the farther hit to be genuine: a made-up one stays an error
+    bogus = Hits(tri=np.array([1, 1], np.int32), t=np.array([7.0, 7.0], np.float32))
+    c = compare_hits(Hits(tri=np.array([0, 0], np.int32), t=np.array([1.0, 1.0], np.float32)), bogus, rays, tris)
+    assert c.grazes == 0 and c.tri_mismatch == 2
+
+
+def test_a_miss_against_a_hit_at_an_edge_is_a_graze():
+    tris, rays = _graze_setup()
+    tris = tris[:1]  # no wall: one side sees the edge, the other nothing
+    ref = Hits(tri=np.array([-1, -1], np.int32), t=np.full(2, np.inf, np.float32))
+    ours = Hits(tri=np.array([0, 0], np.int32), t=np.array([1.0, 1.0], np.float32))
+    c = compare_hits(ours, ref, rays, tris)
+    assert (c.grazes, c.miss_vs_hit) == (1, 1)
+    np.testing.assert_array_equal(c.miss_vs_hit_indices, [1])
+
+
+def test_comparisons_of_slices_join_into_the_whole():
+    from simt_raycast.reference import HitComparison
+
+    tris, rays = _shared_edge_setup()
+    ref = EmbreeReference(tris).intersect(rays)
+    ours = Hits(tri=np.array([2, 0, 0, 2], np.int32), t=np.array([1.0, 1.0, 1.5, 1.0], np.float32))
+    whole = compare_hits(ours, ref, rays, tris)
+    parts = [compare_hits(Hits(tri=ours.tri[a:b], t=ours.t[a:b]), Hits(tri=ref.tri[a:b], t=ref.t[a:b]),
+                          rays.slice(a, b), tris) for a, b in ((0, 1), (1, 3), (3, 4))]
+    joined = HitComparison.concatenate(parts)
+    assert joined.summary() == whole.summary()
+    for f in ("tie_indices", "graze_indices", "tri_mismatch_indices", "t_mismatch_indices", "miss_vs_hit_indices"):
+        np.testing.assert_array_equal(getattr(joined, f), getattr(whole, f))
+
+
+def _shared_scene(name):
+    from simt_raycast.catalogue import scene_dir
+
+    if scene_dir() is None:
+        pytest.skip("the shared scene folder is absent (set SIMT_RAYCAST_SCENES)")
+    try:
+        return load_scene(name)
+    except ValueError as exc:
+        pytest.skip(f"scene {name} unavailable: {exc}")
+
+
+# The three disagreements with Embree of Sponza's 1024x768 tile8 bounce rays
+# (bounce 1 ray 377583, bounce 2 rays 161218 and 237977), as they were made.
+# Each passes within ~1e-6 of an edge that no other triangle continues (a
+# silhouette; or a ridge, whose two triangles the exact ray misses both): the
+# float32 tests of the two sides decide hit and miss differently there.
+SPONZA_GRAZES = [
+    [-2.693363904953003, 3.534791946411133, 2.5210728645324707, 0.8850588798522949, -0.007544341497123241,
+     -0.46541789174079895],
+    [-12.480002403259277, 4.382765769958496, -1.158979892730713, -0.5200424194335938, -0.5992059111595154,
+     0.6086939573287964],
+    [-1.5356459617614746, 0.09372714906930923, -5.686136722564697, 0.6285905838012695, 0.2741064727306366,
+     0.7278321385383606],
+]
+
+
+def test_sponza_tile8_bounce_disagreements_are_grazes():
+    from simt_raycast.traverse import build_accel, run
+
+    scene = _shared_scene("sponza")
+    r = np.array(SPONZA_GRAZES, np.float32)
+    rays = RaySet(kind="bounce1", origins=r[:, :3].copy(), directions=r[:, 3:].copy(), tmin=np.zeros(3, np.float32),
+                  tmax=np.full(3, np.inf, np.float32), any_hit=False, pixel=np.arange(3, dtype=np.int32), width=3,
+                  height=1, order="tile8", seed=0)
+    ours = run("stack-lds", build_accel(scene), rays, traced=False).hits
+    ref = reference_for(scene).intersect(rays)
+    assert np.all(ours.tri != ref.tri)  # the disagreements are still there...
+    c = compare_hits(ours, ref, rays, scene)
+    assert c.grazes == 3 and c.ok, c.summary()  # ...and every one is explained
+
+
+@pytest.mark.parametrize("scene_name", ["sponza", "conference"])
+def test_no_unexplained_disagreement_in_any_ray_type_or_order(scene_name):
+    import os
+
+    from simt_raycast.traverse import build_accel, run
+
+    scene = _shared_scene(scene_name)
+    # the full check (1024x768: 30 ray sets, about 80 s on 2 cores, all agree or are
+    # ties or grazes) runs with SIMT_RAYCAST_FULL_CHECK=1; by default a smaller image
+    w, h = (1024, 768) if os.environ.get("SIMT_RAYCAST_FULL_CHECK") == "1" else (128, 96)
+    accel, ref = build_accel(scene), reference_for(scene)
+    for order in ("scanline", "tile8", "morton"):
+        for kind in ("primary", "ao", "bounce1", "bounce2", "bounce3"):
+            rays = make_rays(scene, kind, w, h, order=order, reference=ref)
+            c = compare_hits(run("stack-lds", accel, rays, traced=False).hits, ref.intersect(rays), rays, scene)
+            assert c.ok, (order, kind, c.summary(), c.unexplained[:10].tolist())

@@ -1,0 +1,88 @@
+"""compare(): streaming gives the numbers of whole runs, per-ray results are kept, memory stays bounded."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import simt_raycast as sr
+from cachemodel.simulate import simulate
+from simt_raycast.experiment import DEFAULT_KINDS, compare, machine_memory_bytes, memory_estimate
+from simt_raycast.rays import DEFAULT_ORDER, DEFAULT_RESOLUTION
+from simt_raycast.traverse import run
+
+
+def test_streamed_runs_equal_whole_runs():
+    # slices of one dispatch round (chunk_lanes=1): the most slices the simulator allows
+    cmp = compare("bumpy", variants=["stack-lds", "stack-scratch"], kinds=("primary", "bounce1"),
+                  resolution=(96, 64), chunk_lanes=1)
+    scene = sr.load_scene("bumpy")
+    for r in cmp.runs:
+        rays = sr.make_rays(scene, r.kind, 96, 64, order=DEFAULT_ORDER)
+        whole = run(r.variant, cmp.accel, rays)
+        sim = simulate(whole.program, whole.events)
+        assert json.dumps(sim.to_dict(), sort_keys=True) == json.dumps(r.sim.to_dict(), sort_keys=True)
+        t = r.traversal
+        assert t.events is None and t.n_events == whole.n_events
+        for f in ("status", "nodes", "tris", "max_stack"):
+            np.testing.assert_array_equal(getattr(t, f), getattr(whole, f))
+        np.testing.assert_array_equal(t.hits.tri, whole.hits.tri)
+        assert r.check.n == len(rays) and r.check.ok
+
+
+def test_keep_per_ray_false_keeps_only_statistics():
+    cmp = compare("bumpy", variants=["stack-lds"], kinds=("primary",), resolution=(32, 32), keep_per_ray=False)
+    assert cmp.runs[0].traversal is None and cmp.runs[0].sim.n_lanes == 1024
+    assert cmp.rows()[0]["embree_unexplained"] == 0
+
+
+def test_compare_defaults_are_the_command_lines():
+    import inspect
+
+    from simt_raycast.cli import build_parser
+
+    sig = inspect.signature(compare)
+    args = build_parser().parse_args(["run"])
+    assert sig.parameters["resolution"].default == DEFAULT_RESOLUTION == args.resolution
+    assert sig.parameters["order"].default == DEFAULT_ORDER == args.order
+    assert sig.parameters["kinds"].default == DEFAULT_KINDS == tuple(args.rays.split(","))
+    assert sig.parameters["chunk_lanes"].default == args.chunk_lanes
+    dump = build_parser().parse_args(["trace-dump", "--out", "x.npz"])
+    assert (dump.resolution, dump.order) == (args.resolution, args.order)
+
+
+def test_a_request_beyond_the_machine_is_refused_with_the_figure():
+    need = memory_estimate(256 * 192, DEFAULT_KINDS, ao_samples=10**6)
+    assert need > machine_memory_bytes()
+    with pytest.raises(ValueError, match=r"would need about [\d.]+ GiB, more than this machine's [\d.]+ GiB"):
+        compare("bumpy", resolution=(256, 192), ao_samples=10**6)
+
+
+_PEAK = """
+import resource, sys
+from simt_raycast.experiment import compare
+w, h = int(sys.argv[1]), int(sys.argv[2])
+compare("bumpy", variants=["stack-lds"], kinds=("primary", "bounce1"), resolution=(w, h), chunk_lanes=16384,
+        keep_per_ray=False)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+"""
+
+
+def _peak(w, h) -> int:
+    env = dict(os.environ, PYTHONPATH=os.getcwd() + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = subprocess.run([sys.executable, "-c", _PEAK, str(w), str(h)], capture_output=True, text=True, env=env,
+                         timeout=300, check=True)
+    return int(out.stdout.split()[-1])
+
+
+def test_peak_memory_is_bounded_by_the_slice_not_the_rays():
+    # 4x the rays, both many slices: a run holding its whole trace grew by about
+    # 1,000 B a ray here (measured: 268 -> 416 MiB); a streamed one grows by its
+    # per-ray state and generation temporaries only (226 -> 256 MiB, ~200 B a ray)
+    small, large = _peak(256, 192), _peak(512, 384)
+    extra_rays = 512 * 384 - 256 * 192
+    assert large - small < 400 * extra_rays, (small >> 20, large >> 20)
+    assert large <= memory_estimate(512 * 384, ("primary", "bounce1"), keep_per_ray=False, slice_lanes=16384)
