@@ -268,7 +268,7 @@ def cmd_trace_dump(args) -> int:
     import numpy as np
 
     from .catalogue import load_scene
-    from .experiment import _reference_hits, machine_memory_bytes, memory_estimate
+    from .experiment import _reference_hits, check_memory
     from .rays import make_rays
     from .reference import reference_for
     from .tracefile import dump_trace
@@ -277,10 +277,7 @@ def cmd_trace_dump(args) -> int:
     out = check_output_path(args.out, "--out")
     get_variant(args.variant)
     w, h = args.resolution
-    need = memory_estimate(w * h, (args.rays,), ao_samples=args.ao_samples, slice_lanes=args.chunk_lanes)
-    if need > machine_memory_bytes():
-        raise CliError(f"{w}x{h} {args.rays} rays ({args.ao_samples} AO samples) would need about "
-                       f"{need / 2**30:.1f} GiB, more than this machine's {machine_memory_bytes() / 2**30:.1f} GiB")
+    check_memory(w, h, (args.rays,), ao_samples=args.ao_samples, slice_lanes=args.chunk_lanes)
     scene = load_scene(args.scene)
     t0 = time.perf_counter()
     accel = build_accel(scene, leaf_size=args.leaf_size)
@@ -321,7 +318,22 @@ def _gpu_and_calibration(args):
 
     if args.calibration is not None:
         _check_calibration_file(args.calibration)
-    return load_hardware(args.hw), load_calibration(args.calibration)
+    return _hardware(args.hw), load_calibration(args.calibration)
+
+
+def _hardware(name_or_path):
+    """The GPU of ``--hw``; an error in a TOML file names the file."""
+    from cachemodel.hardware import load_hardware
+
+    if Path(name_or_path).is_dir():
+        raise CliError(f"--hw {name_or_path}: is a directory, not a TOML file")
+    try:
+        return load_hardware(name_or_path)
+    except UnicodeDecodeError:
+        raise CliError(f"--hw {name_or_path}: not UTF-8 text") from None
+    except ValueError as exc:
+        text = str(exc)
+        raise CliError(text if str(name_or_path) in text else f"--hw {name_or_path}: {text}") from None
 
 
 def _check_calibration_file(path) -> None:
@@ -386,7 +398,7 @@ def cmd_simulate(args) -> int:
 def cmd_run(args) -> int:
     from cachemodel.simulate import write_json
 
-    from .experiment import compare
+    from .experiment import check_memory, compare
     from .traverse import VARIANTS, get_variant
 
     js = check_output_path(args.json, "--json") if args.json else None
@@ -405,6 +417,8 @@ def cmd_run(args) -> int:
             get_variant(v)
     w, h = args.resolution
     n_var = len(VARIANTS) if variants is None else len(variants)
+    check_memory(w, h, kinds, ao_samples=args.ao_samples, n_variants=n_var, keep_per_ray=False,
+                 slice_lanes=args.chunk_lanes)
     with _progress(None, "trace + simulate", args.no_progress) as bar:
         cmp = compare(args.scene, variants=variants, kinds=kinds, resolution=(w, h), order=args.order,
                       seed=args.seed, ao_samples=args.ao_samples, stack_entries=args.stack_entries,
@@ -422,7 +436,6 @@ def cmd_run(args) -> int:
 
 def cmd_calibrate(args) -> int:
     from cachemodel.atomicio import atomic_write
-    from cachemodel.hardware import load_hardware
     from cachemodel.timing import Calibration, fit_latency_scale
 
     from .catalogue import load_scene
@@ -432,7 +445,7 @@ def cmd_calibrate(args) -> int:
     from .traverse import build_accel, get_variant
 
     out = check_output_path(args.out, "--out")
-    gpu = load_hardware(args.hw)
+    gpu = _hardware(args.hw)
     variant = get_variant(args.variant).name
     scene = load_scene(args.scene)
     accel = build_accel(scene)

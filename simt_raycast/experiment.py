@@ -150,6 +150,27 @@ def memory_estimate(n_pixels: int, kinds=DEFAULT_KINDS, *, ao_samples: int = 1, 
     return _BASE_BYTES + _BYTES_PER_RAY * largest + kept + _BYTES_PER_SLICE_LANE * slice_lanes
 
 
+def check_memory(width: int, height: int, kinds=DEFAULT_KINDS, *, ao_samples: int = 1, n_variants: int = 1,
+                 keep_per_ray: bool = True, slice_lanes: int = DEFAULT_CHUNK_LANES) -> int:
+    """Refuse, before any work, a :func:`compare` whose memory estimate exceeds the machine's.
+
+    Returns:
+        The estimate in bytes (see :func:`memory_estimate`).
+
+    Raises:
+        ValueError: with both figures.
+    """
+    need = memory_estimate(width * height, kinds, ao_samples=ao_samples, n_runs=n_variants * len(kinds),
+                           keep_per_ray=keep_per_ray, slice_lanes=slice_lanes)
+    have = machine_memory_bytes()
+    if need > have:
+        raise ValueError(f"{width}x{height} rays ({', '.join(kinds)}, {ao_samples} AO samples, {n_variants} "
+                         f"variants) would need about {need / 2**30:.1f} GiB, more than this machine's "
+                         f"{have / 2**30:.1f} GiB; use a lower resolution or fewer AO samples"
+                         + (", or keep_per_ray=False" if keep_per_ray else ""))
+    return need
+
+
 def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEFAULT_RESOLUTION,
             order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, stack_entries: int = 64,
             leaf_size: int = 1, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None,
@@ -186,14 +207,8 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
         raise ValueError(f"chunk_lanes must be >= 1, got {chunk_lanes}")
     names = list(VARIANTS) if variants is None else [get_variant(v).name for v in variants]
     w, h = resolution
-    need = memory_estimate(w * h, kinds, ao_samples=ao_samples, n_runs=len(names) * len(kinds),
-                           keep_per_ray=keep_per_ray, slice_lanes=chunk_lanes)
-    have = machine_memory_bytes()
-    if need > have:
-        raise ValueError(f"{w}x{h} rays ({', '.join(kinds)}, {ao_samples} AO samples, {len(names)} variants) "
-                         f"would need about {need / 2**30:.1f} GiB, more than this machine's "
-                         f"{have / 2**30:.1f} GiB; use a lower resolution or fewer AO samples"
-                         + (", or keep_per_ray=False" if keep_per_ray else ""))
+    check_memory(w, h, kinds, ao_samples=ao_samples, n_variants=len(names), keep_per_ray=keep_per_ray,
+                 slice_lanes=chunk_lanes)
     sc = load_scene(scene) if isinstance(scene, str) else scene
     accel = build_accel(sc, leaf_size=leaf_size)
     ref = reference_for(sc)

@@ -136,3 +136,166 @@ def test_shipped_calibration_has_provenance():
     cal = load_calibration()
     assert cal.measured_mrays_per_s == 53.8
     assert "Fury X" in cal.source and "sponza" in cal.fitted_on
+
+
+# --- every user error one line, exit 2, before the work ----------------------------------
+
+
+def _one_line_error(capsys, argv, *messages):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for m in messages:
+        assert m in err, err
+    return err
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def test_output_paths_are_checked_before_the_work(workdir, capsys, monkeypatch):
+    (workdir / "adir").mkdir()
+    (workdir / "afile").write_text("x")
+    import simt_raycast.cli as cli
+
+    def no_work(*a, **k):
+        raise AssertionError("the work started before the output path was checked")
+
+    monkeypatch.setattr("simt_raycast.catalogue.load_scene", no_work)
+    monkeypatch.setattr("simt_raycast.experiment.compare", no_work)
+    _one_line_error(capsys, ["trace-dump", "--out", "adir"], "--out adir: is a directory")
+    _one_line_error(capsys, ["trace-dump", "--out", "afile/x.npz"], "afile is a file, not a folder")
+    _one_line_error(capsys, ["run", "--json", "adir"], "--json adir: is a directory")
+    _one_line_error(capsys, ["run", "--json", "afile/deeper/r.json"], "afile is a file, not a folder")
+    _one_line_error(capsys, ["calibrate", "--out", "adir"], "--out adir: is a directory")
+    _one_line_error(capsys, ["simulate", "missing.npz", "--json", "adir"], "--json adir: is a directory")
+
+    def read_only(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr("tempfile.mkstemp", read_only)
+    _one_line_error(capsys, ["trace-dump", "--out", "ro/x.npz"], "cannot write in", "Permission denied")
+    assert cli.check_output_path  # the public helper
+
+
+def test_os_and_memory_errors_at_the_boundary_are_one_line(workdir, capsys, monkeypatch):
+    # errors that only the work can meet (a disk that fills, memory that runs out)
+    def denied(args):
+        raise PermissionError(13, "Permission denied", str(workdir / "out.npz"))
+
+    def oom(args):
+        raise MemoryError("Unable to allocate 37.5 GiB")
+
+    monkeypatch.setattr("simt_raycast.cli.cmd_scenes", denied)
+    monkeypatch.setattr("simt_raycast.cli.build_parser", _parser_running(denied))
+    _one_line_error(capsys, ["scenes"], "out.npz: Permission denied")
+    monkeypatch.setattr("simt_raycast.cli.build_parser", _parser_running(oom))
+    _one_line_error(capsys, ["scenes"], "out of memory: Unable to allocate 37.5 GiB")
+
+
+def _parser_running(func):
+    import argparse
+
+    class P:
+        def parse_args(self, argv):
+            return argparse.Namespace(func=func)
+
+    return lambda: P()
+
+
+def test_bad_toml_and_measured_values_are_named(workdir, capsys):
+    (workdir / "cal.toml").write_text('latency_scale = "x"\n')
+    _one_line_error(capsys, ["run", "--calibration", "cal.toml"], "key 'latency_scale' must be a number")
+    (workdir / "bad.toml").write_text("latency_scale = \n")
+    _one_line_error(capsys, ["run", "--calibration", "bad.toml"], "invalid TOML")
+    (workdir / "d").mkdir()
+    _one_line_error(capsys, ["run", "--calibration", "d"], "is a directory")
+    (workdir / "gpu.toml").write_text("name = 3\n")
+    _one_line_error(capsys, ["run", "--hw", "gpu.toml"], "gpu.toml")
+    for bad in ("nan", "inf", "-inf", "0", "-1", "many"):
+        with pytest.raises(SystemExit) as exc:
+            main(["calibrate", "--measured", bad])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert "--measured" in err and len(err.strip().splitlines()) == 1
+
+
+def test_bad_scenes_are_one_line(workdir, capsys):
+    (workdir / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\n\xff\xfe\x00garbage\x80\x81")
+    _one_line_error(capsys, ["trace-dump", "--scene", "bad.ply", "--out", "x.npz"], "bad.ply", "damaged or not a PLY")
+    (workdir / "meshes").mkdir()
+    _one_line_error(capsys, ["trace-dump", "--scene", "meshes", "--out", "x.npz"], "is a directory, not a mesh file")
+
+
+def test_a_request_beyond_the_machine_is_refused_before_the_work(workdir, capsys):
+    _one_line_error(capsys, ["run", "--ao-samples", "1000000"], "would need about", "GiB, more than this machine")
+    _one_line_error(capsys, ["trace-dump", "--rays", "ao", "--ao-samples", "1000000", "--out", "x.npz"],
+                    "would need about")
+
+
+def test_edited_trace_files_are_refused_naming_the_event(dumped, workdir, capsys):
+    import numpy as np
+
+    with np.load(dumped) as z:
+        members = {k: z[k] for k in z.files}
+    meta = json.loads(bytes(members["meta"]).decode())
+
+    def save(name, m, meta_):
+        m = dict(m)
+        m["meta"] = np.frombuffer(json.dumps(meta_).encode(), np.uint8)
+        np.savez(workdir / name, **m)
+        return str(workdir / name)
+
+    m = dict(members)
+    m["chunk000000_addr"] = m["chunk000000_addr"].copy()
+    m["chunk000000_addr"][5] = 2**64 - 64
+    _one_line_error(capsys, ["simulate", save("addr.npz", m, meta), "--no-progress"],
+                    "event 5 (lane", "outside every buffer of the address map")
+    m = dict(members)
+    m["chunk000000_addr"] = m["chunk000000_addr"].copy()
+    m["chunk000000_addr"][5] += 10**9
+    _one_line_error(capsys, ["simulate", save("addr2.npz", m, meta), "--no-progress"], "event 5 (lane")
+    m = dict(members)
+    m["chunk000000_depth"] = m["chunk000000_depth"].copy()
+    m["chunk000000_depth"][2] = 255
+    _one_line_error(capsys, ["simulate", save("depth.npz", m, meta), "--no-progress"],
+                    "event 2", "depth 255 exceeds the BVH's maximum depth")
+    edited = json.loads(json.dumps(meta))
+    for ins in edited["program"]["instrs"]:
+        if ins["name"] == "FETCH_NODE":
+            ins["size"] = 32
+    _one_line_error(capsys, ["simulate", save("prog.npz", members, edited), "--no-progress"],
+                    "instruction FETCH_NODE has size 32 in the file, but stack-lds declares 64")
+    huge = dict(meta, n_lanes=2**40)
+    _one_line_error(capsys, ["simulate", save("huge.npz", members, huge), "--no-progress"],
+                    "n_lanes 1,099,511,627,776 is outside")
+
+
+def test_help_shows_defaults_as_typed(capsys):
+    for cmd in ("run", "trace-dump", "simulate", "calibrate"):
+        with pytest.raises(SystemExit):
+            main([cmd, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert "(default: None)" not in text and "(default: False)" not in text
+        assert "(default: (" not in text
+        if cmd in ("run", "trace-dump"):
+            assert "(default: 256x192)" in text and "(default: tile8)" in text and "seed of AO and bounce " \
+                "sampling (default: 0)" in text
+    with pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    assert "the shipped fit)" in capsys.readouterr().out
+
+
+def test_trace_dump_streams_into_chunks(workdir, capsys):
+    from cachemodel.trace import read_meta
+
+    out = workdir / "t.npz"
+    assert main(["trace-dump", "--resolution", "32x24", "--chunk-lanes", "200", "--out", str(out),
+                 "--no-progress"]) == 0
+    meta = read_meta(out)
+    assert [c[1] - c[0] for c in meta["chunks"]] == [256, 256, 256]  # 200 rounded up to whole waves
+    lt = load_trace(out)
+    assert lt.trace.n_lanes == 768 and "agree" in capsys.readouterr().out
