@@ -282,3 +282,45 @@ def test_catalogue_loads_file_scenes(name, count):
 def test_teapot_camera_from_readme():
     cam = load_scene("teapot").camera
     assert cam.eye == (0.0, 4.0, 9.0) and cam.target == (0.0, 1.5, 0.0) and cam.fov_deg == 45.0
+
+
+# --- the scene folder is found from where the user works; scenes outside the supported band --
+
+
+def test_scene_folder_is_found_from_the_working_directory_upward(tmp_path, monkeypatch):
+    from simt_raycast import catalogue
+
+    monkeypatch.delenv(catalogue.SCENES_ENV_VAR, raising=False)
+    shared = tmp_path / "shared" / "scenes"
+    shared.mkdir(parents=True)
+    checkout = tmp_path / "checkout" / "deeper"
+    checkout.mkdir(parents=True)
+    monkeypatch.chdir(checkout)  # as after `pip install .` in a checkout beside shared/
+    assert catalogue.scene_dir() == shared
+    monkeypatch.setenv(catalogue.SCENES_ENV_VAR, str(tmp_path / "nowhere"))
+    assert catalogue.scene_dir() is None
+    with pytest.raises(SceneError, match="nowhere"):
+        catalogue.load_scene("sponza")
+
+
+def test_scene_outside_the_supported_coordinates_is_refused_with_its_extent():
+    from simt_raycast.scenes import SUPPORTED_COORDINATES
+
+    tri = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], np.float32)
+    assert Scene("ok", tri * np.float32(1e8), "x", CAM, 1.0).n_triangles == 1
+    for scale in (1e20, 1e15, 1e-12):
+        with pytest.raises(SceneError, match=r"extent \(0, 0, 0\) \.\. \(.*\) \(largest coordinate .*\) is outside "
+                                             r"the supported 1e-09 \.\. 1e\+09"):
+            Scene("big", tri * np.float32(scale), "x", CAM, 1.0)
+    assert SUPPORTED_COORDINATES == (1e-9, 1e9)
+
+
+def test_damaged_text_mesh_and_a_directory_are_one_line_errors(tmp_path):
+    from simt_raycast.catalogue import load_scene
+
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\n\xff\xfe\x00garbage\x80\x81")
+    with pytest.raises(SceneError, match="bad.ply: damaged or not a PLY file"):
+        load_mesh(bad)
+    with pytest.raises(SceneError, match="is a directory, not a mesh file"):
+        load_scene(str(tmp_path))

@@ -1,0 +1,35 @@
+"""What the README shows works as printed."""
+
+import pathlib
+import re
+import tomllib
+
+from cachemodel.hardware import FURY_X, GpuConfig, load_hardware
+
+README = pathlib.Path(__file__).resolve().parent.parent / "README.md"
+
+
+def _toml_blocks():
+    return re.findall(r"```toml\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_the_hardware_toml_example_loads_as_printed(tmp_path):
+    blocks = _toml_blocks()
+    assert blocks, "README.md has no TOML example"
+    (tmp_path / "my_gpu.toml").write_text(blocks[0])
+    gpu = load_hardware(tmp_path / "my_gpu.toml")
+    assert gpu.name == "my-gcn"
+    # the example is the Fury X under another name
+    assert GpuConfig.from_dict(dict(tomllib.loads(blocks[0]), name=FURY_X.name)) == FURY_X
+
+
+def test_readme_commands_use_existing_options():
+    from simt_raycast.cli import build_parser
+
+    text = re.sub(r"\\\n\s*", " ", README.read_text())  # join continued lines
+    parser = build_parser()
+    for line in re.findall(r"^simt-raycast (.+?)(?:\s+#.*)?$", text, flags=re.M):
+        argv = [a for a in line.split() if not a.startswith("[")]
+        if not argv or "|" in line:
+            continue
+        parser.parse_args(argv)  # exits on an unknown option
