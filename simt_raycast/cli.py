@@ -225,6 +225,7 @@ def main(argv=None) -> int:
     from .traverse import StackOverflowError
 
     def fail(text: str) -> int:
+        text = " ".join(str(text).splitlines())  # one line, whatever the message
         print(f"simt-raycast: error: {text}", file=sys.stderr)
         return 2
 
@@ -307,6 +308,7 @@ def cmd_trace_dump(args) -> int:
         cmp = dump.check
         print(f"embree       {cmp.agree:,} of {cmp.n:,} agree" +
               (f", {cmp.ties} ties on shared edges" if cmp.ties else "") +
+              (f", {cmp.grazes} grazes at silhouette edges" if cmp.grazes else "") +
               (f", {cmp.n_unexplained} DISAGREE" if cmp.n_unexplained else ""))
     print(f"written      {out}")
     return 0
@@ -426,7 +428,7 @@ def cmd_run(args) -> int:
                       keep_per_ray=False, progress=bar.update)
     sc = cmp.accel.scene
     print(f"{sc.name}: {sc.n_triangles:,} triangles, BVH {cmp.accel.bvh.n_nodes:,} nodes; {gpu.name} model, "
-          f"{w}x{h} {args.order} primary rays, {n_var} variants")
+          f"{w}x{h} {args.order} primary rays, {n_var} variant{'' if n_var == 1 else 's'}")
     print(cmp.text())
     if js is not None:
         write_json(js, cmp.to_dict())

@@ -17,6 +17,12 @@ ray_pixel           int32      (n,) pixel the ray descends from
 hit_tri             int32      (n,) triangle id in the input file's order, -1 miss
 hit_t               float32    (n,) hit distance, inf for a miss
 ==================  =========  ==========================================
+
+A run traced whole (:func:`save_trace`) and one streamed slice by slice into
+the file (:func:`dump_trace`, what ``simt-raycast trace-dump`` does, in
+bounded memory) give the same file contents. :func:`load_trace` and the
+``simulate`` command refuse a file whose program is not the one the variant it
+names declares (:func:`check_variant`).
 """
 
 from __future__ import annotations

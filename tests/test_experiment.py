@@ -86,3 +86,23 @@ def test_peak_memory_is_bounded_by_the_slice_not_the_rays():
     extra_rays = 512 * 384 - 256 * 192
     assert large - small < 400 * extra_rays, (small >> 20, large >> 20)
     assert large <= memory_estimate(512 * 384, ("primary", "bounce1"), keep_per_ray=False, slice_lanes=16384)
+
+
+def test_a_streamed_dump_writes_the_file_of_a_whole_run(tmp_path):
+    from simt_raycast.tracefile import dump_trace, load_trace, save_trace
+
+    scene = sr.load_scene("bumpy")
+    accel = sr.build_accel(scene)
+    rays = sr.make_rays(scene, "bounce1", 48, 32, order=DEFAULT_ORDER)
+    whole = run("stack-scratch", accel, rays)
+    a = save_trace(tmp_path / "a.npz", whole, accel, rays)
+    from simt_raycast.reference import reference_for
+
+    ref = reference_for(scene).intersect(rays)
+    d = dump_trace(tmp_path / "b.npz", "stack-scratch", accel, rays, chunk_lanes=65536, reference=ref)
+    assert a.read_bytes() == d.path.read_bytes()
+    assert d.traversal.n_events == whole.n_events and d.check.ok and d.check.n == len(rays)
+    small = dump_trace(tmp_path / "c.npz", "stack-scratch", accel, rays, chunk_lanes=100)
+    lt = load_trace(small.path)
+    np.testing.assert_array_equal(lt.trace.events.addr, whole.events.addr)
+    assert len(lt.meta["chunks"]) == -(-len(rays) // 128)
