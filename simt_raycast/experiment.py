@@ -49,10 +49,11 @@ DEFAULT_KINDS = ("primary", "ao", "bounce1")
 _BYTES_PER_RAY = 110
 # Bytes a ray costs in each kept run: hits (tri, t) and four int32 counters.
 _BYTES_PER_KEPT_RAY = 24
-# Bytes of a slice per lane: its events (about 100 a ray on bounce rays of the
-# shared scenes, 15 B each, held by the traversal and a second worker's copy)
-# and the simulator's per-event temporaries; measured, with a margin.
-_BYTES_PER_SLICE_LANE = 6_000
+# Bytes of a slice per lane: its events (up to about 100 a ray on the shared
+# scenes, 15 B each, held by the traversal and a second worker's copy) and the
+# simulator's per-event temporaries. Measured: slices of 65,536 lanes on Sponza
+# and Conference at 1024x768 add 0.4-0.7 GB over the rest (~7,000 B a lane).
+_BYTES_PER_SLICE_LANE = 8_000
 # The interpreter, Warp, Embree's BVH and the scene: a fixed cost.
 _BASE_BYTES = 400 << 20
 
