@@ -379,6 +379,7 @@ def cmd_simulate(args) -> int:
         check_variant(reader.meta, reader.program, str(args.trace))
         sim = Simulator(reader.program, gpu, calibration=cal)
         step = max(1, args.chunk_lanes // sim.lanes_per_chunk) * sim.lanes_per_chunk
+        _check_simulate_memory(reader, step)
         with _progress(reader.n_lanes, "simulate", args.no_progress) as bar:
             for ev in reader.iter_lanes(step):
                 sim.feed(ev)
@@ -395,6 +396,19 @@ def cmd_simulate(args) -> int:
         write_json(js, data)
         print(f"written      {js}")
     return 0
+
+
+def _check_simulate_memory(reader, step: int) -> None:
+    """Refuse, before the work, a --chunk-lanes whose slices (and the file's chunks) the machine cannot hold."""
+    from .experiment import _BYTES_PER_SLICE_LANE, machine_memory_bytes
+
+    biggest = max((hi - lo for lo, hi, _ in reader.chunks), default=0)
+    lanes = min(step, reader.n_lanes) + biggest
+    need = _BYTES_PER_SLICE_LANE * lanes
+    if need > machine_memory_bytes():
+        raise CliError(f"simulating {reader.path} in slices of {step:,} lanes would need about "
+                       f"{need / 2**30:.1f} GiB, more than this machine's {machine_memory_bytes() / 2**30:.1f} GiB; "
+                       "use a smaller --chunk-lanes")
 
 
 def cmd_run(args) -> int:

@@ -230,6 +230,12 @@ def test_bad_scenes_are_one_line(workdir, capsys):
     _one_line_error(capsys, ["trace-dump", "--scene", "meshes", "--out", "x.npz"], "is a directory, not a mesh file")
 
 
+def test_a_slice_beyond_the_machine_is_refused_before_simulating(dumped, workdir, capsys, monkeypatch):
+    monkeypatch.setattr("simt_raycast.experiment.machine_memory_bytes", lambda: 1 << 20)
+    _one_line_error(capsys, ["simulate", str(dumped), "--no-progress"], "would need about",
+                    "use a smaller --chunk-lanes")
+
+
 def test_a_request_beyond_the_machine_is_refused_before_the_work(workdir, capsys):
     _one_line_error(capsys, ["run", "--ao-samples", "1000000"], "would need about", "GiB, more than this machine")
     _one_line_error(capsys, ["trace-dump", "--rays", "ao", "--ao-samples", "1000000", "--out", "x.npz"],
