@@ -495,6 +495,7 @@ def _run_stack(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_events, s
         stats = _treelet_stats(outs, tn, len(ends))
         if traced and stack_comparison:
             stats.update(_compare_with_stack(accel, rays, lane0, lane1, outs, st.NODE_BYTES, threads))
+    stats = finish_stats(stats)
     return TraversalResult(variant=v.name, program=prog, hits=Hits(tri=outs["tri"], t=outs["t"]), events=events,
                            address_map=amap, status=status, nodes=outs["nodes"], tris=outs["tris"],
                            max_stack=outs["max_sp"], seconds=seconds, n_events=n_events, params=run_params,
@@ -540,39 +541,75 @@ def _run_stackless(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_event
         stats = _treelet_stats(outs, tn, n_treelets)
     if traced and stack_comparison:  # the statistics of a run that is to be simulated
         stats.update(_compare_with_stack(accel, rays, lane0, lane1, outs, sl.NODE_BYTES, threads))
+    stats = finish_stats(stats)
     return TraversalResult(variant=v.name, program=prog, hits=Hits(tri=outs["tri"], t=outs["t"]), events=events,
                            address_map=amap, status=outs["status"], nodes=outs["nodes"], tris=outs["tris"],
                            max_stack=outs["max_sp"], seconds=seconds, n_events=n_events, params=run_params,
                            stats=stats)
 
 
+#: Keys of ``TraversalResult.stats`` that describe the run's configuration: equal in every
+#: slice of a run, so :func:`merge_stats` keeps them instead of adding them.
+STAT_CONSTANTS = frozenset({"treelet_nodes", "treelets", "node_bytes"})
+
+
 def _treelet_stats(outs: dict, treelet_nodes: int, n_treelets: int) -> dict:
-    """Per-ray treelet statistics of a run (the per-wave ones come from the replay: see :func:`variant_stats`)."""
-    n = max(len(outs["treelets"]), 1)
-    return {"treelet_nodes": int(treelet_nodes), "treelets": int(n_treelets),
-            "treelets_entered_per_ray": float(outs["treelets"].sum() / n),
-            "treelets_entered_sum": int(outs["treelets"].sum())}
+    """Per-ray treelet counts of a run (the per-wave ones come from the replay: see :func:`variant_stats`)."""
+    return {"treelet_nodes": int(treelet_nodes), "treelets": int(n_treelets), "rays": int(len(outs["treelets"])),
+            "treelets_entered": int(outs["treelets"].sum())}
 
 
 def _compare_with_stack(accel: Accel, rays: RaySet, lane0: int, lane1: int, outs: dict, node_bytes: int,
                         threads: int) -> dict:
-    """Nodes fetched per ray next to those of ``stack-lds`` on the same rays (the cost of the visiting order).
+    """Nodes fetched next to those of ``stack-lds`` on the same rays (the cost of the visiting order): counts.
 
     The stack kernel runs uninstrumented on the same slice of rays, with its
     largest stack (rays that would overflow it count the nodes fetched until then).
     """
     ref = run("stack-lds", accel, rays, traced=False, stack_entries=st.MAX_STACK_ENTRIES, threads=threads,
               allow_overflow=True, lanes=(lane0, lane1))
-    n = max(lane1 - lane0, 1)
-    nodes, ref_nodes = int(outs["nodes"].sum()), int(ref.nodes.sum())
-    return {"rays": int(lane1 - lane0), "nodes_fetched": nodes, "node_bytes": int(node_bytes),
-            "nodes_per_ray": nodes / n, "node_bytes_per_ray": nodes * node_bytes / n,
-            "tris_per_ray": float(outs["tris"].sum() / n),
-            "stack_lds_nodes_fetched": ref_nodes, "stack_lds_nodes_per_ray": ref_nodes / n,
-            "stack_lds_node_bytes_per_ray": ref_nodes * st.NODE_BYTES / n,
-            "stack_lds_tris_per_ray": float(ref.tris.sum() / n),
-            "nodes_vs_stack_lds": nodes / ref_nodes if ref_nodes else float("nan"),
-            "node_bytes_vs_stack_lds": nodes * node_bytes / (ref_nodes * st.NODE_BYTES) if ref_nodes else float("nan")}
+    return {"rays": int(lane1 - lane0), "nodes_fetched": int(outs["nodes"].sum()), "node_bytes": int(node_bytes),
+            "tris_tested": int(outs["tris"].sum()), "stack_lds_nodes_fetched": int(ref.nodes.sum()),
+            "stack_lds_tris_tested": int(ref.tris.sum())}
+
+
+def merge_stats(a: dict, b: dict) -> dict:
+    """The counts of two consecutive slices of a run joined; :func:`finish_stats` derives the ratios.
+
+    Integers and lists of integers (histograms, e.g. ray-list length by depth)
+    add, element-wise for lists; keys of :data:`STAT_CONSTANTS` are kept; floats
+    are derived quantities, dropped here and recomputed by :func:`finish_stats`.
+    """
+    out = {k: v for k, v in a.items() if not isinstance(v, float)}
+    for k, v in b.items():
+        if isinstance(v, float):
+            continue
+        if k not in out or k in STAT_CONSTANTS:
+            out.setdefault(k, v)
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = merge_stats(out[k], v)
+        elif isinstance(v, int) and isinstance(out[k], int) and not isinstance(v, bool):
+            out[k] = out[k] + v
+        elif isinstance(v, list) and isinstance(out[k], list):
+            m = max(len(v), len(out[k]))
+            out[k] = [(out[k][i] if i < len(out[k]) else 0) + (v[i] if i < len(v) else 0) for i in range(m)]
+    return out
+
+
+def finish_stats(stats: dict) -> dict:
+    """``stats`` with the per-ray ratios derived from its counts (idempotent)."""
+    out = dict(stats)
+    n = max(int(stats.get("rays", 0)), 1)
+    if "treelets_entered" in stats:
+        out["treelets_entered_per_ray"] = stats["treelets_entered"] / n
+    if "stack_lds_nodes_fetched" in stats:
+        nodes, ref, nb = stats["nodes_fetched"], stats["stack_lds_nodes_fetched"], stats["node_bytes"]
+        out.update(nodes_per_ray=nodes / n, node_bytes_per_ray=nodes * nb / n, tris_per_ray=stats["tris_tested"] / n,
+                   stack_lds_nodes_per_ray=ref / n, stack_lds_node_bytes_per_ray=ref * st.NODE_BYTES / n,
+                   stack_lds_tris_per_ray=stats["stack_lds_tris_tested"] / n,
+                   nodes_vs_stack_lds=nodes / ref if ref else float("nan"),
+                   node_bytes_vs_stack_lds=nodes * nb / (ref * st.NODE_BYTES) if ref else float("nan"))
+    return out
 
 
 def variant_stats(program: Program, sim) -> dict:

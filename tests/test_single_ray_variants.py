@@ -330,7 +330,7 @@ def test_treelet_statistics_from_the_replay():
         assert stats["treelets_per_wave"] == pytest.approx(waves.max(axis=1).mean())
         assert stats["lanes_per_treelet"] == pytest.approx(per_lane.sum() / waves.max(axis=1).sum())
         entered = np.count_nonzero(ev.pc == res.program.pc("TREELET_ENTER"))
-        assert entered == res.stats["treelets_entered_sum"]
+        assert entered == res.stats["treelets_entered"]
         assert stats["treelets_worked_per_wave"] <= stats["treelets_per_wave"] <= res.params["treelets"]
         assert 1 <= stats["lanes_working_per_treelet"] <= stats["lanes_per_treelet"] <= 64
     # stackless: nodes fetched against the stack kernel's on the same rays
