@@ -693,6 +693,7 @@ def _event_kernel(
                                         l1_stamps[lbase + hw] = clk
                                     else:
                                         cnt[C_L1_WRITE_MISSES] = cnt[C_L1_WRITE_MISSES] + wp.int64(1)
+                                        s_l1miss[slot] = s_l1miss[slot] + wp.int64(1)
                                     to_l2 = 1
                                 else:
                                     cnt[C_L1_READS] = cnt[C_L1_READS] + wp.int64(1)

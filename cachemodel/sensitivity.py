@@ -149,7 +149,9 @@ def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None =
     """Simulate each run with each uncertain constant at each factor (see the module docstring).
 
     Args:
-        runs: ``(label, program, events)`` triples (e.g. several variants on one ray set).
+        runs: ``(label, program, events)`` triples (e.g. several variants on one ray set); ``events``
+            is an :class:`~cachemodel.trace.Events` or a callable ``f(step)`` yielding the trace's
+            consecutive chunks of ``step`` lanes (so a trace file is re-read, not held).
         gpu: hardware description of the baseline.
         calibration: the baseline calibration; default: the shipped one.
         constants: dotted GpuConfig paths (and :data:`CALIBRATION_CONSTANT`) to vary; default:
@@ -166,7 +168,7 @@ def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None =
     Raises:
         ValueError: no runs, duplicate labels, a factor that is not positive, or an unknown constant.
     """
-    from .simulate import simulate
+    from .simulate import DEFAULT_CHUNK_LANES, Simulator, simulate
 
     runs = list(runs)
     if not runs:
@@ -189,7 +191,16 @@ def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None =
         for label, program, events in runs:
             if progress is not None:
                 progress(f"{what}: {label}")
-            out[label] = simulate(program, events, g, calibration=k, timing=timing, **simulate_kw).timing.mrays_per_s
+            if callable(events):
+                # a reader of the trace's chunks: the trace need not fit in memory
+                sim = Simulator(program, g, calibration=k, timing=timing)
+                chunk = simulate_kw.get("chunk_lanes", DEFAULT_CHUNK_LANES)
+                for ev in events(max(1, chunk // sim.lanes_per_chunk) * sim.lanes_per_chunk):
+                    sim.feed(ev)
+                out[label] = sim.result().timing.mrays_per_s
+            else:
+                out[label] = simulate(program, events, g, calibration=k, timing=timing,
+                                      **simulate_kw).timing.mrays_per_s
         return out
 
     baseline = rates(gpu, cal, "baseline")

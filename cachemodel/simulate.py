@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -66,9 +66,9 @@ class SimulationResult:
         per_wave: one numpy array per statistic, one entry per wave in dispatch
             order: ``instructions`` (wave instructions issued), ``active_lanes``
             (summed over them), ``l1_requests`` (vector line requests),
-            ``l1_misses`` (of those, L1 read misses) and ``cycles`` (the wave's
+            ``l1_misses`` (of those, L1 misses, reads and writes) and ``cycles`` (the wave's
             simulated residency, from dispatch to its end). Under the bound
-            model the last two are -1 (it has no per-wave time).
+            model ``cycles`` is -1 (it has no per-wave time).
     """
 
     program: Program
@@ -84,7 +84,7 @@ class SimulationResult:
     loop_iterations: int
     memory: MemoryTotals
     timing: EventTiming | TimingEstimate
-    per_wave: dict = None
+    per_wave: dict = field(default_factory=dict)
 
     @property
     def simd_efficiency(self) -> float:
@@ -309,7 +309,7 @@ class Simulator:
             totals = self._mem.finish()
             totals.l2_write_allocations = int(totals.l2.write_misses)
             timing = estimate(self.gpu, totals, self.occupancy, self._n_lanes)
-            per_wave["l1_misses"] = np.full(n_waves, -1, np.int64)
+            per_wave["l1_misses"] = self._mem.per_wave()["l1_misses"]
             per_wave["cycles"] = np.full(n_waves, -1.0)
         else:
             ev = self._ev

@@ -411,7 +411,7 @@ def fit_overhead(program, events, gpu: GpuConfig, measured_mrays_per_s: float, *
     r0, bound0 = rate(0.0)
     if r0 < measured:
         raise ValueError(f"cannot fit: with no overhead the model already predicts {r0:.1f} Mrays/s "
-                         f"({bound0}-bound), slower than the measured {measured}")
+                         f"(bound: {bound0}), slower than the measured {measured}")
     lo, r_lo = 0.0, r0
     hi = 1.0
     r_hi, _ = rate(hi)

@@ -207,7 +207,7 @@ def test_chunking_and_determinism_on_bumpy(tmp_path):
         assert whole.per_wave["instructions"].sum() == whole.wave_instructions
         assert whole.per_wave["active_lanes"].sum() == whole.active_lanes
         assert whole.per_wave["l1_requests"].sum() == whole.memory.l1.accesses
-        assert whole.per_wave["l1_misses"].sum() == whole.memory.l1.read_misses
+        assert whole.per_wave["l1_misses"].sum() == whole.memory.l1.misses
         assert (whole.per_wave["cycles"] > 0).all()
         assert whole.timing.frame_cycles >= whole.per_wave["cycles"].max()
         d = whole.to_dict()
