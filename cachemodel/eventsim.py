@@ -155,16 +155,16 @@ def l2_slice(line: np.ndarray, line_bytes: int, interleave_bytes: int, slices: i
 
 @wp.func
 def _slice_of(line: wp.uint64, g_shift: int, bits: int, slices: int) -> int:
-    # g_shift = log2(interleave / line): the granule of a line
+    # g_shift = log2(interleave / line): the granule of a line. The xor of all its
+    # bits-wide groups, folded in log2(64 / bits) steps (prefix xor by doubling shifts).
     g = line >> wp.uint64(g_shift)
     if slices == 1:
         return 0
-    m = wp.uint64(slices - 1)
-    s = wp.uint64(0)
-    while g != wp.uint64(0):
-        s = s ^ (g & m)
-        g = g >> wp.uint64(bits)
-    return int(s)
+    sh = bits
+    while sh < 64:
+        g = g ^ (g >> wp.uint64(sh))
+        sh = sh * 2
+    return int(g & wp.uint64(slices - 1))
 
 
 @wp.func

@@ -291,7 +291,9 @@ class Simulator:
         self._wave_instr.append(np.diff(rep.wave_winstr_start).astype(np.int64))
         self._wave_active.append(np.bincount(rep.winstr_wave, weights=rep.winstr_active,
                                              minlength=rep.n_waves).astype(np.int64))
-        if req.n_requests:
+        if self._ev is not None:
+            pass  # the event simulation counts each wave's L1 requests itself
+        elif req.n_requests:
             vec = self._is_vector[rep.winstr_pc[req.req_winstr]]
             self._wave_l1req.append(np.bincount(rep.winstr_wave[req.req_winstr[vec]],
                                                 minlength=rep.n_waves).astype(np.int64))
@@ -319,6 +321,7 @@ class Simulator:
                 raise RuntimeError(f"event simulation ended {len(rec['gid'])} of {n_waves} waves")
             totals = self._event_totals()
             timing = event_timing(self.gpu, ev, self._n_lanes, self.occupancy, rec)
+            per_wave["l1_requests"] = rec["l1req"].astype(np.int64)
             per_wave["l1_misses"] = rec["l1miss"].astype(np.int64)
             per_wave["cycles"] = (rec["end"] - rec["start"]).astype(np.float64)
         by_pc = {int(pc): (int(self._by_pc_n[pc]), int(self._by_pc_l[pc])) for pc in np.flatnonzero(self._by_pc_n)}
