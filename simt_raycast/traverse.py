@@ -525,3 +525,4 @@ def _finish(result: _EventStore, side, placed: dict, n: int, lane0: int = 0) -> 
         np.subtract(result.lane[:total], np.uint32(lane0), out=result.lane[:total])
     return Events(lane=result.lane[:total], pc=result.pc[:total], addr=result.addr[:total],
                   depth=result.depth[:total], n_lanes=n)
+from . import cooperative  # noqa: E402,F401  (registers the cooperative variants after the single-ray ones)

@@ -1,0 +1,476 @@
+"""Bounded-memory ray partitioning [bvh2_partitioning_inplace, bvh2_partitioning_copy].
+
+A workgroup of ``G`` lanes traces a packet of ``P`` consecutive rays (``P`` a
+multiple of ``G``; the runner uses ``P = G``) by depth-first recursion over
+work items ``(record R, child k, size s)``: "partition the first ``s`` entries
+of the ray list so that the rays meeting child ``k``'s box (stored in ``R``)
+come first, ``c`` of them; if child ``k`` is inner, recurse into its child 0
+with ``c``, then its child 1 with the same ``c``". The recursion permutes only
+the first ``c`` entries, so the sibling finds the same rays. At a leaf child the
+``s`` rays are box-tested and those meeting it intersect its triangles; no list
+is written. Children are visited in a fixed order, child 0 first.
+
+The in-place parallel partition of ``[0, s)`` keeps unprocessed entries in
+``[nk, hi)``. Per block of ``m = min(G, hi - nk)`` front entries: read and test
+them; each wave's lane 0 adds the wave's kept and rejected counts to the two
+LDS counters with one 64-bit atomic, whose result is the wave's base (the
+in-wave exclusive prefix sum is a ballot and ``mbcnt``, VALU work); barrier;
+all lanes read the totals ``a`` and ``r``; lanes read the ``min(r, U)``
+entries at the end of the range (``U = hi - nk - m`` unprocessed beyond the
+block) that the block's rejected entries will overwrite, and keep them;
+barrier; the block's kept entries go to ``nk + prefix``, the rejected ones to
+``hi - r + ...``, the saved end entries into the block's vacated slots from
+``nk + a``; lane 0 zeroes the counters; barrier; ``nk += a``, ``hi -= r``. It
+needs the list (4 bytes a ray) and the two counters in LDS: 4 x (rays + 2)
+bytes, plus the work stack (8 bytes an item). ``copy`` writes the blocks'
+kept entries from the front and rejected ones from the back of a separate
+output list, then copies the ``s`` entries back.
+
+Closest hit culls box tests with the ray's best distance (its hit record in
+global memory); any hit treats a ray with a hit as rejected everywhere.
+
+Events are recorded per lane in hardware order by one Warp thread per
+workgroup, then sorted by lane (:func:`kernels.ray_streaming.lane_sort`).
+Barriers and the block loop's uniform instructions keep every lane in every
+block iteration, so the replay aligns iterations exactly.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from cachemodel.program import If, Instr, Kind, Loop, Op, Program, Seq, Space
+
+from .emitter import TraceBuffers, emit
+from .intersect import RayPre, precompute, ray_box, ray_triangle_at
+from .ray_streaming import LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, TRIANGLE_VALU_OPS
+from .stack_traversal import BOX_TEST_VALU_OPS, HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
+from .stack_traversal import Bvh2Arrays, Rays
+
+# --- kernel resources (one place; see kernels.ray_streaming) -------------------------------
+#: VGPRs per lane: ray (8), hit (2), entry, flag, prefix, saved entry, temporaries (an assumption).
+VGPRS_PER_LANE = 40
+#: VALU work charged to RAY_READ: one slab test.
+PART_BOX_VALU_OPS = BOX_TEST_VALU_OPS // 2
+#: The in-wave exclusive prefix sum (ballot, two mbcnt, adds) charged to CNT_ATOMIC's block.
+PREFIX_VALU_OPS = 6
+#: Write-position arithmetic of PWRITE.
+POSITION_VALU_OPS = 4
+
+STACK_ENTRY_BYTES = 8  #: record * 2 + child, size (int32 each)
+COUNTER_BYTES = 8  #: kept, rejected (int32 each)
+
+(INIT_HIT, LIST_INIT_L, LIST_INIT_G, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, LSTRIDE, LEAF_LREAD_L, LEAF_LREAD_G,
+ LEAF_HIT_READ, LEAF_RAY_READ, FETCH_TRI, HIT_WRITE, LREAD_L, LREAD_G, HIT_READ, RAY_READ, CNT_ATOMIC, BAR_1,
+ CNT_READ, SAVE_READ_L, SAVE_READ_G, BAR_2, PWRITE_L, PWRITE_G, SAVE_WRITE_L, SAVE_WRITE_G, CNT_RESET, BAR_3,
+ CSTRIDE, CB_READ_L, CB_READ_G, CB_WRITE_L, CB_WRITE_G, PUSH, BAR_ITEM) = range(37)
+
+
+def _list_op(pc_lds: int, pc_global: int):
+    return If(Op(pc_lds), Op(pc_global))
+
+
+def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, strided: bool) -> Program:
+    """The declared program of a partitioning variant.
+
+    Args:
+        name: the variant's name.
+        inplace: the in-place partition (else a separate output list and a copy back).
+        lds_bytes: LDS the workgroup allocates.
+        waves_per_workgroup: waves of one workgroup.
+        strided: packets longer than the workgroup (leaf and copy-back passes loop over strides).
+    """
+    G, L, S, A = Space.GLOBAL, Space.LDS, Space.SCALAR, Space.NONE
+    ld, stv, at, bar, mk = Kind.LOAD, Kind.STORE, Kind.ATOMIC, Kind.BARRIER, Kind.MARKER
+    # one-wave workgroups have no barriers (kernels.ray_streaming.BARRIER_NOTE)
+    bar_ = (lambda pc: [Op(pc)]) if waves_per_workgroup > 1 else (lambda pc: [])
+    rows = [
+        (INIT_HIT, "INIT_HIT", stv, G, HIT_BYTES, 0),
+        (LIST_INIT_L, "LIST_INIT_L", stv, L, LIST_ENTRY_BYTES, 0),
+        (LIST_INIT_G, "LIST_INIT_G", stv, G, LIST_ENTRY_BYTES, 0),
+        (PUSH_ROOT, "PUSH_ROOT", stv, L, 2 * STACK_ENTRY_BYTES, 0),
+        (BAR_INIT, "BAR_INIT", bar, A, 0, 0),
+        (POP, "POP", ld, L, STACK_ENTRY_BYTES, 2),
+        (FETCH_NODE, "FETCH_NODE", ld, S, NODE_BYTES, 0),
+        (LEAF_LREAD_L, "LEAF_LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
+        (LEAF_LREAD_G, "LEAF_LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),
+        (LEAF_HIT_READ, "LEAF_HIT_READ", ld, G, HIT_BYTES, 0),
+        (LEAF_RAY_READ, "LEAF_RAY_READ", ld, G, RAY_BYTES, PART_BOX_VALU_OPS),
+        (FETCH_TRI, "FETCH_TRI", ld, G, TRI_BYTES, TRIANGLE_VALU_OPS),
+        (HIT_WRITE, "HIT_WRITE", stv, G, HIT_BYTES, 0),
+        (LREAD_L, "LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
+        (LREAD_G, "LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),
+        (HIT_READ, "HIT_READ", ld, G, HIT_BYTES, 0),
+        (RAY_READ, "RAY_READ", ld, G, RAY_BYTES, PART_BOX_VALU_OPS),
+        (CNT_ATOMIC, "CNT_ATOMIC", at, L, COUNTER_BYTES, PREFIX_VALU_OPS),
+        (BAR_1, "BAR_1", bar, A, 0, 0),
+        (CNT_READ, "CNT_READ", ld, L, COUNTER_BYTES, 2),
+        (BAR_2, "BAR_2", bar, A, 0, 0),
+        (PWRITE_L, "PWRITE_L", stv, L, LIST_ENTRY_BYTES, POSITION_VALU_OPS),
+        (PWRITE_G, "PWRITE_G", stv, G, LIST_ENTRY_BYTES, POSITION_VALU_OPS),
+        (CNT_RESET, "CNT_RESET", stv, L, COUNTER_BYTES, 0),
+        (BAR_3, "BAR_3", bar, A, 0, 0),
+        (PUSH, "PUSH", stv, L, 2 * STACK_ENTRY_BYTES, 0),
+        (BAR_ITEM, "BAR_ITEM", bar, A, 0, 0),
+    ]
+    if inplace:
+        rows += [(SAVE_READ_L, "SAVE_READ_L", ld, L, LIST_ENTRY_BYTES, 1),
+                 (SAVE_READ_G, "SAVE_READ_G", ld, G, LIST_ENTRY_BYTES, 1),
+                 (SAVE_WRITE_L, "SAVE_WRITE_L", stv, L, LIST_ENTRY_BYTES, 1),
+                 (SAVE_WRITE_G, "SAVE_WRITE_G", stv, G, LIST_ENTRY_BYTES, 1)]
+    else:
+        rows += [(CB_READ_L, "CB_READ_L", ld, L, LIST_ENTRY_BYTES, 1),
+                 (CB_READ_G, "CB_READ_G", ld, G, LIST_ENTRY_BYTES, 1),
+                 (CB_WRITE_L, "CB_WRITE_L", stv, L, LIST_ENTRY_BYTES, 0),
+                 (CB_WRITE_G, "CB_WRITE_G", stv, G, LIST_ENTRY_BYTES, 0)]
+    if strided:
+        rows.append((LSTRIDE, "LSTRIDE", mk, A, 0, 1))
+        if not inplace:
+            rows.append((CSTRIDE, "CSTRIDE", mk, A, 0, 1))
+    instrs = tuple(Instr(*r) for r in rows)
+    leaf_work = Seq(_list_op(LEAF_LREAD_L, LEAF_LREAD_G), Op(LEAF_HIT_READ),
+                    If(Seq(Op(LEAF_RAY_READ), Loop(Op(FETCH_TRI)), If(Op(HIT_WRITE)))))
+    leaf = Loop(Seq(Op(LSTRIDE), If(leaf_work))) if strided else If(leaf_work)
+    block = [If(Seq(_list_op(LREAD_L, LREAD_G), Op(HIT_READ), If(Op(RAY_READ)))), If(Op(CNT_ATOMIC)),
+             *bar_(BAR_1), Op(CNT_READ)]
+    if inplace:
+        block.append(If(_list_op(SAVE_READ_L, SAVE_READ_G)))
+    block += [*bar_(BAR_2), If(_list_op(PWRITE_L, PWRITE_G))]
+    if inplace:
+        block.append(If(_list_op(SAVE_WRITE_L, SAVE_WRITE_G)))
+    block += [If(Op(CNT_RESET)), *bar_(BAR_3)]
+    item = [Op(POP), Op(FETCH_NODE), leaf, Loop(Seq(*block))]
+    if not inplace:
+        cb = Seq(_list_op(CB_READ_L, CB_READ_G), _list_op(CB_WRITE_L, CB_WRITE_G))
+        item.append(Loop(Seq(Op(CSTRIDE), If(cb))) if strided else If(cb))
+    item += [If(Op(PUSH)), *bar_(BAR_ITEM)]
+    body = Seq(Loop(Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G))), If(Op(PUSH_ROOT)), *bar_(BAR_INIT),
+               Loop(Seq(*item)))
+    lds_per_wave = -(-lds_bytes // waves_per_workgroup)
+    return Program(name, instrs, body, vgprs_per_lane=VGPRS_PER_LANE, lds_bytes_per_wave=lds_per_wave,
+                   waves_per_workgroup=waves_per_workgroup)
+
+
+def capacity(inplace: bool, packet: int, max_depth: int) -> tuple[int, int]:
+    """Work stack entries and list entries a packet can need.
+
+    An inner item is replaced by its two children, so the stack holds at most
+    two items per level: ``2 max_depth + 2``. The list is the packet's rays,
+    and for ``copy`` as many again for the output list.
+    """
+    return 2 * max_depth + 2, packet if inplace else 2 * packet
+
+
+@wp.struct
+class PartParams:
+    ray_base: wp.uint64
+    hit_base: wp.uint64
+    node_base: wp.uint64
+    tri_base: wp.uint64
+    list_base: wp.uint64
+    stack_off: int
+    count_off: int
+    list_off: int
+    list_lds: int
+    list_cap: int
+    glob_stride: int
+    stack_cap: int
+    group: int  # lanes per workgroup
+    barriers: int  # record barriers (a workgroup of several waves)
+    packet: int  # rays per workgroup
+    inplace: int
+    any_hit: int
+    lane_base: int  # dispatch lane of the launch's first lane
+    ray_base_index: int  # dispatch ray slot of the launch's first ray
+    wg_base: int
+    n_rays: int
+    strided: int
+
+
+@wp.struct
+class PartScratch:
+    arena: wp.array(dtype=wp.int32)  # list_cap per workgroup
+    st_rec: wp.array(dtype=wp.int32)  # record * 2 + child
+    st_size: wp.array(dtype=wp.int32)
+    b_rid: wp.array(dtype=wp.int32)  # group per workgroup: the block's entries
+    b_keep: wp.array(dtype=wp.int32)
+    b_save: wp.array(dtype=wp.int32)
+    pre: wp.array(dtype=RayPre)
+    best_t: wp.array(dtype=wp.float32)
+    best_tri: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class PartOut:
+    tri: wp.array(dtype=wp.int32)
+    t: wp.array(dtype=wp.float32)
+    status: wp.array(dtype=wp.int32)
+    nodes: wp.array(dtype=wp.int32)  # per ray: box tests
+    tris: wp.array(dtype=wp.int32)
+    max_sp: wp.array(dtype=wp.int32)
+    wg_arena: wp.array(dtype=wp.int32)
+    depth_visits: wp.array(dtype=wp.int64)
+    depth_entries: wp.array(dtype=wp.int64)
+
+
+@wp.func
+def list_addr(p: PartParams, wg: int, i: int):
+    if i < p.list_lds:
+        return wp.uint64(p.list_off + i * 4)
+    return p.list_base + wp.uint64(wg) * wp.uint64(p.glob_stride * 4) + wp.uint64((i - p.list_lds) * 4)
+
+
+@wp.func
+def list_pc(p: PartParams, i: int, pc_lds: int):
+    return wp.where(i < p.list_lds, pc_lds, pc_lds + 1)
+
+
+def _make_kernel(traced: bool):
+    @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
+    def partition_traverse(rays: Rays, bvh: Bvh2Arrays, p: PartParams, tb: TraceBuffers, s: PartScratch,
+                           out: PartOut):
+        tid = wp.tid()
+        wg = p.wg_base + tid
+        r0 = tid * p.packet
+        nr = wp.min(p.packet, p.n_rays - r0)
+        nl = wp.min(p.group, nr)
+        lane0 = p.lane_base + tid * p.group
+        g0 = p.ray_base_index + r0  # dispatch slot of the packet's first ray
+        A = tid * p.list_cap
+        SB = tid * p.stack_cap
+        BB = tid * p.group
+        OUT = wp.where(p.inplace != 0, 0, p.packet)  # copy: the output list's first entry
+        for i in range(nr):
+            r = r0 + i
+            s.best_t[r] = rays.tmax[r]
+            s.best_tri[r] = -1
+            s.pre[r] = precompute(rays.origin[r], rays.direction[r])
+            out.nodes[r] = 0
+            out.tris[r] = 0
+            s.arena[A + i] = i
+            if wp.static(traced):
+                jl = i % p.group
+                emit(tb, lane0 + jl, INIT_HIT, p.hit_base + wp.uint64(g0 + i) * wp.uint64(HIT_BYTES), 0)
+                emit(tb, lane0 + jl, list_pc(p, i, LIST_INIT_L), list_addr(p, wg, i), 0)
+        if wp.static(traced):
+            emit(tb, lane0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
+            if p.barriers != 0:
+                for j in range(nl):
+                    emit(tb, lane0 + j, BAR_INIT, wp.uint64(0), 0)
+        # the root record's two children, child 0 on top
+        s.st_rec[SB] = 1
+        s.st_size[SB] = nr
+        s.st_rec[SB + 1] = 0
+        s.st_size[SB + 1] = nr
+        sp = int(2)
+        max_sp = int(2)
+        status = int(STATUS_OK)
+        while sp > 0:
+            sp -= 1
+            rc = s.st_rec[SB + sp]
+            size = s.st_size[SB + sp]
+            rec = rc // 2
+            k = rc % 2
+            depth = bvh.depth[rec]
+            if wp.static(traced):
+                for j in range(nl):
+                    emit(tb, lane0 + j, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    emit(tb, lane0 + j, FETCH_NODE, p.node_base + wp.uint64(rec) * wp.uint64(NODE_BYTES), depth)
+            wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
+            wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(size))
+            nd = bvh.nodes[rec]
+            lo = wp.where(k == 0, nd.lo0, nd.lo1)
+            hi_b = wp.where(k == 0, nd.hi0, nd.hi1)
+            ref = nd.link[k]
+            cnt_tri = nd.link[2 + k]
+            kept = int(0)
+            if ref < 0:
+                # leaf child: box-test the size rays, intersect the triangles of those that meet it
+                nst = (size + p.group - 1) // p.group
+                for stv in range(nst):
+                    if p.strided != 0:
+                        if wp.static(traced):
+                            for j in range(nl):
+                                emit(tb, lane0 + j, LSTRIDE, wp.uint64(0), depth)
+                    m = wp.min(p.group, size - stv * p.group)
+                    for j in range(m):
+                        e = stv * p.group + j
+                        rid = s.arena[A + e]
+                        r = r0 + rid
+                        if wp.static(traced):
+                            emit(tb, lane0 + j, list_pc(p, e, LEAF_LREAD_L), list_addr(p, wg, e), depth)
+                            emit(tb, lane0 + j, LEAF_HIT_READ,
+                                 p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES), depth)
+                        if p.any_hit != 0 and s.best_tri[r] >= 0:
+                            continue
+                        out.nodes[r] = out.nodes[r] + 1
+                        if wp.static(traced):
+                            emit(tb, lane0 + j, LEAF_RAY_READ,
+                                 p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES), depth)
+                        pre = s.pre[r]
+                        tmin = rays.tmin[r]
+                        best = s.best_t[r]
+                        if ray_box(pre, lo, hi_b, tmin, best) >= 0.0 and cnt_tri > 0:
+                            found = int(-1)
+                            f = -1 - ref
+                            for kk in range(cnt_tri):
+                                ti = f + kk
+                                out.tris[r] = out.tris[r] + 1
+                                if wp.static(traced):
+                                    emit(tb, lane0 + j, FETCH_TRI,
+                                         p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
+                                t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
+                                if t >= 0.0:
+                                    best = t
+                                    found = ti
+                                    if p.any_hit != 0:
+                                        break
+                            if found >= 0:
+                                s.best_t[r] = best
+                                s.best_tri[r] = found
+                                if wp.static(traced):
+                                    emit(tb, lane0 + j, HIT_WRITE,
+                                         p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
+            else:
+                nk = int(0)
+                hi = size
+                nrej = int(0)
+                pos = int(0)
+                while (p.inplace != 0 and nk < hi) or (p.inplace == 0 and pos < size):
+                    start = wp.where(p.inplace != 0, nk, pos)
+                    m = wp.min(p.group, wp.where(p.inplace != 0, hi - nk, size - pos))
+                    a = int(0)
+                    for j in range(m):
+                        e = start + j
+                        rid = s.arena[A + e]
+                        r = r0 + rid
+                        s.b_rid[BB + j] = rid
+                        keep = int(0)
+                        if wp.static(traced):
+                            emit(tb, lane0 + j, list_pc(p, e, LREAD_L), list_addr(p, wg, e), depth)
+                            emit(tb, lane0 + j, HIT_READ, p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES),
+                                 depth)
+                        if not (p.any_hit != 0 and s.best_tri[r] >= 0):
+                            out.nodes[r] = out.nodes[r] + 1
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, RAY_READ,
+                                     p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES), depth)
+                            if ray_box(s.pre[r], lo, hi_b, rays.tmin[r], s.best_t[r]) >= 0.0:
+                                keep = 1
+                        s.b_keep[BB + j] = keep
+                        a += keep
+                    rj = m - a
+                    if wp.static(traced):
+                        jw = int(0)
+                        while jw < nl:
+                            emit(tb, lane0 + jw, CNT_ATOMIC, wp.uint64(p.count_off), depth)
+                            jw += 64
+                        for j2 in range(nl):
+                            if p.barriers != 0:
+                                emit(tb, lane0 + j2, BAR_1, wp.uint64(0), depth)
+                            emit(tb, lane0 + j2, CNT_READ, wp.uint64(p.count_off), depth)
+                    if p.inplace != 0:
+                        u = hi - nk - m
+                        sv = wp.min(rj, u)
+                        for j in range(sv):
+                            e = hi - sv + j
+                            s.b_save[BB + j] = s.arena[A + e]
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, list_pc(p, e, SAVE_READ_L), list_addr(p, wg, e), depth)
+                        if wp.static(traced):
+                            if p.barriers != 0:
+                                for j in range(nl):
+                                    emit(tb, lane0 + j, BAR_2, wp.uint64(0), depth)
+                        ka = int(0)
+                        for j in range(m):
+                            e = int(0)
+                            if s.b_keep[BB + j] != 0:
+                                e = nk + ka
+                                ka += 1
+                            else:
+                                e = hi - rj + (j - ka)
+                            s.arena[A + e] = s.b_rid[BB + j]
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
+                        for j in range(sv):
+                            e = nk + a + j
+                            s.arena[A + e] = s.b_save[BB + j]
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, list_pc(p, e, SAVE_WRITE_L), list_addr(p, wg, e), depth)
+                        nk += a
+                        hi -= rj
+                    else:
+                        if wp.static(traced):
+                            if p.barriers != 0:
+                                for j in range(nl):
+                                    emit(tb, lane0 + j, BAR_2, wp.uint64(0), depth)
+                        ka = int(0)
+                        for j in range(m):
+                            e = int(0)
+                            if s.b_keep[BB + j] != 0:
+                                e = OUT + nk + ka
+                                ka += 1
+                            else:
+                                e = OUT + size - nrej - rj + (j - ka)
+                            s.arena[A + e] = s.b_rid[BB + j]
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
+                        nk += a
+                        nrej += rj
+                        pos += m
+                    if wp.static(traced):
+                        emit(tb, lane0, CNT_RESET, wp.uint64(p.count_off), depth)
+                        if p.barriers != 0:
+                            for j in range(nl):
+                                emit(tb, lane0 + j, BAR_3, wp.uint64(0), depth)
+                kept = nk
+                if p.inplace == 0:
+                    nst = (size + p.group - 1) // p.group
+                    for stv in range(nst):
+                        if p.strided != 0:
+                            if wp.static(traced):
+                                for j in range(nl):
+                                    emit(tb, lane0 + j, CSTRIDE, wp.uint64(0), depth)
+                        m = wp.min(p.group, size - stv * p.group)
+                        for j in range(m):
+                            e = stv * p.group + j
+                            s.arena[A + e] = s.arena[A + OUT + e]
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, list_pc(p, OUT + e, CB_READ_L), list_addr(p, wg, OUT + e), depth)
+                                emit(tb, lane0 + j, list_pc(p, e, CB_WRITE_L), list_addr(p, wg, e), depth)
+            if kept > 0:
+                if sp + 2 > p.stack_cap:
+                    status = STATUS_OVERFLOW
+                else:
+                    if wp.static(traced):
+                        emit(tb, lane0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    s.st_rec[SB + sp] = ref * 2 + 1
+                    s.st_size[SB + sp] = kept
+                    s.st_rec[SB + sp + 1] = ref * 2
+                    s.st_size[SB + sp + 1] = kept
+                    sp += 2
+                    max_sp = wp.max(max_sp, sp)
+            if wp.static(traced):
+                if p.barriers != 0:
+                    for j in range(nl):
+                        emit(tb, lane0 + j, BAR_ITEM, wp.uint64(0), depth)
+            if status != STATUS_OK:
+                break
+        out.wg_arena[tid] = wp.where(p.inplace != 0, nr, 2 * nr)
+        for i in range(nr):
+            r = r0 + i
+            out.status[r] = status
+            out.max_sp[r] = max_sp
+            bt = s.best_tri[r]
+            if status != STATUS_OK or bt < 0:
+                out.tri[r] = -1
+                out.t[r] = wp.inf
+            else:
+                out.tri[r] = bvh.tri_ids[bt]
+                out.t[r] = s.best_t[r]
+
+    return partition_traverse
+
+
+KERNEL_TRACED = _make_kernel(True)
+KERNEL_PLAIN = _make_kernel(False)

@@ -1,0 +1,602 @@
+"""Ray streaming: a workgroup visits one BVH node at a time and its lanes share the node's rays.
+
+Two families, each ``inplace`` or ``copy``:
+
+* thread per ray [bvh2_static_threadPerRay_*]: for the current node, lane j
+  takes entry j of the node's ray list, tests that ray against both children's
+  boxes within its current best distance, intersects the triangles of the hit
+  leaf children, and appends the ray to the list of each inner child it hits;
+* thread per ray per child [bvh2_static_threadPerRayPerChild_*]: pair p of the
+  node's ``2 c`` (ray, child) pairs goes to lane ``p mod L`` in stride
+  ``p div L`` (``L`` lanes): entry ``p >> 1``, child ``p & 1``; the two lanes of
+  one ray merge their leaf hits with an atomic minimum on the ray's hit record.
+
+Execution model. One Warp thread runs one workgroup (a packet of ``L`` rays,
+one per lane, consecutive in dispatch order) and performs its lanes' work lane
+by lane in explicit loops, recording each lane's events under that lane's id in
+the order the hardware issues them: every value a wave instruction reads is
+read for all its lanes before any lane's later instruction writes (the stride's
+hit records are read, then tested). Events come out grouped by instruction;
+:func:`lane_sort` orders them by lane (stable), each lane's in program order.
+
+Per node visit (the program of :func:`program` says the same as a grammar)::
+
+    POP            all lanes read the stack top (LDS, one address: a broadcast)
+    FETCH_NODE     all lanes, the node record: a wave-uniform SCALAR load
+    [STRIDE_A]     per stride (thread per ray per child only), all lanes
+      LREAD        lanes with an entry: the ray id (LDS, or global past the budget)
+      HIT_READ     its hit record (best distance, triangle): global
+      RAY_READ     its origin and direction (global), then the box test(s)
+      FETCH_TRI*   the triangles of hit leaf children
+      HIT_UPDATE   a closer hit: a store (per ray) or an atomic minimum (per child)
+      VOTE         LDS atomic: the ray prefers child 1 first
+      ATOM0 [W0]   LDS atomic: position in child 0's list [copy: write it there]
+      ATOM1 [W1]   the same for child 1
+    BAR_A          barrier
+    COUNT_READ     all lanes read the counters (LDS broadcast)
+    [STRIDE_B W0 W1 BAR_W]   inplace: the lists written back over the node's list
+    RESET PUSH_FAR PUSH_NEAR lane 0: zero the other counter block, push the children
+    BAR_B          barrier
+
+Wave-uniform work (POP, FETCH_NODE, STRIDE, COUNT_READ, barriers) is recorded
+for every lane, so the replay runs each visit and each stride as one loop
+iteration with every lane: a lane without an entry in a stride is inactive in
+that stride's instructions and is never merged into a later one.
+
+Lists. Every list is a range of the workgroup's list arena (``cap`` entries of
+4 bytes): entries below ``lds_entries`` live in LDS, the rest in global memory
+(one region per workgroup), as the measurements' kernels had to. ``copy``
+writes the children's lists at the arena's free end (child 0 at ``free``, child
+1 at ``free + c``); ``inplace`` writes them over the node's own list, far
+child's first: ``[far | near]`` from the node's list start, which is always the
+arena's live end (the near child is visited next, the far one after its whole
+subtree), so a list never moves once written. Rays that hit both inner
+children appear in both lists. The arena and the node stack are bounded by the
+tree depth (see :func:`capacity`); a packet that would overflow either ends
+with ``STATUS_OVERFLOW`` for its rays, never with a clipped list.
+
+Child order: the child that most of the node's live rays meet first, by
+direction: along the axis separating the children's box centres, a ray whose
+direction points from child 1 towards child 0 prefers child 1 (VOTE counts
+those); ties go to child 0. Closest hit: a ray's best distance shrinks as it
+meets triangles and culls its box tests and appends. Any hit: a ray that has a
+hit is skipped (and so leaves every list) from its next read on.
+
+Counters: two 16-byte blocks (n0, n1, votes, unused) used by alternate visits,
+so lane 0 can zero the next visit's block between the two barriers without a
+third one.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from cachemodel.program import If, Instr, Kind, Loop, Op, Program, Seq, Space
+
+from .emitter import TraceBuffers, emit
+from .intersect import RayPre, precompute, ray_box, ray_triangle_at
+from .stack_traversal import BOX_TEST_VALU_OPS, HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES, TRI_TEST_VALU_OPS
+from .stack_traversal import Bvh2Arrays, Rays
+
+# --- kernel resources ---------------------------------------------------------------------
+# The numbers the timing model needs from these kernels, in one place so that a table
+# compiled from an OpenCL rendering of the kernels can replace them. Until then:
+#: VGPRs per lane: ray (8), hit (2), node boxes held in SGPRs (scalar load), list positions
+#: and temporaries; estimated like stack_traversal.VGPRS_PER_LANE (an assumption).
+VGPRS_PER_LANE = 48
+#: VALU work charged to RAY_READ: both slab tests (thread per ray) or one (per child),
+#: with the direction vote (axis pick and sign test, about 6).
+RAY_BOX_VALU_OPS = BOX_TEST_VALU_OPS + 6
+CHILD_BOX_VALU_OPS = BOX_TEST_VALU_OPS // 2 + 6
+#: VALU work of a list append (position add and address computation), charged to the atomic.
+APPEND_VALU_OPS = 3
+#: Per triangle: the watertight test (stack_traversal.TRI_TEST_VALU_OPS).
+TRIANGLE_VALU_OPS = TRI_TEST_VALU_OPS
+
+LIST_ENTRY_BYTES = 4  #: one int32 ray id (packet-local)
+STACK_ENTRY_BYTES = 16  #: node, list offset, count, free arena pointer (int32 each)
+COUNTER_BYTES = 16  #: n0, n1, votes, unused (int32 each); two blocks
+MAX_GROUP = 256  #: largest workgroup (lanes); the per-lane scratch is sized for it
+
+STATUS_OK = 0
+STATUS_OVERFLOW = 1
+
+#: Why a one-wave workgroup records no barriers: a wave executes in lockstep, and LLVM's
+#: AMDGPU backend lowers ``llvm.amdgcn.s.barrier`` of a kernel whose maximum flat workgroup
+#: size fits one wavefront to WAVE_BARRIER, a scheduling fence that emits no instruction
+#: (llvm/lib/Target/AMDGPU/SIISelLowering.cpp, the s_barrier intrinsic's lowering).
+BARRIER_NOTE = "barriers are recorded only for workgroups of more than one wave"
+
+FAMILY_RAY = 0
+FAMILY_CHILD = 1
+
+# Program counters.
+(INIT_HIT, LIST_INIT_L, LIST_INIT_G, RESET_INIT, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, STRIDE_A, LREAD_L,
+ LREAD_G, HIT_READ, RAY_READ, FETCH_TRI, HIT_UPDATE, VOTE, ATOM0, W0_L, W0_G, ATOM1, W1_L, W1_G, BAR_A,
+ COUNT_READ, STRIDE_B, BAR_W, RESET, PUSH_FAR, PUSH_NEAR, BAR_B) = range(30)
+
+
+def _list_op(pc_lds: int, pc_global: int):
+    return If(Op(pc_lds), Op(pc_global))
+
+
+def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_workgroup: int) -> Program:
+    """The declared program of a ray-streaming variant.
+
+    Args:
+        name: the variant's name.
+        family: FAMILY_RAY (thread per ray) or FAMILY_CHILD (thread per ray per child).
+        inplace: children's lists written over the node's list (else into new lists).
+        lds_bytes: LDS the workgroup allocates (stack, counters, in-LDS list entries).
+        waves_per_workgroup: waves of one workgroup; barriers are part of the program only
+            when it is more than one (see :data:`BARRIER_NOTE`).
+    """
+    child = family == FAMILY_CHILD
+    bar_ = (lambda pc: [Op(pc)]) if waves_per_workgroup > 1 else (lambda pc: [])
+    copy = not inplace
+    box_ops = CHILD_BOX_VALU_OPS if child else RAY_BOX_VALU_OPS
+    G, L, S, A = Space.GLOBAL, Space.LDS, Space.SCALAR, Space.NONE
+    ld, stv, at, bar, mk = Kind.LOAD, Kind.STORE, Kind.ATOMIC, Kind.BARRIER, Kind.MARKER
+    rows = [
+        (INIT_HIT, "INIT_HIT", stv, G, HIT_BYTES, 0),
+        (LIST_INIT_L, "LIST_INIT_L", stv, L, LIST_ENTRY_BYTES, 0),
+        (LIST_INIT_G, "LIST_INIT_G", stv, G, LIST_ENTRY_BYTES, 0),
+        (RESET_INIT, "RESET_INIT", stv, L, 2 * COUNTER_BYTES, 0),
+        (PUSH_ROOT, "PUSH_ROOT", stv, L, STACK_ENTRY_BYTES, 0),
+        (BAR_INIT, "BAR_INIT", bar, A, 0, 0),
+        (POP, "POP", ld, L, STACK_ENTRY_BYTES, 2),
+        (FETCH_NODE, "FETCH_NODE", ld, S, NODE_BYTES, 0),
+        (LREAD_L, "LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
+        (LREAD_G, "LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),
+        (HIT_READ, "HIT_READ", ld, G, HIT_BYTES, 0),
+        (RAY_READ, "RAY_READ", ld, G, RAY_BYTES, box_ops),
+        (FETCH_TRI, "FETCH_TRI", ld, G, TRI_BYTES, TRIANGLE_VALU_OPS),
+        (HIT_UPDATE, "HIT_ATOMIC" if child else "HIT_WRITE", at if child else stv, G, HIT_BYTES, 0),
+        (VOTE, "VOTE", at, L, 4, 0),
+        (ATOM0, "ATOM0", at, L, 4, APPEND_VALU_OPS),
+        (W0_L, "W0_L", stv, L, LIST_ENTRY_BYTES, 0),
+        (W0_G, "W0_G", stv, G, LIST_ENTRY_BYTES, 0),
+        (ATOM1, "ATOM1", at, L, 4, APPEND_VALU_OPS),
+        (W1_L, "W1_L", stv, L, LIST_ENTRY_BYTES, 0),
+        (W1_G, "W1_G", stv, G, LIST_ENTRY_BYTES, 0),
+        (BAR_A, "BAR_A", bar, A, 0, 0),
+        (COUNT_READ, "COUNT_READ", ld, L, COUNTER_BYTES, 4),
+        (RESET, "RESET", stv, L, COUNTER_BYTES, 0),
+        (PUSH_FAR, "PUSH_FAR", stv, L, STACK_ENTRY_BYTES, 0),
+        (PUSH_NEAR, "PUSH_NEAR", stv, L, STACK_ENTRY_BYTES, 0),
+        (BAR_B, "BAR_B", bar, A, 0, 0),
+    ]
+    if child:
+        rows.append((STRIDE_A, "STRIDE_A", mk, A, 0, 1))
+    if child and inplace:
+        rows.append((STRIDE_B, "STRIDE_B", mk, A, 0, 1))
+    if inplace:
+        rows.append((BAR_W, "BAR_W", bar, A, 0, 0))
+    instrs = tuple(Instr(*r) for r in rows)
+    w0 = [_list_op(W0_L, W0_G)] if copy else []
+    w1 = [_list_op(W1_L, W1_G)] if copy else []
+    lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(HIT_READ),
+                    If(Seq(Op(RAY_READ), Loop(Op(FETCH_TRI)), If(Op(HIT_UPDATE)), If(Op(VOTE)),
+                           If(Seq(Op(ATOM0), *w0)), If(Seq(Op(ATOM1), *w1)))))
+    phase1 = Loop(Seq(Op(STRIDE_A), If(lane_work))) if child else If(lane_work)
+    visit = [Op(POP), Op(FETCH_NODE), phase1, *bar_(BAR_A), Op(COUNT_READ)]
+    if inplace:
+        writes = Seq(If(_list_op(W0_L, W0_G)), If(_list_op(W1_L, W1_G)))
+        visit += [Loop(Seq(Op(STRIDE_B), writes)) if child else writes, *bar_(BAR_W)]
+    visit += [If(Seq(Op(RESET), If(Op(PUSH_FAR)), If(Op(PUSH_NEAR)))), *bar_(BAR_B)]
+    body = Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
+               *bar_(BAR_INIT), Loop(Seq(*visit)))
+    lds_per_wave = -(-lds_bytes // waves_per_workgroup)
+    return Program(name, instrs, body, vgprs_per_lane=VGPRS_PER_LANE, lds_bytes_per_wave=lds_per_wave,
+                   waves_per_workgroup=waves_per_workgroup)
+
+
+def capacity(family: int, inplace: bool, group: int, max_depth: int) -> tuple[int, int]:
+    """Node stack entries and list arena entries a packet of ``group`` rays can need.
+
+    A visit pushes at most two children, so the stack holds at most one pending
+    far child per level plus the near one: ``max_depth + 2`` entries. Inplace, a
+    level's lists start at most ``group`` entries above its parent's and take at
+    most ``2 group``: ``group (max_depth + 2)``. Copy, each level's free pointer
+    moves up by at most ``2 group`` and a visit needs ``2 c`` above it:
+    ``group (2 max_depth + 3)``.
+    """
+    stack = max_depth + 2
+    lists = group * (max_depth + 2) if inplace else group * (2 * max_depth + 3)
+    return stack, lists
+
+
+@wp.struct
+class StreamParams:
+    """Addresses, memory split and mode of a ray-streaming launch."""
+
+    ray_base: wp.uint64
+    hit_base: wp.uint64
+    node_base: wp.uint64
+    tri_base: wp.uint64
+    list_base: wp.uint64  # global list region: glob_stride entries per workgroup
+    stack_off: int  # LDS offsets within the workgroup's allocation
+    count_off: int
+    list_off: int
+    list_lds: int  # arena entries in LDS
+    list_cap: int  # arena entries in all
+    glob_stride: int  # list_cap - list_lds
+    stack_cap: int
+    group: int  # lanes (= rays) per workgroup
+    barriers: int  # record barriers (a workgroup of several waves)
+    family: int
+    inplace: int
+    any_hit: int
+    lane_base: int  # dispatch lane (= ray slot) of the launch's first ray
+    wg_base: int  # dispatch workgroup of the launch's first workgroup
+    n_rays: int  # rays of this launch
+
+
+@wp.struct
+class StreamScratch:
+    """Per-workgroup working memory (one row per workgroup of the launch)."""
+
+    arena: wp.array(dtype=wp.int32)  # list_cap per workgroup
+    st_node: wp.array(dtype=wp.int32)  # stack_cap per workgroup
+    st_off: wp.array(dtype=wp.int32)
+    st_cnt: wp.array(dtype=wp.int32)
+    st_free: wp.array(dtype=wp.int32)
+    p_rid: wp.array(dtype=wp.int32)  # 2 MAX_GROUP per workgroup: per pair of a stride
+    p_t: wp.array(dtype=wp.float32)  # best distance as read
+    p_tri: wp.array(dtype=wp.int32)  # best triangle as read
+    p_pos0: wp.array(dtype=wp.int32)  # position in child 0's list, -1: not appended
+    p_pos1: wp.array(dtype=wp.int32)
+    pre: wp.array(dtype=RayPre)  # per ray of the launch
+    best_t: wp.array(dtype=wp.float32)
+    best_tri: wp.array(dtype=wp.int32)  # leaf-order triangle, -1: none
+
+
+@wp.struct
+class StreamOut:
+    tri: wp.array(dtype=wp.int32)  # per ray: input-file triangle id, -1 miss
+    t: wp.array(dtype=wp.float32)
+    status: wp.array(dtype=wp.int32)
+    nodes: wp.array(dtype=wp.int32)  # per ray: node visits it was read in
+    tris: wp.array(dtype=wp.int32)  # per ray: triangles tested
+    max_sp: wp.array(dtype=wp.int32)  # per ray: its workgroup's deepest stack
+    wg_arena: wp.array(dtype=wp.int32)  # per workgroup: arena entries used at most
+    depth_visits: wp.array(dtype=wp.int64)  # (256,) node visits by depth
+    depth_entries: wp.array(dtype=wp.int64)  # (256,) list entries by depth
+
+
+@wp.func
+def list_addr(p: StreamParams, wg: int, i: int):
+    """Address of arena entry ``i`` of workgroup ``wg``: an LDS offset below list_lds, else global."""
+    if i < p.list_lds:
+        return wp.uint64(p.list_off + i * 4)
+    return p.list_base + wp.uint64(wg) * wp.uint64(p.glob_stride * 4) + wp.uint64((i - p.list_lds) * 4)
+
+
+@wp.func
+def list_pc(p: StreamParams, i: int, pc_lds: int):
+    """The LDS pc for an entry in LDS, the global one (next pc) otherwise."""
+    return wp.where(i < p.list_lds, pc_lds, pc_lds + 1)
+
+
+@wp.func
+def prefers_child1(nd_lo0: wp.vec3, nd_hi0: wp.vec3, nd_lo1: wp.vec3, nd_hi1: wp.vec3, d: wp.vec3):
+    """Whether a ray of direction ``d`` meets child 1 first: along the axis that separates
+    the children's box centres most, ``d`` points from child 1 towards child 0."""
+    c = (nd_lo1 + nd_hi1) - (nd_lo0 + nd_hi0)
+    ax = int(0)
+    if wp.abs(c[1]) > wp.abs(c[ax]):
+        ax = 1
+    if wp.abs(c[2]) > wp.abs(c[ax]):
+        ax = 2
+    return d[ax] * c[ax] < 0.0
+
+
+def _make_kernel(traced: bool):
+    @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
+    def stream_traverse(rays: Rays, bvh: Bvh2Arrays, p: StreamParams, tb: TraceBuffers, s: StreamScratch,
+                        out: StreamOut):
+        tid = wp.tid()
+        wg = p.wg_base + tid
+        r0 = tid * p.group  # first ray of the packet (launch-local)
+        nl = wp.min(p.group, p.n_rays - r0)  # lanes (= rays) of this workgroup
+        lane0 = p.lane_base + r0
+        A = tid * p.list_cap
+        SB = tid * p.stack_cap
+        PB = tid * 2 * MAX_GROUP
+        child = p.family == FAMILY_CHILD
+        for j in range(nl):
+            r = r0 + j
+            s.best_t[r] = rays.tmax[r]
+            s.best_tri[r] = -1
+            s.pre[r] = precompute(rays.origin[r], rays.direction[r])
+            out.nodes[r] = 0
+            out.tris[r] = 0
+            s.arena[A + j] = j
+            if wp.static(traced):
+                emit(tb, lane0 + j, INIT_HIT, p.hit_base + wp.uint64(lane0 + j) * wp.uint64(HIT_BYTES), 0)
+                emit(tb, lane0 + j, list_pc(p, j, LIST_INIT_L), list_addr(p, wg, j), 0)
+        if wp.static(traced):
+            emit(tb, lane0, RESET_INIT, wp.uint64(p.count_off), 0)
+            emit(tb, lane0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
+            if p.barriers != 0:
+                for j in range(nl):
+                    emit(tb, lane0 + j, BAR_INIT, wp.uint64(0), 0)
+        s.st_node[SB] = 0
+        s.st_off[SB] = 0
+        s.st_cnt[SB] = nl
+        s.st_free[SB] = nl
+        sp = int(1)
+        max_sp = int(1)
+        max_arena = nl
+        visit = int(0)
+        status = int(STATUS_OK)
+        while sp > 0:
+            sp -= 1
+            node = s.st_node[SB + sp]
+            off = s.st_off[SB + sp]
+            cnt = s.st_cnt[SB + sp]
+            free = s.st_free[SB + sp]
+            depth = bvh.depth[node]
+            par = visit % 2
+            visit += 1
+            cbase = p.count_off + par * COUNTER_BYTES
+            if wp.static(traced):
+                for j in range(nl):
+                    emit(tb, lane0 + j, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    emit(tb, lane0 + j, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+            wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
+            wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
+            nd = bvh.nodes[node]
+            ref0 = nd.link[0]
+            ref1 = nd.link[1]
+            base0 = free
+            base1 = free + cnt
+            fits = True
+            if p.inplace == 0 and free + 2 * cnt > p.list_cap:
+                fits = False
+            n0 = int(0)
+            n1 = int(0)
+            votes = int(0)
+            npairs = wp.where(child, 2 * cnt, cnt)
+            nstride = (npairs + nl - 1) // nl
+            if not fits:
+                nstride = 0
+            for st in range(nstride):
+                if child:
+                    if wp.static(traced):
+                        for j in range(nl):
+                            emit(tb, lane0 + j, STRIDE_A, wp.uint64(0), depth)
+                m = wp.min(nl, npairs - st * nl)
+                # every lane's entry and hit record are read before any lane of the stride tests
+                for j in range(m):
+                    q = st * nl + j
+                    e = wp.where(child, q // 2, q)
+                    ai = off + e
+                    rid = s.arena[A + ai]
+                    r = r0 + rid
+                    s.p_rid[PB + q] = rid
+                    s.p_t[PB + q] = s.best_t[r]
+                    s.p_tri[PB + q] = s.best_tri[r]
+                    s.p_pos0[PB + q] = -1
+                    s.p_pos1[PB + q] = -1
+                    if wp.static(traced):
+                        emit(tb, lane0 + j, list_pc(p, ai, LREAD_L), list_addr(p, wg, ai), depth)
+                        emit(tb, lane0 + j, HIT_READ,
+                             p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES), depth)
+                for j in range(m):
+                    q = st * nl + j
+                    rid = s.p_rid[PB + q]
+                    r = r0 + rid
+                    best = s.p_t[PB + q]
+                    if p.any_hit != 0 and s.p_tri[PB + q] >= 0:
+                        continue  # the ray is done: it leaves every list
+                    k = wp.where(child, q % 2, -1)  # the lane's child, -1: both
+                    out.nodes[r] = out.nodes[r] + wp.where(k == 1, 0, 1)
+                    if wp.static(traced):
+                        emit(tb, lane0 + j, RAY_READ, p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES),
+                             depth)
+                    pre = s.pre[r]
+                    tmin = rays.tmin[r]
+                    e0 = float(-1.0)
+                    e1 = float(-1.0)
+                    if k != 1:
+                        e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
+                    if k != 0:
+                        e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
+                    hit0 = e0 >= 0.0 and (ref0 >= 0 or nd.link[2] > 0)
+                    hit1 = e1 >= 0.0 and (ref1 >= 0 or nd.link[3] > 0)
+                    n_leaf0 = wp.where(hit0 and ref0 < 0, nd.link[2], 0)
+                    n_leaf1 = wp.where(hit1 and ref1 < 0, nd.link[3], 0)
+                    found = int(-1)
+                    if n_leaf0 + n_leaf1 > 0:
+                        f0 = -1 - ref0
+                        f1 = -1 - ref1 - n_leaf0
+                        for kk in range(n_leaf0 + n_leaf1):
+                            ti = wp.where(kk < n_leaf0, f0 + kk, f1 + kk)
+                            out.tris[r] = out.tris[r] + 1
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, FETCH_TRI, p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
+                                     depth + 1)
+                            t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
+                            if t >= 0.0:
+                                best = t
+                                found = ti
+                                if p.any_hit != 0:
+                                    break
+                    if found >= 0:
+                        if wp.static(traced):
+                            emit(tb, lane0 + j, HIT_UPDATE,
+                                 p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
+                        # per ray: the lane owns the record; per child: an atomic minimum of
+                        # (distance, triangle), the order of the packed 64-bit value
+                        cur_t = s.best_t[r]
+                        if best < cur_t or (best == cur_t and found < s.best_tri[r]):
+                            s.best_t[r] = best
+                            s.best_tri[r] = found
+                    if p.any_hit != 0 and found >= 0:
+                        continue
+                    in0 = hit0 and ref0 >= 0 and e0 <= best
+                    in1 = hit1 and ref1 >= 0 and e1 <= best
+                    if k != 1 and prefers_child1(nd.lo0, nd.hi0, nd.lo1, nd.hi1, rays.direction[r]):
+                        votes += 1
+                        if wp.static(traced):
+                            emit(tb, lane0 + j, VOTE, wp.uint64(cbase + 8), depth)
+                    if in0:
+                        s.p_pos0[PB + q] = n0
+                        if wp.static(traced):
+                            emit(tb, lane0 + j, ATOM0, wp.uint64(cbase), depth)
+                        if p.inplace == 0:
+                            s.arena[A + base0 + n0] = rid
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, list_pc(p, base0 + n0, W0_L), list_addr(p, wg, base0 + n0),
+                                     depth)
+                        n0 += 1
+                    if in1:
+                        s.p_pos1[PB + q] = n1
+                        if wp.static(traced):
+                            emit(tb, lane0 + j, ATOM1, wp.uint64(cbase + 4), depth)
+                        if p.inplace == 0:
+                            s.arena[A + base1 + n1] = rid
+                            if wp.static(traced):
+                                emit(tb, lane0 + j, list_pc(p, base1 + n1, W1_L), list_addr(p, wg, base1 + n1),
+                                     depth)
+                        n1 += 1
+            if wp.static(traced):
+                for j in range(nl):
+                    if p.barriers != 0:
+                        emit(tb, lane0 + j, BAR_A, wp.uint64(0), depth)
+                    emit(tb, lane0 + j, COUNT_READ, wp.uint64(cbase), depth)
+            near = wp.where(2 * votes > cnt, 1, 0)
+            n_near = wp.where(near == 1, n1, n0)
+            n_far = wp.where(near == 1, n0, n1)
+            near_off = int(0)
+            far_off = int(0)
+            near_free = int(0)
+            far_free = int(0)
+            if p.inplace != 0:
+                far_off = off
+                near_off = off + n_far
+                far_free = off + n_far
+                near_free = off + n_far + n_near
+                if off + n0 + n1 > p.list_cap:
+                    fits = False
+                else:
+                    max_arena = wp.max(max_arena, off + n0 + n1)
+                    b0 = wp.where(near == 0, near_off, far_off)
+                    b1 = wp.where(near == 1, near_off, far_off)
+                    nst = wp.where(fits, nstride, 0)
+                    for st in range(nst):
+                        if child:
+                            if wp.static(traced):
+                                for j in range(nl):
+                                    emit(tb, lane0 + j, STRIDE_B, wp.uint64(0), depth)
+                        m = wp.min(nl, npairs - st * nl)
+                        for j in range(m):
+                            q = st * nl + j
+                            rid = s.p_rid[PB + q]
+                            ps0 = s.p_pos0[PB + q]
+                            ps1 = s.p_pos1[PB + q]
+                            if ps0 >= 0:
+                                s.arena[A + b0 + ps0] = rid
+                                if wp.static(traced):
+                                    emit(tb, lane0 + j, list_pc(p, b0 + ps0, W0_L), list_addr(p, wg, b0 + ps0), depth)
+                            if ps1 >= 0:
+                                s.arena[A + b1 + ps1] = rid
+                                if wp.static(traced):
+                                    emit(tb, lane0 + j, list_pc(p, b1 + ps1, W1_L), list_addr(p, wg, b1 + ps1), depth)
+                if wp.static(traced):
+                    if p.barriers != 0:
+                        for j in range(nl):
+                            emit(tb, lane0 + j, BAR_W, wp.uint64(0), depth)
+            else:
+                near_off = wp.where(near == 1, base1, base0)
+                far_off = wp.where(near == 1, base0, base1)
+                near_free = base1 + n1
+                far_free = base1 + n1
+                if fits:
+                    max_arena = wp.max(max_arena, base1 + n1)
+            pushes = wp.where(n_far > 0, 1, 0) + wp.where(n_near > 0, 1, 0)
+            if sp + pushes > p.stack_cap:
+                fits = False
+            if not fits:
+                status = STATUS_OVERFLOW
+                pushes = 0
+            if wp.static(traced):
+                emit(tb, lane0, RESET, wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
+            if pushes > 0:
+                ref_near = wp.where(near == 1, ref1, ref0)
+                ref_far = wp.where(near == 1, ref0, ref1)
+                if n_far > 0:
+                    if wp.static(traced):
+                        emit(tb, lane0, PUSH_FAR, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    s.st_node[SB + sp] = ref_far
+                    s.st_off[SB + sp] = far_off
+                    s.st_cnt[SB + sp] = n_far
+                    s.st_free[SB + sp] = far_free
+                    sp += 1
+                if n_near > 0:
+                    if wp.static(traced):
+                        emit(tb, lane0, PUSH_NEAR, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    s.st_node[SB + sp] = ref_near
+                    s.st_off[SB + sp] = near_off
+                    s.st_cnt[SB + sp] = n_near
+                    s.st_free[SB + sp] = near_free
+                    sp += 1
+                max_sp = wp.max(max_sp, sp)
+            if wp.static(traced):
+                if p.barriers != 0:
+                    for j in range(nl):
+                        emit(tb, lane0 + j, BAR_B, wp.uint64(0), depth)
+            if status != STATUS_OK:
+                break
+        out.wg_arena[tid] = max_arena
+        for j in range(nl):
+            r = r0 + j
+            out.status[r] = status
+            out.max_sp[r] = max_sp
+            bt = s.best_tri[r]
+            if status != STATUS_OK or bt < 0:
+                out.tri[r] = -1
+                out.t[r] = wp.inf
+            else:
+                out.tri[r] = bvh.tri_ids[bt]
+                out.t[r] = s.best_t[r]
+
+    return stream_traverse
+
+
+#: The kernel with and without recording, compiled from the one source above.
+KERNEL_TRACED = _make_kernel(True)
+KERNEL_PLAIN = _make_kernel(False)
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def lane_sort(src_lane: wp.array(dtype=wp.uint32), src_pc: wp.array(dtype=wp.uint16),
+              src_addr: wp.array(dtype=wp.uint64), src_depth: wp.array(dtype=wp.uint8), n: int,
+              first_lane: int, n_lanes: int, count: wp.array(dtype=wp.int64),
+              dst_lane: wp.array(dtype=wp.uint32), dst_pc: wp.array(dtype=wp.uint16),
+              dst_addr: wp.array(dtype=wp.uint64), dst_depth: wp.array(dtype=wp.uint8)):
+    """Stable counting sort of ``n`` events of lanes ``first_lane .. first_lane + n_lanes - 1`` by lane.
+
+    One thread: count per lane, exclusive prefix, scatter in source order (so each
+    lane keeps its program order). ``count`` has ``n_lanes + 1`` entries.
+    """
+    for i in range(n_lanes + 1):
+        count[i] = wp.int64(0)
+    i = int(0)
+    while i < n:
+        li = int(src_lane[i]) - first_lane
+        count[li + 1] = count[li + 1] + wp.int64(1)
+        i += 1
+    for l in range(n_lanes):
+        count[l + 1] = count[l + 1] + count[l]
+    i = int(0)
+    while i < n:
+        li = int(src_lane[i]) - first_lane
+        o = count[li]
+        count[li] = o + wp.int64(1)
+        dst_lane[o] = src_lane[i]
+        dst_pc[o] = src_pc[i]
+        dst_addr[o] = src_addr[i]
+        dst_depth[o] = src_depth[i]
+        i += 1

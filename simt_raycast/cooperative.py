@@ -1,0 +1,454 @@
+"""The cooperative variants: ray streaming and partitioning, one Warp thread per workgroup.
+
+Six variants of the Fury X measurements, registered in :mod:`simt_raycast.traverse`
+after the single-ray ones (families ``stream`` and ``partition``):
+
+=====================  ================================================  =========================
+name                   alias (measurement name)                          kernel
+=====================  ================================================  =========================
+stream-ray-inplace     bvh2_static_threadPerRay_inplace                  kernels.ray_streaming
+stream-ray-copy        bvh2_static_threadPerRay_copy                     kernels.ray_streaming
+stream-child-inplace   bvh2_static_threadPerRayPerChild_inplace          kernels.ray_streaming
+stream-child-copy      bvh2_static_threadPerRayPerChild_copy             kernels.ray_streaming
+partition-inplace      bvh2_partitioning_inplace                         kernels.partition
+partition-copy         bvh2_partitioning_copy                            kernels.partition
+=====================  ================================================  =========================
+
+A workgroup of ``workgroup_size`` lanes (64, 128 or 256: one to four waves)
+takes a packet of as many consecutive rays in dispatch order, one ray slot per
+lane, so the trace's lanes are the rays' slots as for every other variant.
+The kernel records each lane's events in hardware issue order; the runner
+sorts each launch's events by lane (a native stable counting sort) into the
+result. Rays are cut into chunks of whole packets and two Python threads
+launch them, as :func:`simt_raycast.traverse.run` does.
+
+Memory. A workgroup's node stack, counters and list arena are sized for the
+worst case of the tree's depth (``kernels.ray_streaming.capacity``,
+``kernels.partition.capacity``), or ``list_entries`` if given. LDS holds the
+stack, the counters and as much of the arena as ``lds_budget`` bytes per
+workgroup allow; the rest of the arena is in global memory, one region per
+workgroup (the address map's ``lists``). Every LDS byte is the program's
+``lds_bytes_per_wave x waves_per_workgroup``, so it bounds occupancy. A budget
+that cannot hold the stack and counters is a ValueError; a packet that needs
+more list or stack entries than it has raises :class:`ListOverflowError` (or,
+with ``allow_overflow``, returns its rays as misses with ``STATUS_OVERFLOW``),
+never a clipped list.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+import kernels
+from kernels import partition as kp
+from kernels import ray_streaming as ks
+from kernels import stack_traversal as st
+
+from .addressmap import AddressMap
+from .rays import Hits, RaySet
+from .traverse import (WAVE, Accel, StackOverflowError, TraversalResult, Variant, _EventStore, _finish,
+                       register_variant)
+
+WORKGROUP_SIZES = (64, 128, 256)
+#: Default LDS per workgroup for stacks and lists: 16 KB, what a 64-entry LDS stack takes per
+#: wave in ``stack-lds`` (the measurements' kernels needed 10 to 15 KB per wave for 20 levels).
+DEFAULT_LDS_BUDGET = 16384
+
+_FAMILY = {"stream-ray": ks.FAMILY_RAY, "stream-child": ks.FAMILY_CHILD}
+
+
+class ListOverflowError(StackOverflowError):
+    """A packet needed more ray-list or node-stack entries than its workgroup was given."""
+
+
+@dataclass(frozen=True)
+class MemoryPlan:
+    """Where a cooperative variant's per-workgroup state lives, in bytes and entries.
+
+    Attributes:
+        group: lanes per workgroup (= rays per packet).
+        packet: rays per packet.
+        stack_entries: node (work) stack capacity.
+        stack_bytes: its LDS bytes.
+        counter_bytes: LDS bytes of the list counters.
+        list_entries: list arena capacity (entries of 4 bytes).
+        list_entries_lds: arena entries held in LDS; the rest are in global memory.
+        lds_bytes: LDS per workgroup: stack + counters + in-LDS list entries.
+        global_list_bytes_per_workgroup: the arena's global part.
+    """
+
+    group: int
+    packet: int
+    stack_entries: int
+    stack_bytes: int
+    counter_bytes: int
+    list_entries: int
+    list_entries_lds: int
+    lds_bytes: int
+    global_list_bytes_per_workgroup: int
+
+    @property
+    def waves_per_workgroup(self) -> int:
+        return -(-self.group // WAVE)
+
+    def to_dict(self) -> dict:
+        return {"workgroup_size": self.group, "packet_size": self.packet, "stack_entries": self.stack_entries,
+                "stack_bytes": self.stack_bytes, "counter_bytes": self.counter_bytes,
+                "list_entries": self.list_entries, "list_entries_lds": self.list_entries_lds,
+                "lds_bytes_per_workgroup": self.lds_bytes,
+                "global_list_bytes_per_workgroup": self.global_list_bytes_per_workgroup}
+
+
+def memory_plan(variant: str, accel: Accel, workgroup_size: int = 64, lds_budget: int = DEFAULT_LDS_BUDGET,
+                list_entries: int | None = None, packet_size: int | None = None) -> MemoryPlan:
+    """The per-workgroup memory of a cooperative variant on ``accel``'s tree.
+
+    Raises:
+        ValueError: a bad workgroup or packet size, a budget too small for the stack and
+            counters, or fewer list entries than a packet's first list needs.
+    """
+    if workgroup_size not in WORKGROUP_SIZES:
+        raise ValueError(f"workgroup_size must be one of {WORKGROUP_SIZES}, got {workgroup_size}")
+    packet = workgroup_size if packet_size is None else int(packet_size)
+    partition = variant.startswith("partition")
+    if packet != workgroup_size and not partition:
+        raise ValueError(f"{variant}: the packet is the workgroup's rays, one per lane: packet_size must equal "
+                         f"workgroup_size ({workgroup_size}), got {packet}")
+    if packet < workgroup_size or packet % workgroup_size:
+        raise ValueError(f"{variant}: packet_size {packet} must be a multiple of workgroup_size {workgroup_size}")
+    inplace = variant.endswith("inplace")
+    depth = int(accel.nodes.depth.max(initial=0))
+    if partition:
+        stack, lists = kp.capacity(inplace, packet, depth)
+        entry, counters = kp.STACK_ENTRY_BYTES, kp.COUNTER_BYTES
+        need = packet
+    else:
+        stack, lists = ks.capacity(_FAMILY[variant.rsplit("-", 1)[0]], inplace, workgroup_size, depth)
+        entry, counters = ks.STACK_ENTRY_BYTES, 2 * ks.COUNTER_BYTES
+        need = workgroup_size
+    if list_entries is not None:
+        if int(list_entries) < need:
+            raise ValueError(f"{variant}: list_entries {list_entries} cannot hold a packet's {need} rays")
+        lists = int(list_entries)
+    fixed = stack * entry + counters
+    if lds_budget < fixed:
+        raise ValueError(f"{variant}: an LDS budget of {lds_budget} B per workgroup cannot hold the node stack "
+                         f"({stack} entries x {entry} B) and the counters ({counters} B): give at least {fixed} B")
+    in_lds = min(lists, (int(lds_budget) - fixed) // ks.LIST_ENTRY_BYTES)
+    return MemoryPlan(group=workgroup_size, packet=packet, stack_entries=stack, stack_bytes=stack * entry,
+                      counter_bytes=counters, list_entries=lists, list_entries_lds=in_lds,
+                      lds_bytes=fixed + in_lds * ks.LIST_ENTRY_BYTES,
+                      global_list_bytes_per_workgroup=(lists - in_lds) * ks.LIST_ENTRY_BYTES)
+
+
+def program_for(variant: str, plan: MemoryPlan):
+    """The declared program of a cooperative variant with this memory plan."""
+    w = plan.waves_per_workgroup
+    if variant.startswith("partition"):
+        return kp.program(variant, variant.endswith("inplace"), plan.lds_bytes, w, plan.packet > plan.group)
+    return ks.program(variant, _FAMILY[variant.rsplit("-", 1)[0]], variant.endswith("inplace"), plan.lds_bytes, w)
+
+
+def address_map_for(accel: Accel, n_rays: int, plan: MemoryPlan) -> AddressMap:
+    """Rays, hits, nodes, triangles and the global part of every workgroup's list arena."""
+    n_wg = -(-n_rays // plan.packet)
+    return AddressMap.build([("rays", n_rays * st.RAY_BYTES), ("hits", n_rays * st.HIT_BYTES),
+                             ("nodes", len(accel.nodes.refs) * st.NODE_BYTES),
+                             ("tris", len(accel.tris.ids) * st.TRI_BYTES),
+                             ("lists", n_wg * plan.global_list_bytes_per_workgroup)])
+
+
+class _Worker:
+    """One launching thread's scratch memory, sized for a chunk and reused across its chunks."""
+
+    def __init__(self, partition: bool, plan: MemoryPlan, chunk: int):
+        dev = kernels.DEVICE
+        n_wg = -(-chunk // plan.packet)
+        i32 = lambda n: wp.empty(max(n, 1), dtype=wp.int32, device=dev)  # noqa: E731
+        if partition:
+            s = kp.PartScratch()
+            s.arena = i32(n_wg * plan.list_entries)
+            s.st_rec, s.st_size = i32(n_wg * plan.stack_entries), i32(n_wg * plan.stack_entries)
+            s.b_rid, s.b_keep, s.b_save = (i32(n_wg * plan.group) for _ in range(3))
+        else:
+            s = ks.StreamScratch()
+            s.arena = i32(n_wg * plan.list_entries)
+            s.st_node, s.st_off, s.st_cnt, s.st_free = (i32(n_wg * plan.stack_entries) for _ in range(4))
+            npair = n_wg * 2 * ks.MAX_GROUP
+            s.p_rid, s.p_tri, s.p_pos0, s.p_pos1 = (i32(npair) for _ in range(4))
+            s.p_t = wp.empty(npair, dtype=wp.float32, device=dev)
+        s.pre = wp.empty(chunk, dtype=kernels.intersect.RayPre, device=dev)
+        s.best_t = wp.empty(chunk, dtype=wp.float32, device=dev)
+        s.best_tri = i32(chunk)
+        self.scratch = s
+        self.depth_visits = np.zeros(256, np.int64)
+        self.depth_entries = np.zeros(256, np.int64)
+        self.staging = None
+        self.count = wp.empty(chunk * 4 + 1, dtype=wp.int64, device=dev)
+
+
+_STAGING: dict = {}  # per launching thread: the store a launch records into before the lane sort
+
+
+def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: bool = True, keep_events: bool = True,
+                    stack_entries: int = 64, lds_layout: str = "interleaved", threads: int = 2,
+                    chunk_rays: int = 16384, events_per_ray_hint: int = 200, allow_overflow: bool = False,
+                    progress=None, lanes: tuple | None = None, workgroup_size: int = 64,
+                    lds_budget: int = DEFAULT_LDS_BUDGET, list_entries: int | None = None,
+                    packet_size: int | None = None) -> TraversalResult:
+    """Trace ``rays`` with a cooperative variant (the runner of families ``stream`` and ``partition``).
+
+    Args:
+        variant: the variant.
+        accel, rays, traced, keep_events, threads, chunk_rays, events_per_ray_hint,
+            allow_overflow, progress: as for :func:`simt_raycast.traverse.run`.
+        stack_entries, lds_layout: the stack variants' parameters, unused: a cooperative
+            variant's stack is sized by the tree's depth (see :func:`memory_plan`).
+        lanes: ``(lo, hi)``: trace rays ``lo <= i < hi`` as those lanes of the whole
+            dispatch; ``lo`` must start a packet. The packet holding ``hi - 1`` runs whole
+            (its lanes work together) and the result is cut at ``hi``, exactly as
+            :meth:`Events.lanes` cuts the whole run's trace.
+        workgroup_size: lanes per workgroup (64, 128, 256) and rays per packet.
+        lds_budget: LDS bytes a workgroup may allocate for its stack, counters and lists.
+        list_entries: list arena capacity per workgroup (default: the worst case of the tree).
+        packet_size: rays per packet; must equal ``workgroup_size`` except for the
+            partitioning variants, whose packets may be a multiple of it (then the trace's
+            lanes are the workgroups' lanes, ``params["rays_per_lane"]`` rays each, and
+            ``lanes`` is not supported).
+
+    Raises:
+        ListOverflowError: a packet overflowed its lists or stack and ``allow_overflow`` is False.
+        ValueError: bad parameters.
+    """
+    del stack_entries, lds_layout
+    name = variant.name
+    partition = variant.family == "partition"
+    plan = memory_plan(name, accel, workgroup_size, lds_budget, list_entries, packet_size)
+    P, G = plan.packet, plan.group
+    if threads not in (1, 2):
+        raise ValueError(f"threads must be 1 or 2, got {threads}")
+    n_all = len(rays)
+    if lanes is None:
+        lo_r, hi_r = 0, n_all
+        hi_cut = n_all
+    else:
+        if P != G:
+            raise ValueError(f"{name}: lanes= needs packet_size == workgroup_size")
+        lo_r, hi_cut = (int(x) for x in lanes)
+        if not 0 <= lo_r <= hi_cut <= n_all:
+            raise ValueError(f"lanes {lo_r}:{hi_cut} is outside the ray set's 0:{n_all}")
+        if lo_r % P:
+            raise ValueError(f"{name}: lanes must start at a packet ({P} rays), got {lo_r}")
+        hi_r = min(n_all, -(-hi_cut // P) * P)
+    n = hi_r - lo_r
+    prog = program_for(name, plan)
+    amap = address_map_for(accel, n_all, plan)
+    dev = kernels.DEVICE
+
+    inplace = int(name.endswith("inplace"))
+    family = 0 if partition else _FAMILY[name.rsplit("-", 1)[0]]
+    bases = {k: wp.uint64(amap.base(k)) for k in ("rays", "hits", "nodes", "tris", "lists")}
+    lanes_of = (lambda r: r // P * G + min(G, r % P)) if P != G else (lambda r: r)  # lanes before ray r
+    first_lane = lanes_of(lo_r)
+
+    def params(lo: int, hi: int):
+        """The launch parameters of rays lo..hi (offsets within the run)."""
+        prm = kp.PartParams() if partition else ks.StreamParams()
+        prm.ray_base, prm.hit_base, prm.node_base = bases["rays"], bases["hits"], bases["nodes"]
+        prm.tri_base, prm.list_base = bases["tris"], bases["lists"]
+        prm.stack_off = 0
+        prm.count_off = plan.stack_bytes
+        prm.list_off = plan.stack_bytes + plan.counter_bytes
+        prm.list_lds, prm.list_cap = plan.list_entries_lds, plan.list_entries
+        prm.glob_stride = plan.list_entries - plan.list_entries_lds
+        prm.stack_cap = plan.stack_entries
+        prm.group, prm.inplace, prm.any_hit = G, inplace, int(rays.any_hit)
+        prm.barriers = int(plan.waves_per_workgroup > 1)
+        prm.wg_base = (lo_r + lo) // P
+        prm.n_rays = hi - lo
+        prm.lane_base = first_lane + lanes_of(lo)
+        if partition:
+            prm.packet, prm.strided = P, int(P > G)
+            prm.ray_base_index = lo_r + lo
+        else:
+            prm.family = family
+        return prm
+
+    r_o = wp.array(np.ascontiguousarray(rays.origins[lo_r:hi_r], np.float32), dtype=wp.vec3, device=dev)
+    r_d = wp.array(np.ascontiguousarray(rays.directions[lo_r:hi_r], np.float32), dtype=wp.vec3, device=dev)
+    r_tmin = wp.array(np.ascontiguousarray(rays.tmin[lo_r:hi_r], np.float32), dtype=wp.float32, device=dev)
+    r_tmax = wp.array(np.ascontiguousarray(rays.tmax[lo_r:hi_r], np.float32), dtype=wp.float32, device=dev)
+    outs = {k: np.empty(n, dtype=np.float32 if k == "t" else np.int32)
+            for k in ("tri", "t", "status", "nodes", "tris", "max_sp")}
+    out_wp = {k: wp.array(a, dtype=wp.float32 if k == "t" else wp.int32, device=dev, copy=False)
+              for k, a in outs.items()}
+    n_wg = -(-n // P)
+    wg_arena = np.zeros(max(n_wg, 1), np.int32)
+    wg_arena_wp = wp.array(wg_arena, dtype=wp.int32, device=dev, copy=False)
+    bvh_arrays = accel.warp_arrays()
+    mod = kp if partition else ks
+    kernel = mod.KERNEL_TRACED if traced else mod.KERNEL_PLAIN
+
+    chunk = max(P, -(-chunk_rays // P) * P)
+    starts = list(range(0, n, chunk))
+    n_chunks = len(starts)
+    threads = min(threads, n_chunks) if n_chunks else 1
+    keep = traced and keep_events
+    n_hw = lanes_of(n) if P != G else n
+    result = _EventStore(n * 100) if keep else None
+    side = _EventStore(n * 50) if keep and threads == 2 else None
+    placed: dict = {}
+    n_events = [0] * n_chunks
+    span = [0, n_chunks - 1]
+    lock = threading.Lock()
+    errors: list = []
+    workers = [_Worker(partition, plan, chunk) for _ in range(threads)]
+
+    def take(slot: int):
+        with lock:
+            if span[0] > span[1]:
+                return None
+            ci = span[0] if slot == 0 else span[1]
+            span[slot] += 1 if slot == 0 else -1
+            return ci
+
+    def launch(slot: int, ci: int):
+        wk = workers[slot]
+        lo = starts[ci]
+        hi = min(lo + chunk, n)
+        rs = st.Rays()
+        rs.origin, rs.direction, rs.tmin, rs.tmax = r_o[lo:hi], r_d[lo:hi], r_tmin[lo:hi], r_tmax[lo:hi]
+        o = kp.PartOut() if partition else ks.StreamOut()
+        o.tri, o.t, o.status = out_wp["tri"][lo:hi], out_wp["t"][lo:hi], out_wp["status"][lo:hi]
+        o.nodes, o.tris, o.max_sp = out_wp["nodes"][lo:hi], out_wp["tris"][lo:hi], out_wp["max_sp"][lo:hi]
+        o.wg_arena = wg_arena_wp[lo // P:]
+        visits, entries = np.zeros(256, np.int64), np.zeros(256, np.int64)
+        o.depth_visits = wp.array(visits, dtype=wp.int64, device=dev, copy=False)
+        o.depth_entries = wp.array(entries, dtype=wp.int64, device=dev, copy=False)
+        pc = params(lo, hi)
+        dim = -(-(hi - lo) // P)
+        if not traced:
+            wp.launch(kernel, dim=dim, inputs=[rs, bvh_arrays, pc, _empty_buffers(), wk.scratch, o], device=dev)
+            wk.depth_visits += visits
+            wk.depth_entries += entries
+            return
+        stage = _STAGING.get(slot)
+        if stage is None:
+            stage = _STAGING[slot] = _EventStore((hi - lo) * events_per_ray_hint)
+        stage.used = 0
+        want = (hi - lo) * events_per_ray_hint
+        while True:
+            stage.reserve(want)
+            wp.launch(kernel, dim=dim, inputs=[rs, bvh_arrays, pc, stage.buffers(), wk.scratch, o], device=dev)
+            used = stage.written()
+            if used <= stage.capacity:
+                break
+            want = int(used * 1.25) + 1024  # the chunk did not fit: grow and rerun it
+            visits[:] = 0  # the rerun counts again
+            entries[:] = 0
+        wk.depth_visits += visits
+        wk.depth_entries += entries
+        n_events[ci] = used
+        if keep:
+            dest = result if slot == 0 else side
+            dest.reserve(used)
+            first = pc.lane_base
+            n_l = lanes_of(hi) - lanes_of(lo)
+            wp.launch(ks.lane_sort, dim=1, device=dev, inputs=[
+                stage._wp["lane"], stage._wp["pc"], stage._wp["addr"], stage._wp["depth"], used, first, n_l,
+                wk.count, dest._wp["lane"][dest.used:], dest._wp["pc"][dest.used:], dest._wp["addr"][dest.used:],
+                dest._wp["depth"][dest.used:]])
+            if slot == 1:
+                placed[ci] = (dest.used, used)
+            dest.used += used
+
+    def worker(slot: int):
+        try:
+            while (ci := take(slot)) is not None:
+                launch(slot, ci)
+                if progress is not None:
+                    with lock:
+                        progress(min(starts[ci] + chunk, n) - starts[ci])
+        except BaseException as exc:  # surfaced in the calling thread below
+            errors.append(exc)
+            with lock:
+                span[0], span[1] = 1, 0
+
+    t0 = time.perf_counter()
+    if threads == 1:
+        worker(0)
+    else:
+        ts = [threading.Thread(target=worker, args=(s,)) for s in range(threads)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+    if errors:
+        raise errors[0]
+    events = None
+    if keep:
+        events = _finish(result, side, placed, n_hw, first_lane)
+        if hi_cut < hi_r:
+            events = events.lanes(0, hi_cut - lo_r)
+    seconds = time.perf_counter() - t0
+
+    cut = hi_cut - lo_r
+    status = outs["status"][:cut]
+    n_over = int(np.count_nonzero(status == ks.STATUS_OVERFLOW))
+    if n_over and not allow_overflow:
+        first = lo_r + int(np.argmax(status == ks.STATUS_OVERFLOW))
+        raise ListOverflowError(
+            f"{name}: {n_over} of {cut} rays are in packets that overflowed their {plan.list_entries}-entry ray "
+            f"lists or {plan.stack_entries}-entry node stack (first: ray {first}); give more list_entries "
+            f"(the default is the tree's worst case)")
+    visits = sum(w.depth_visits for w in workers)
+    entries = sum(w.depth_entries for w in workers)
+    d = np.flatnonzero(visits)
+    stats = {"ray_list_length_by_depth": {int(k): float(entries[k] / visits[k]) for k in d},
+             "node_visits_by_depth": {int(k): int(visits[k]) for k in d},
+             "max_list_entries_used": int(wg_arena.max(initial=0)),
+             "max_stack_entries_used": int(outs["max_sp"].max(initial=0)),
+             "global_list_bytes": int(amap["lists"].size), **plan.to_dict()}
+    hits = Hits(tri=outs["tri"][:cut], t=outs["t"][:cut])
+    params = {"workgroup_size": G, "packet_size": P, "rays_per_lane": P // G, "lds_budget": int(lds_budget),
+              "list_entries": plan.list_entries, "placement": variant.placement, "wave_size": WAVE}
+    return TraversalResult(variant=name, program=prog, hits=hits, events=events, address_map=amap, status=status,
+                           nodes=outs["nodes"][:cut], tris=outs["tris"][:cut], max_stack=outs["max_sp"][:cut],
+                           seconds=seconds, n_events=int(sum(n_events)) if lanes is None else
+                           (len(events) if events is not None else int(sum(n_events))),
+                           params=params, stats=stats)
+
+
+_EMPTY: dict = {}
+
+
+def _empty_buffers():
+    if not _EMPTY:
+        from kernels import emitter
+
+        _EMPTY["tb"] = emitter.make_buffers(0, kernels.DEVICE)
+    return _EMPTY["tb"]
+
+
+_VARIANTS = (
+    ("stream-ray-inplace", "stream", "ray streaming, a lane per ray of the node's list, lists reordered in place",
+     ("bvh2_static_threadPerRay_inplace",)),
+    ("stream-ray-copy", "stream", "ray streaming, a lane per ray of the node's list, new lists per child",
+     ("bvh2_static_threadPerRay_copy",)),
+    ("stream-child-inplace", "stream", "ray streaming, a lane per (ray, child) pair, lists reordered in place",
+     ("bvh2_static_threadPerRayPerChild_inplace",)),
+    ("stream-child-copy", "stream", "ray streaming, a lane per (ray, child) pair, new lists per child",
+     ("bvh2_static_threadPerRayPerChild_copy",)),
+    ("partition-inplace", "partition", "depth-first ray partitioning in bounded LDS, in-place partition",
+     ("bvh2_partitioning_inplace",)),
+    ("partition-copy", "partition", "depth-first ray partitioning in bounded LDS, separate output list",
+     ("bvh2_partitioning_copy",)),
+)
+
+for _name, _family, _desc, _aliases in _VARIANTS:
+    register_variant(Variant(_name, "lds", _desc, _aliases, family=_family), runner=run_cooperative)
