@@ -157,7 +157,8 @@ def _coalesce_kernel(
             # are one range of indices, that of its instructions' lane_event positions.
             wave = int(winstr_wave[k])
             e = evstart[wave_winstr_start[wave]]
-            e_end = evstart[wave_winstr_start[wave + 1]]
+            # positions equal event indices unless uniform events repeat: never read past the events
+            e_end = wp.min(evstart[wave_winstr_start[wave + 1]], wp.int64(ev_addr.shape[0]))
             while e < e_end:
                 touched = touched ^ ev_addr[e]
                 e = e + wp.int64(8)

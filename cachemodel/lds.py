@@ -23,6 +23,11 @@ lanes) with at least one active lane:
   conflict-free), and the cycles beyond the ideal are conflict cycles.
 
 Writes are modelled like reads (the guide's rules do not distinguish them).
+Atomics (``Kind.ATOMIC``) get no broadcast: each lane's read-modify-write of
+a word is its own access, so lanes updating one counter serialise (32 lanes
+adding to one word take 32 cycles); different words in different banks still
+proceed in parallel. (The OpenCL guide, sec. 6.2, on LDS atomics: returning
+atomics to one address are executed one after the other.)
 The kernel is native (Warp, CPU); the tests check it against a hand-checkable
 reference written directly from the rules above.
 """
@@ -34,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .program import Program, Space
+from .program import Kind, Program, Space
 from .replay import ReplayResult, _wp
 from .trace import Events
 
@@ -110,6 +115,7 @@ def _close_half(words: int, worst: int, banks: int, acc: wp.vec3l):
 def _lds_kernel(
     lds_k: wp.array(dtype=wp.int64),
     lds_size: wp.array(dtype=wp.int32),
+    lds_atomic: wp.array(dtype=wp.uint8),
     winstr_mask: wp.array(dtype=wp.uint64),
     winstr_wave: wp.array(dtype=wp.int32),
     wave_winstr_start: wp.array(dtype=wp.int64),
@@ -157,11 +163,13 @@ def _lds_kernel(
             # 64 interleaved per-lane streams defeat the hardware prefetcher).
             wave = int(winstr_wave[k])
             e = evstart[wave_winstr_start[wave]]
-            e_end = evstart[wave_winstr_start[wave + 1]]
+            # positions equal event indices unless uniform events repeat: never read past the events
+            e_end = wp.min(evstart[wave_winstr_start[wave + 1]], wp.int64(ev_addr.shape[0]))
             while e < e_end:
                 touched = touched ^ ev_addr[e]
                 e = e + wp.int64(8)
         size_m1 = wp.uint64(lds_size[ii] - 1)
+        atomic = lds_atomic[ii] != wp.uint8(0)
         acc = wp.vec3l()
         group_end = int(0)  # first lane past the current half-wave; 0: none open yet
         words = int(0)
@@ -201,6 +209,12 @@ def _lds_kernel(
                     bank_count[b] = 1
                     words = words + 1
                     worst = wp.max(worst, 1)
+                elif atomic:
+                    # no broadcast for atomics: every lane's access is served on its own
+                    words = words + 1
+                    cnt = bank_count[b] + 1
+                    bank_count[b] = cnt
+                    worst = wp.max(worst, cnt)
                 elif bank_word[b] != word:
                     h = int((word * wp.uint64(0x9E3779B97F4A7C15)) >> hshift)
                     while tab_stamp[h] == stamp and tab_key[h] != word:
@@ -255,6 +269,7 @@ def lds_conflicts(program: Program, events: Events, rep: ReplayResult, banks: in
     rep._check_events(events)
     lds_k = np.flatnonzero(program.table("space")[rep.winstr_pc] == int(Space.LDS)).astype(np.int64)
     size = program.table("size")[rep.winstr_pc[lds_k]].astype(np.int64)
+    atomic = (program.table("kind")[rep.winstr_pc[lds_k]] == int(Kind.ATOMIC)).astype(np.uint8)
     n = len(lds_k)
     cycles, conflict, halves = np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int64)
     if n:
@@ -265,7 +280,8 @@ def lds_conflicts(program: Program, events: Events, rep: ReplayResult, banks: in
         if table_bits > 31:
             raise ValueError(f"an LDS access of {int(size.max())} bytes spans too many banks to model")
         wp.launch(_lds_kernel, dim=1, device="cpu", inputs=[
-            _wp(lds_k, wp.int64), _wp(size.astype(np.int32), wp.int32), _wp(rep.winstr_mask, wp.uint64),
+            _wp(lds_k, wp.int64), _wp(size.astype(np.int32), wp.int32), _wp(atomic, wp.uint8),
+            _wp(rep.winstr_mask, wp.uint64),
             _wp(rep.winstr_wave, wp.int32), _wp(rep.wave_winstr_start, wp.int64),
             _wp(rep.winstr_event_start, wp.int64), _wp(rep.lane_event, wp.int64), _wp(events.addr, wp.uint64),
             lanes_per_cycle, banks, bank_bytes, table_bits,

@@ -9,7 +9,22 @@ variant therefore declares its program as a small structured tree:
 * :class:`Seq` -- children executed one after the other;
 * :class:`If` -- a two-way branch; lanes reconverge after it;
 * :class:`Loop` -- a loop the wave repeats while any lane wants another
-  iteration; lanes that leave wait at its end.
+  iteration; lanes that leave wait at its end;
+* :class:`WaveLoop` -- a wave-uniform loop (cooperative kernels): it repeats
+  while the wave's first lane has another iteration, every lane that entered
+  it stays in EXEC throughout;
+* :class:`Sync` -- inside a wave loop, the lanes that have work in this
+  iteration: a lane's work starts with a SYNC event whose address is the
+  wave's iteration clock (see below), so a lane idle in an iteration is
+  never merged into a later one.
+
+Wave-uniform instructions (``Instr.uniform``: a scalar load, an LDS read of one
+address by all lanes, a barrier, a loop head) are recorded once per wave, by
+its first lane (lane ``64 w`` of wave ``w``), and issued by the replay with
+every lane of EXEC, each lane reading that one event. The iteration clock of a
+wave counts the iterations of its wave loops (all of them, nested ones
+included) started so far; iteration ``k`` of the clock (0-based) is the one in
+which SYNC events with address ``k`` are consumed.
 
 A lane's trace is a sentence of this grammar. The replay decides which way a
 lane goes from the next pc in its trace, so the grammar must be LL(1): the
@@ -70,6 +85,8 @@ class Instr:
         size: bytes each lane accesses (0 for markers and barriers).
         valu_ops: vector ALU instructions the wave issues with it (the work a
             marker stands for: a box test, a triangle test); feeds issue time.
+        uniform: wave-uniform: recorded once per wave by its first lane, issued
+            with every lane of EXEC (see the module docstring).
     """
 
     pc: int
@@ -78,6 +95,7 @@ class Instr:
     space: Space = Space.NONE
     size: int = 0
     valu_ops: int = 0
+    uniform: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "kind", Kind(self.kind))
@@ -97,13 +115,16 @@ class Instr:
             raise ValueError(f"Instr.valu_ops: {self.valu_ops} is negative")
 
     def to_dict(self) -> dict:
-        return {"pc": self.pc, "name": self.name, "kind": self.kind.name, "space": self.space.name,
-                "size": self.size, "valu_ops": self.valu_ops}
+        d = {"pc": self.pc, "name": self.name, "kind": self.kind.name, "space": self.space.name,
+             "size": self.size, "valu_ops": self.valu_ops}
+        if self.uniform:
+            d["uniform"] = True
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Instr":
         return cls(pc=int(d["pc"]), name=str(d["name"]), kind=Kind[d["kind"]], space=Space[d["space"]],
-                   size=int(d["size"]), valu_ops=int(d.get("valu_ops", 0)))
+                   size=int(d["size"]), valu_ops=int(d.get("valu_ops", 0)), uniform=bool(d.get("uniform", False)))
 
 
 @dataclass(frozen=True)
@@ -138,7 +159,25 @@ class Loop:
     body: "Node"
 
 
-Node = Union[Op, Seq, If, Loop]
+@dataclass(frozen=True)
+class WaveLoop:
+    """Repeat ``body`` while the wave's first lane's next pc starts it; EXEC stays that of the entry."""
+
+    body: "Node"
+
+
+@dataclass(frozen=True)
+class Sync:
+    """Lanes whose next event is ``pc`` with address = the wave's iteration clock consume it and run ``then``.
+
+    ``pc`` is a MARKER (the lane's ``if (it has work)`` test); ``then`` may be None.
+    """
+
+    pc: int
+    then: "Node | None" = None
+
+
+Node = Union[Op, Seq, If, Loop, WaveLoop, Sync]
 
 
 # --- grammar analysis -------------------------------------------------------
@@ -161,8 +200,10 @@ def _first(node: Node | None) -> tuple[frozenset, bool]:
         ft, nt = _first(node.then)
         fe, ne = _first(node.orelse)
         return ft | fe, nt or ne
-    if isinstance(node, Loop):
+    if isinstance(node, (Loop, WaveLoop)):
         return _first(node.body)[0], True
+    if isinstance(node, Sync):
+        return frozenset([node.pc]), True
     raise TypeError(f"not a program node: {node!r}")
 
 
@@ -202,7 +243,51 @@ def _check(node: Node | None, follow: frozenset, pcs: set, where: str) -> None:
                              "which can also follow the loop")
         _check(node.body, follow | fb, pcs, f"{where}.body")
         return
+    if isinstance(node, WaveLoop):
+        fb, nb = _first(node.body)
+        if nb:
+            raise ValueError(f"{where}: a WaveLoop body can be empty; give it a uniform head instruction")
+        if fb & follow:
+            raise ValueError(f"{where}: a WaveLoop body starts with pc {sorted(fb & follow)}, "
+                             "which can also follow the loop")
+        _check(node.body, follow | fb, pcs, f"{where}.body")
+        return
+    if isinstance(node, Sync):
+        if node.pc not in pcs:
+            raise ValueError(f"{where}: Sync({node.pc}) uses a pc the program does not declare")
+        _check(node.then, follow, pcs, f"{where}.then")
+        return
     raise TypeError(f"{where}: not a program node: {node!r}")
+
+
+def _check_uniform(node, by_pc: dict, where: str, in_wave_loop: bool) -> None:
+    """Uniform instructions and Sync nodes belong to wave loops; a wave loop starts with a uniform Op."""
+    if node is None:
+        return
+    if isinstance(node, Op):
+        if by_pc[node.pc].uniform and not in_wave_loop:
+            raise ValueError(f"{where}: uniform instruction {by_pc[node.pc].name} outside a WaveLoop")
+    elif isinstance(node, Seq):
+        for c in node.body:
+            _check_uniform(c, by_pc, where, in_wave_loop)
+    elif isinstance(node, If):
+        _check_uniform(node.then, by_pc, where, in_wave_loop)
+        _check_uniform(node.orelse, by_pc, where, in_wave_loop)
+    elif isinstance(node, Loop):
+        _check_uniform(node.body, by_pc, where, in_wave_loop)
+    elif isinstance(node, WaveLoop):
+        head = node.body
+        while isinstance(head, Seq) and head.body:
+            head = head.body[0]
+        if not (isinstance(head, Op) and by_pc[head.pc].uniform):
+            raise ValueError(f"{where}: a WaveLoop body must start with a uniform Op (its loop head)")
+        _check_uniform(node.body, by_pc, where, True)
+    elif isinstance(node, Sync):
+        if not in_wave_loop:
+            raise ValueError(f"{where}: Sync({node.pc}) outside a WaveLoop")
+        if by_pc[node.pc].kind != Kind.MARKER or by_pc[node.pc].uniform:
+            raise ValueError(f"{where}: Sync({node.pc}) needs a per-lane MARKER instruction")
+        _check_uniform(node.then, by_pc, where, True)
 
 
 def _node_to_json(node: Node | None):
@@ -216,6 +301,10 @@ def _node_to_json(node: Node | None):
         return ["if", _node_to_json(node.then), _node_to_json(node.orelse)]
     if isinstance(node, Loop):
         return ["loop", _node_to_json(node.body)]
+    if isinstance(node, WaveLoop):
+        return ["waveloop", _node_to_json(node.body)]
+    if isinstance(node, Sync):
+        return ["sync", node.pc, _node_to_json(node.then)]
     raise TypeError(f"not a program node: {node!r}")
 
 
@@ -233,6 +322,10 @@ def _node_from_json(obj) -> Node | None:
         return If(_node_from_json(obj[1]), _node_from_json(obj[2]))
     if tag == "loop":
         return Loop(_node_from_json(obj[1]))
+    if tag == "waveloop":
+        return WaveLoop(_node_from_json(obj[1]))
+    if tag == "sync":
+        return Sync(int(obj[1]), _node_from_json(obj[2]))
     raise ValueError(f"program body: unknown node tag {tag!r}")
 
 
@@ -274,6 +367,7 @@ class Program:
             raise ValueError(f"Program {self.name}: vgprs_per_lane >= 1, lds_bytes_per_wave >= 0 "
                              "and waves_per_workgroup >= 1 are required")
         _check(self.body, frozenset(), set(by_pc), self.name)
+        _check_uniform(self.body, by_pc, self.name, False)
 
     def instr(self, pc: int) -> Instr:
         """The instruction with this pc."""

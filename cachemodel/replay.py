@@ -20,6 +20,17 @@ Flow Control"). :func:`replay` reproduces that from the variant's declared
   FIRST(then), then ``orelse`` with the rest, and restores EXEC;
 * ``Loop(body)`` repeats ``body`` with the lanes of its entry EXEC whose next
   pc is in FIRST(body) until there are none;
+* ``WaveLoop(body)`` (cooperative kernels) repeats ``body`` with its entry
+  EXEC while the entry's first lane (the wave's leader) has a next pc in
+  FIRST(body); each iteration advances the wave's iteration clock;
+* a uniform instruction (``Instr.uniform``) consumes one event of the leader
+  (the first lane of EXEC) and issues one wave instruction with all of EXEC,
+  every active lane reading that event (a scalar load, an LDS broadcast, a
+  barrier: the hardware runs it for the whole wave once);
+* ``Sync(pc, then)`` takes the lanes of EXEC whose next event is ``pc`` with
+  address equal to the current iteration's clock value, issues the marker
+  with them and runs ``then`` with them: a lane's work in a later iteration
+  waits for that iteration, so no lane is ever merged into the wrong one;
 * at the end every lane must have consumed all of its events.
 
 A trace that does not follow its program raises :class:`ReplayError`.
@@ -47,7 +58,7 @@ import numpy as np
 import warp as wp
 
 from . import _warp  # noqa: F401  (initialises Warp quietly)
-from .program import MAX_PCS, If, Loop, Op, Program, Seq, _first
+from .program import MAX_PCS, If, Loop, Op, Program, Seq, Sync, WaveLoop, _first
 from .trace import Events
 
 #: Lanes in a GCN wavefront (AMD GCN3 ISA guide, sec. 1 "Introduction": 64 work-items a wavefront).
@@ -69,8 +80,12 @@ OP_LOOP_TEST = 5  # arg: LOOP_END index; mask: FIRST(body).
 OP_LOOP_BACK = 6  # arg: LOOP_TEST index.
 OP_LOOP_END = 7  # restore the loop's entry EXEC.
 OP_HALT = 8
+OP_UEXEC = 9  # arg: pc. A uniform instruction: the leader's event, issued with all of EXEC.
+OP_SYNC = 10  # arg: END_IF index; mask: 1 << pc. EXEC = lanes at (pc, addr == clock - 1).
+OP_WLOOP_TEST = 11  # arg: LOOP_END index; mask: FIRST(body). Iterate while the leader wants to.
 
-_OPNAMES = ["EXEC", "IF", "ELSE", "END_IF", "LOOP_BEGIN", "LOOP_TEST", "LOOP_BACK", "LOOP_END", "HALT"]
+_OPNAMES = ["EXEC", "IF", "ELSE", "END_IF", "LOOP_BEGIN", "LOOP_TEST", "LOOP_BACK", "LOOP_END", "HALT", "UEXEC",
+            "SYNC", "WLOOP_TEST"]
 
 # Error codes the kernel writes.
 ERR_WRONG_PC = 1  # an active lane's next event has another pc than the Op
@@ -105,7 +120,7 @@ class Bytecode:
         """A readable disassembly, one row a line (for debugging and error reports)."""
         rows = []
         for i, (op, arg) in enumerate(self.code):
-            extra = f" mask={int(self.mask[i]):#x}" if op in (OP_IF, OP_LOOP_TEST) else ""
+            extra = f" mask={int(self.mask[i]):#x}" if op in (OP_IF, OP_LOOP_TEST, OP_SYNC, OP_WLOOP_TEST) else ""
             rows.append(f"{i:4d} {_OPNAMES[op]:<10} {arg}{extra}")
         return "\n".join(rows)
 
@@ -143,8 +158,20 @@ def compile_program(program: Program) -> Bytecode:
         if node is None:
             return depth
         if isinstance(node, Op):
-            emit(OP_EXEC, node.pc)
+            emit(OP_UEXEC if program.instr(node.pc).uniform else OP_EXEC, node.pc)
             return depth
+        if isinstance(node, Sync):
+            i_sync = emit(OP_SYNC, 0, 1 << node.pc)
+            deepest = walk(node.then, depth + 2)
+            code[i_sync][1] = emit(OP_END_IF)
+            return deepest
+        if isinstance(node, WaveLoop):
+            emit(OP_LOOP_BEGIN)
+            i_test = emit(OP_WLOOP_TEST, 0, _pc_mask(_first(node.body)[0]))
+            deepest = walk(node.body, depth + 1)
+            emit(OP_LOOP_BACK, i_test)
+            code[i_test][1] = emit(OP_LOOP_END)
+            return deepest
         if isinstance(node, Seq):
             return max([walk(c, depth) for c in node.body], default=depth)
         if isinstance(node, If):
@@ -200,6 +227,7 @@ def _replay_kernel(
     code: wp.array2d(dtype=wp.int32),
     code_mask: wp.array(dtype=wp.uint64),
     ev_pc: wp.array(dtype=wp.uint16),
+    ev_addr: wp.array(dtype=wp.uint64),
     lane_off: wp.array(dtype=wp.int64),
     n_lanes: int,
     wave_size: int,
@@ -242,6 +270,7 @@ def _replay_kernel(
         stack = _MaskStack()
         sp = int(0)
         loops = wp.int64(0)
+        clock = wp.int64(0)  # wave-loop iterations started (the iteration clock of Sync)
         ip = int(0)
         op = code[0, 0]
         while op != OP_HALT:
@@ -283,6 +312,99 @@ def _replay_kernel(
                             s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
                         at[s] = at[s] | low
                         m = m ^ low
+            elif op == OP_UEXEC:
+                ip = ip + 1
+                if exec_mask != wp.uint64(0):
+                    low = exec_mask & (wp.uint64(0) - exec_mask)
+                    i = wp.bit_count(low - wp.uint64(1))
+                    if (at[arg] & low) == wp.uint64(0):
+                        p = wp.int64(_NO_PC)
+                        if cur[i] < end[i]:
+                            p = wp.int64(ev_pc[cur[i]])
+                        err[0] = wp.where(p == wp.int64(_NO_PC), wp.int64(ERR_LANE_ENDED), wp.int64(ERR_WRONG_PC))
+                        err[1] = wp.int64(lane0 + i)
+                        err[2] = cur[i]
+                        err[3] = wp.int64(arg)
+                        err[4] = p
+                        err[5] = wp.int64(w)
+                        return
+                    n_act = wp.bit_count(exec_mask)
+                    out_wave[k] = wp.int32(w)
+                    out_pc[k] = wp.uint16(arg)
+                    out_mask[k] = exec_mask
+                    out_active[k] = wp.uint8(n_act)
+                    out_evstart[k] = pos
+                    k = k + 1
+                    c = cur[i]
+                    for a in range(n_act):
+                        lane_event[pos] = c
+                        pos = pos + wp.int64(1)
+                    at[arg] = at[arg] & ~low
+                    c = c + wp.int64(1)
+                    cur[i] = c
+                    s = int(_AT_ENDED)
+                    if c < end[i]:
+                        s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
+                    at[s] = at[s] | low
+            elif op == OP_SYNC:
+                # lanes whose next event is the marker, stamped with this iteration's clock
+                pcm = code_mask[ip]
+                slot = wp.bit_count(pcm - wp.uint64(1))
+                cand = exec_mask & at[slot]
+                taking = wp.uint64(0)
+                m = cand
+                while m != wp.uint64(0):
+                    low = m & (wp.uint64(0) - m)
+                    i = wp.bit_count(low - wp.uint64(1))
+                    if wp.int64(ev_addr[cur[i]]) == clock - wp.int64(1):
+                        taking = taking | low
+                    m = m ^ low
+                stack[sp] = exec_mask
+                stack[sp + 1] = exec_mask & ~taking
+                sp = sp + 2
+                if taking != wp.uint64(0):
+                    exec_mask = taking
+                    ip = ip + 1
+                    at[slot] = at[slot] & ~taking
+                    out_wave[k] = wp.int32(w)
+                    out_pc[k] = wp.uint16(slot)
+                    out_mask[k] = taking
+                    out_active[k] = wp.uint8(wp.bit_count(taking))
+                    out_evstart[k] = pos
+                    k = k + 1
+                    m = taking
+                    while m != wp.uint64(0):
+                        low = m & (wp.uint64(0) - m)
+                        i = wp.bit_count(low - wp.uint64(1))
+                        c = cur[i]
+                        lane_event[pos] = c
+                        pos = pos + wp.int64(1)
+                        c = c + wp.int64(1)
+                        cur[i] = c
+                        s = int(_AT_ENDED)
+                        if c < end[i]:
+                            s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
+                        at[s] = at[s] | low
+                        m = m ^ low
+                else:
+                    ip = arg
+            elif op == OP_WLOOP_TEST:
+                entry = stack[sp - 1]
+                lead = entry & (wp.uint64(0) - entry)
+                taking = wp.uint64(0)
+                pcs = code_mask[ip]
+                while pcs != wp.uint64(0):
+                    low = pcs & (wp.uint64(0) - pcs)
+                    taking = taking | at[wp.bit_count(low - wp.uint64(1))]
+                    pcs = pcs ^ low
+                if lead != wp.uint64(0) and (taking & lead) != wp.uint64(0):
+                    exec_mask = entry
+                    loops = loops + wp.int64(1)
+                    clock = clock + wp.int64(1)
+                    ip = ip + 1
+                else:
+                    exec_mask = wp.uint64(0)
+                    ip = arg
             elif op == OP_IF or op == OP_LOOP_TEST:
                 # The lanes whose next pc is in the row's FIRST set.
                 taking = wp.uint64(0)
@@ -405,10 +527,10 @@ class ReplayResult:
             ``wave_winstr_start[w]:wave_winstr_start[w+1]``.
         lane_event: (E,) int64, event indices (into the replayed Events arrays) of
             each instruction's active lanes in ascending lane order; every event
-            appears exactly once. Since a wave's lanes are consecutive and each
-            instruction takes one event of each active lane, wave w's events are
-            ``lane_event[winstr_event_start[wave_winstr_start[w]]:...]``, a permutation of its
-            lanes' event range.
+            appears exactly once, except that a uniform instruction's one event
+            appears once for each lane of its EXEC. Wave w's positions are
+            ``lane_event[winstr_event_start[wave_winstr_start[w]]:...]``.
+        n_trace_events: events of the replayed trace (E when no instruction is uniform).
         loop_iterations: (n_waves,) int64, loop bodies each wave ran (an iteration
             of any loop with at least one lane: a scalar branch back each).
     """
@@ -424,6 +546,11 @@ class ReplayResult:
     wave_winstr_start: np.ndarray
     lane_event: np.ndarray
     loop_iterations: np.ndarray
+    n_trace_events: int = -1
+
+    def __post_init__(self):
+        if self.n_trace_events < 0:
+            object.__setattr__(self, "n_trace_events", len(self.lane_event))
 
     @property
     def n_winstr(self) -> int:
@@ -432,7 +559,7 @@ class ReplayResult:
 
     @property
     def n_events(self) -> int:
-        """Lane-events replayed (E)."""
+        """Active lanes summed over the wave instructions (E; the trace's events unless some are uniform)."""
         return len(self.lane_event)
 
     def winstr_of_position(self) -> np.ndarray:
@@ -497,9 +624,9 @@ class ReplayResult:
         return {int(d): float(lanes[d] / (self.wave_size * instr[d])) for d in np.flatnonzero(instr)}
 
     def _check_events(self, events: Events) -> None:
-        if len(events) != self.n_events or events.n_lanes != self.n_lanes:
+        if len(events) != self.n_trace_events or events.n_lanes != self.n_lanes:
             raise ValueError(f"these events ({len(events)} events, {events.n_lanes} lanes) are not the ones "
-                             f"replayed ({self.n_events} events, {self.n_lanes} lanes)")
+                             f"replayed ({self.n_trace_events} events, {self.n_lanes} lanes)")
 
     @staticmethod
     def concatenate(parts: list["ReplayResult"]) -> "ReplayResult":
@@ -525,6 +652,7 @@ class ReplayResult:
         wave_base = np.cumsum([0] + [p.n_waves for p in parts])
         k_base = np.cumsum([0] + [p.n_winstr for p in parts])
         e_base = np.cumsum([0] + [p.n_events for p in parts])
+        t_base = np.cumsum([0] + [p.n_trace_events for p in parts])
         return ReplayResult(
             n_waves=int(wave_base[-1]), wave_size=ws, n_lanes=sum(p.n_lanes for p in parts),
             winstr_wave=np.concatenate([p.winstr_wave + np.int32(b) for p, b in zip(parts, wave_base)]),
@@ -535,8 +663,9 @@ class ReplayResult:
                                               + [np.array([e_base[-1]], np.int64)]),
             wave_winstr_start=np.concatenate([p.wave_winstr_start[:-1] + b for p, b in zip(parts, k_base)]
                                              + [np.array([k_base[-1]], np.int64)]),
-            lane_event=np.concatenate([p.lane_event + b for p, b in zip(parts, e_base)]),
+            lane_event=np.concatenate([p.lane_event + b for p, b in zip(parts, t_base)]),
             loop_iterations=np.concatenate([p.loop_iterations for p in parts]),
+            n_trace_events=int(t_base[-1]),
         )
 
 
@@ -591,22 +720,28 @@ def _replay(program: Program, events: Events, wave_size: int, first_lane: int, f
         return ReplayResult(n_waves=0, wave_size=wave_size, n_lanes=n_lanes, winstr_wave=np.zeros(0, np.int32),
                             winstr_pc=np.zeros(0, np.uint16), winstr_mask=np.zeros(0, np.uint64),
                             winstr_active=np.zeros(0, np.uint8), winstr_event_start=np.zeros(1, np.int64),
-                            wave_winstr_start=np.zeros(1, np.int64), lane_event=z, loop_iterations=z)
+                            wave_winstr_start=np.zeros(1, np.int64), lane_event=z, loop_iterations=z,
+                            n_trace_events=n_ev)
     # A wave instruction has at least one active lane, so there are at most n_ev of them; the
     # kernel fills the buffers from the start and their unused tail is never touched.
     cap = max(n_ev, 1)
+    uniform = np.zeros(65536, bool)
+    uniform[[i.pc for i in program.instrs if i.uniform]] = True
+    n_uniform = int(np.count_nonzero(uniform[events.pc])) if uniform.any() else 0
+    # a uniform event is read by up to every lane of its wave
+    n_pos = n_ev + (wave_size - 1) * n_uniform
     out_wave = np.empty(cap, np.int32)
     out_pc = np.empty(cap, np.uint16)
     out_mask = np.empty(cap, np.uint64)
     out_active = np.empty(cap, np.uint8)
     evstart = np.empty(cap + 1, np.int64)
-    lane_event = np.empty(n_ev, np.int64)
+    lane_event = np.empty(n_pos, np.int64)
     wave_winstr_start = np.empty(n_waves + 1, np.int64)
     wave_loops = np.zeros(n_waves, np.int64)
     err = np.zeros(6, np.int64)
     wp.launch(_replay_kernel, dim=1, device="cpu", inputs=[
         _wp(bc.code, wp.int32).reshape(bc.code.shape), _wp(bc.mask, wp.uint64),
-        _wp(events.pc, wp.uint16), _wp(off, wp.int64), n_lanes, wave_size,
+        _wp(events.pc, wp.uint16), _wp(events.addr, wp.uint64), _wp(off, wp.int64), n_lanes, wave_size,
         _wp(out_wave, wp.int32), _wp(out_pc, wp.uint16), _wp(out_mask, wp.uint64), _wp(out_active, wp.uint8),
         _wp(evstart, wp.int64), _wp(lane_event, wp.int64), _wp(wave_winstr_start, wp.int64),
         _wp(wave_loops, wp.int64), _wp(err, wp.int64)])
@@ -622,7 +757,8 @@ def _replay(program: Program, events: Events, wave_size: int, first_lane: int, f
     return ReplayResult(
         n_waves=n_waves, wave_size=wave_size, n_lanes=n_lanes, winstr_wave=out_wave[:n_k], winstr_pc=out_pc[:n_k],
         winstr_mask=out_mask[:n_k], winstr_active=out_active[:n_k], winstr_event_start=evstart[:n_k + 1],
-        wave_winstr_start=wave_winstr_start, lane_event=lane_event, loop_iterations=wave_loops)
+        wave_winstr_start=wave_winstr_start, lane_event=lane_event[:int(evstart[n_k])], loop_iterations=wave_loops,
+        n_trace_events=n_ev)
 
 
 def iter_replay(program: Program, events: Events, waves_per_chunk: int = 4096,

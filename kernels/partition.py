@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from cachemodel.program import If, Instr, Kind, Loop, Op, Program, Seq, Space
+from cachemodel.program import If, Instr, Kind, Loop, Op, Program, Seq, Space, Sync, WaveLoop
 
 from .emitter import TraceBuffers, emit
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
@@ -63,7 +63,8 @@ COUNTER_BYTES = 8  #: kept, rejected (int32 each)
 (INIT_HIT, LIST_INIT_L, LIST_INIT_G, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, LSTRIDE, LEAF_LREAD_L, LEAF_LREAD_G,
  LEAF_HIT_READ, LEAF_RAY_READ, FETCH_TRI, HIT_WRITE, LREAD_L, LREAD_G, HIT_READ, RAY_READ, CNT_ATOMIC, BAR_1,
  CNT_READ, SAVE_READ_L, SAVE_READ_G, BAR_2, PWRITE_L, PWRITE_G, SAVE_WRITE_L, SAVE_WRITE_G, CNT_RESET, BAR_3,
- CSTRIDE, CB_READ_L, CB_READ_G, CB_WRITE_L, CB_WRITE_G, PUSH, BAR_ITEM) = range(37)
+ CSTRIDE, CB_READ_L, CB_READ_G, CB_WRITE_L, CB_WRITE_G, PUSH, BAR_ITEM, BLOCK, LSYNC, BSYNC, SSYNC, WSYNC,
+ CSYNC) = range(43)
 
 
 def _list_op(pc_lds: int, pc_global: int):
@@ -123,29 +124,34 @@ def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, 
                  (CB_READ_G, "CB_READ_G", ld, G, LIST_ENTRY_BYTES, 1),
                  (CB_WRITE_L, "CB_WRITE_L", stv, L, LIST_ENTRY_BYTES, 0),
                  (CB_WRITE_G, "CB_WRITE_G", stv, G, LIST_ENTRY_BYTES, 0)]
+    rows += [(BLOCK, "BLOCK", mk, A, 0, 1), (LSYNC, "LSYNC", mk, A, 0, 1), (BSYNC, "BSYNC", mk, A, 0, 1),
+             (WSYNC, "WSYNC", mk, A, 0, 1)]
+    rows.append((SSYNC, "SSYNC", mk, A, 0, 1) if inplace else (CSYNC, "CSYNC", mk, A, 0, 1))
     if strided:
         rows.append((LSTRIDE, "LSTRIDE", mk, A, 0, 1))
         if not inplace:
             rows.append((CSTRIDE, "CSTRIDE", mk, A, 0, 1))
-    instrs = tuple(Instr(*r) for r in rows)
+    # recorded once per wave by its first lane (cachemodel.program: uniform instructions)
+    uniform = {POP, FETCH_NODE, LSTRIDE, BLOCK, CNT_READ, CSTRIDE, BAR_1, BAR_2, BAR_3, BAR_ITEM}
+    instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
     leaf_work = Seq(_list_op(LEAF_LREAD_L, LEAF_LREAD_G), Op(LEAF_HIT_READ),
                     If(Seq(Op(LEAF_RAY_READ), Loop(Op(FETCH_TRI)), If(Op(HIT_WRITE)))))
-    leaf = Loop(Seq(Op(LSTRIDE), If(leaf_work))) if strided else If(leaf_work)
-    block = [If(Seq(_list_op(LREAD_L, LREAD_G), Op(HIT_READ), If(Op(RAY_READ)))), If(Op(CNT_ATOMIC)),
-             *bar_(BAR_1), Op(CNT_READ)]
+    leaf = WaveLoop(Seq(Op(LSTRIDE), Sync(LSYNC, leaf_work))) if strided else Sync(LSYNC, leaf_work)
+    block = [Op(BLOCK), Sync(BSYNC, Seq(_list_op(LREAD_L, LREAD_G), Op(HIT_READ), If(Op(RAY_READ)))),
+             If(Op(CNT_ATOMIC)), *bar_(BAR_1), Op(CNT_READ)]
     if inplace:
-        block.append(If(_list_op(SAVE_READ_L, SAVE_READ_G)))
-    block += [*bar_(BAR_2), If(_list_op(PWRITE_L, PWRITE_G))]
+        block.append(Sync(SSYNC, _list_op(SAVE_READ_L, SAVE_READ_G)))
+    writes = [_list_op(PWRITE_L, PWRITE_G)]
     if inplace:
-        block.append(If(_list_op(SAVE_WRITE_L, SAVE_WRITE_G)))
-    block += [If(Op(CNT_RESET)), *bar_(BAR_3)]
-    item = [Op(POP), Op(FETCH_NODE), leaf, Loop(Seq(*block))]
+        writes.append(If(_list_op(SAVE_WRITE_L, SAVE_WRITE_G)))
+    block += [*bar_(BAR_2), Sync(WSYNC, Seq(*writes)), If(Op(CNT_RESET)), *bar_(BAR_3)]
+    item = [Op(POP), Op(FETCH_NODE), leaf, WaveLoop(Seq(*block))]
     if not inplace:
         cb = Seq(_list_op(CB_READ_L, CB_READ_G), _list_op(CB_WRITE_L, CB_WRITE_G))
-        item.append(Loop(Seq(Op(CSTRIDE), If(cb))) if strided else If(cb))
+        item.append(WaveLoop(Seq(Op(CSTRIDE), Sync(CSYNC, cb))) if strided else Sync(CSYNC, cb))
     item += [If(Op(PUSH)), *bar_(BAR_ITEM)]
     body = Seq(Loop(Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G))), If(Op(PUSH_ROOT)), *bar_(BAR_INIT),
-               Loop(Seq(*item)))
+               WaveLoop(Seq(*item)))
     lds_per_wave = -(-lds_bytes // waves_per_workgroup)
     return Program(name, instrs, body, vgprs_per_lane=VGPRS_PER_LANE, lds_bytes_per_wave=lds_per_wave,
                    waves_per_workgroup=waves_per_workgroup)
@@ -264,6 +270,8 @@ def _make_kernel(traced: bool):
         s.st_size[SB + 1] = nr
         sp = int(2)
         max_sp = int(2)
+        clock = int(0)  # wave-loop iterations started: the stamp of SYNC events
+        nw = (nl + 63) // 64
         status = int(STATUS_OK)
         while sp > 0:
             sp -= 1
@@ -272,10 +280,11 @@ def _make_kernel(traced: bool):
             rec = rc // 2
             k = rc % 2
             depth = bvh.depth[rec]
+            clock += 1
             if wp.static(traced):
-                for j in range(nl):
-                    emit(tb, lane0 + j, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    emit(tb, lane0 + j, FETCH_NODE, p.node_base + wp.uint64(rec) * wp.uint64(NODE_BYTES), depth)
+                for w in range(nw):
+                    emit(tb, lane0 + w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    emit(tb, lane0 + w * 64, FETCH_NODE, p.node_base + wp.uint64(rec) * wp.uint64(NODE_BYTES), depth)
             wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
             wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(size))
             nd = bvh.nodes[rec]
@@ -289,15 +298,17 @@ def _make_kernel(traced: bool):
                 nst = (size + p.group - 1) // p.group
                 for stv in range(nst):
                     if p.strided != 0:
+                        clock += 1
                         if wp.static(traced):
-                            for j in range(nl):
-                                emit(tb, lane0 + j, LSTRIDE, wp.uint64(0), depth)
+                            for w in range(nw):
+                                emit(tb, lane0 + w * 64, LSTRIDE, wp.uint64(0), depth)
                     m = wp.min(p.group, size - stv * p.group)
                     for j in range(m):
                         e = stv * p.group + j
                         rid = s.arena[A + e]
                         r = r0 + rid
                         if wp.static(traced):
+                            emit(tb, lane0 + j, LSYNC, wp.uint64(clock - 1), depth)
                             emit(tb, lane0 + j, list_pc(p, e, LEAF_LREAD_L), list_addr(p, wg, e), depth)
                             emit(tb, lane0 + j, LEAF_HIT_READ,
                                  p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES), depth)
@@ -340,6 +351,10 @@ def _make_kernel(traced: bool):
                     start = wp.where(p.inplace != 0, nk, pos)
                     m = wp.min(p.group, wp.where(p.inplace != 0, hi - nk, size - pos))
                     a = int(0)
+                    clock += 1
+                    if wp.static(traced):
+                        for w in range(nw):
+                            emit(tb, lane0 + w * 64, BLOCK, wp.uint64(0), depth)
                     for j in range(m):
                         e = start + j
                         rid = s.arena[A + e]
@@ -347,6 +362,7 @@ def _make_kernel(traced: bool):
                         s.b_rid[BB + j] = rid
                         keep = int(0)
                         if wp.static(traced):
+                            emit(tb, lane0 + j, BSYNC, wp.uint64(clock - 1), depth)
                             emit(tb, lane0 + j, list_pc(p, e, LREAD_L), list_addr(p, wg, e), depth)
                             emit(tb, lane0 + j, HIT_READ, p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES),
                                  depth)
@@ -365,10 +381,10 @@ def _make_kernel(traced: bool):
                         while jw < nl:
                             emit(tb, lane0 + jw, CNT_ATOMIC, wp.uint64(p.count_off), depth)
                             jw += 64
-                        for j2 in range(nl):
+                        for w in range(nw):
                             if p.barriers != 0:
-                                emit(tb, lane0 + j2, BAR_1, wp.uint64(0), depth)
-                            emit(tb, lane0 + j2, CNT_READ, wp.uint64(p.count_off), depth)
+                                emit(tb, lane0 + w * 64, BAR_1, wp.uint64(0), depth)
+                            emit(tb, lane0 + w * 64, CNT_READ, wp.uint64(p.count_off), depth)
                     if p.inplace != 0:
                         u = hi - nk - m
                         sv = wp.min(rj, u)
@@ -376,11 +392,12 @@ def _make_kernel(traced: bool):
                             e = hi - sv + j
                             s.b_save[BB + j] = s.arena[A + e]
                             if wp.static(traced):
+                                emit(tb, lane0 + j, SSYNC, wp.uint64(clock - 1), depth)
                                 emit(tb, lane0 + j, list_pc(p, e, SAVE_READ_L), list_addr(p, wg, e), depth)
                         if wp.static(traced):
                             if p.barriers != 0:
-                                for j in range(nl):
-                                    emit(tb, lane0 + j, BAR_2, wp.uint64(0), depth)
+                                for w in range(nw):
+                                    emit(tb, lane0 + w * 64, BAR_2, wp.uint64(0), depth)
                         ka = int(0)
                         for j in range(m):
                             e = int(0)
@@ -391,6 +408,7 @@ def _make_kernel(traced: bool):
                                 e = hi - rj + (j - ka)
                             s.arena[A + e] = s.b_rid[BB + j]
                             if wp.static(traced):
+                                emit(tb, lane0 + j, WSYNC, wp.uint64(clock - 1), depth)
                                 emit(tb, lane0 + j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
                         for j in range(sv):
                             e = nk + a + j
@@ -402,8 +420,8 @@ def _make_kernel(traced: bool):
                     else:
                         if wp.static(traced):
                             if p.barriers != 0:
-                                for j in range(nl):
-                                    emit(tb, lane0 + j, BAR_2, wp.uint64(0), depth)
+                                for w in range(nw):
+                                    emit(tb, lane0 + w * 64, BAR_2, wp.uint64(0), depth)
                         ka = int(0)
                         for j in range(m):
                             e = int(0)
@@ -414,6 +432,7 @@ def _make_kernel(traced: bool):
                                 e = OUT + size - nrej - rj + (j - ka)
                             s.arena[A + e] = s.b_rid[BB + j]
                             if wp.static(traced):
+                                emit(tb, lane0 + j, WSYNC, wp.uint64(clock - 1), depth)
                                 emit(tb, lane0 + j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
                         nk += a
                         nrej += rj
@@ -421,21 +440,23 @@ def _make_kernel(traced: bool):
                     if wp.static(traced):
                         emit(tb, lane0, CNT_RESET, wp.uint64(p.count_off), depth)
                         if p.barriers != 0:
-                            for j in range(nl):
-                                emit(tb, lane0 + j, BAR_3, wp.uint64(0), depth)
+                            for w in range(nw):
+                                emit(tb, lane0 + w * 64, BAR_3, wp.uint64(0), depth)
                 kept = nk
                 if p.inplace == 0:
                     nst = (size + p.group - 1) // p.group
                     for stv in range(nst):
                         if p.strided != 0:
+                            clock += 1
                             if wp.static(traced):
-                                for j in range(nl):
-                                    emit(tb, lane0 + j, CSTRIDE, wp.uint64(0), depth)
+                                for w in range(nw):
+                                    emit(tb, lane0 + w * 64, CSTRIDE, wp.uint64(0), depth)
                         m = wp.min(p.group, size - stv * p.group)
                         for j in range(m):
                             e = stv * p.group + j
                             s.arena[A + e] = s.arena[A + OUT + e]
                             if wp.static(traced):
+                                emit(tb, lane0 + j, CSYNC, wp.uint64(clock - 1), depth)
                                 emit(tb, lane0 + j, list_pc(p, OUT + e, CB_READ_L), list_addr(p, wg, OUT + e), depth)
                                 emit(tb, lane0 + j, list_pc(p, e, CB_WRITE_L), list_addr(p, wg, e), depth)
             if kept > 0:
@@ -452,8 +473,8 @@ def _make_kernel(traced: bool):
                     max_sp = wp.max(max_sp, sp)
             if wp.static(traced):
                 if p.barriers != 0:
-                    for j in range(nl):
-                        emit(tb, lane0 + j, BAR_ITEM, wp.uint64(0), depth)
+                    for w in range(nw):
+                        emit(tb, lane0 + w * 64, BAR_ITEM, wp.uint64(0), depth)
             if status != STATUS_OK:
                 break
         out.wg_arena[tid] = wp.where(p.inplace != 0, nr, 2 * nr)

@@ -71,7 +71,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from cachemodel.program import If, Instr, Kind, Loop, Op, Program, Seq, Space
+from cachemodel.program import If, Instr, Kind, Loop, Op, Program, Seq, Space, Sync, WaveLoop
 
 from .emitter import TraceBuffers, emit
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
@@ -113,7 +113,7 @@ FAMILY_CHILD = 1
 # Program counters.
 (INIT_HIT, LIST_INIT_L, LIST_INIT_G, RESET_INIT, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, STRIDE_A, LREAD_L,
  LREAD_G, HIT_READ, RAY_READ, FETCH_TRI, HIT_UPDATE, VOTE, ATOM0, W0_L, W0_G, ATOM1, W1_L, W1_G, BAR_A,
- COUNT_READ, STRIDE_B, BAR_W, RESET, PUSH_FAR, PUSH_NEAR, BAR_B) = range(30)
+ COUNT_READ, STRIDE_B, BAR_W, RESET, PUSH_FAR, PUSH_NEAR, BAR_B, SYNC_A, SYNC_B) = range(32)
 
 
 def _list_op(pc_lds: int, pc_global: int):
@@ -166,26 +166,31 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
         (PUSH_NEAR, "PUSH_NEAR", stv, L, STACK_ENTRY_BYTES, 0),
         (BAR_B, "BAR_B", bar, A, 0, 0),
     ]
+    rows.append((SYNC_A, "SYNC_A", mk, A, 0, 1))
     if child:
         rows.append((STRIDE_A, "STRIDE_A", mk, A, 0, 1))
     if child and inplace:
         rows.append((STRIDE_B, "STRIDE_B", mk, A, 0, 1))
     if inplace:
         rows.append((BAR_W, "BAR_W", bar, A, 0, 0))
-    instrs = tuple(Instr(*r) for r in rows)
+        rows.append((SYNC_B, "SYNC_B", mk, A, 0, 1))
+    # recorded once per wave by its first lane (cachemodel.program: uniform instructions)
+    uniform = {POP, FETCH_NODE, STRIDE_A, STRIDE_B, COUNT_READ, BAR_A, BAR_W, BAR_B}
+    instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
     w0 = [_list_op(W0_L, W0_G)] if copy else []
     w1 = [_list_op(W1_L, W1_G)] if copy else []
     lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(HIT_READ),
                     If(Seq(Op(RAY_READ), Loop(Op(FETCH_TRI)), If(Op(HIT_UPDATE)), If(Op(VOTE)),
                            If(Seq(Op(ATOM0), *w0)), If(Seq(Op(ATOM1), *w1)))))
-    phase1 = Loop(Seq(Op(STRIDE_A), If(lane_work))) if child else If(lane_work)
+    phase1 = WaveLoop(Seq(Op(STRIDE_A), Sync(SYNC_A, lane_work))) if child else Sync(SYNC_A, lane_work)
     visit = [Op(POP), Op(FETCH_NODE), phase1, *bar_(BAR_A), Op(COUNT_READ)]
     if inplace:
         writes = Seq(If(_list_op(W0_L, W0_G)), If(_list_op(W1_L, W1_G)))
-        visit += [Loop(Seq(Op(STRIDE_B), writes)) if child else writes, *bar_(BAR_W)]
+        visit += [WaveLoop(Seq(Op(STRIDE_B), Sync(SYNC_B, writes))) if child else Sync(SYNC_B, writes),
+                  *bar_(BAR_W)]
     visit += [If(Seq(Op(RESET), If(Op(PUSH_FAR)), If(Op(PUSH_NEAR)))), *bar_(BAR_B)]
     body = Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
-               *bar_(BAR_INIT), Loop(Seq(*visit)))
+               *bar_(BAR_INIT), WaveLoop(Seq(*visit)))
     lds_per_wave = -(-lds_bytes // waves_per_workgroup)
     return Program(name, instrs, body, vgprs_per_lane=VGPRS_PER_LANE, lds_bytes_per_wave=lds_per_wave,
                    waves_per_workgroup=waves_per_workgroup)
@@ -329,6 +334,8 @@ def _make_kernel(traced: bool):
         max_sp = int(1)
         max_arena = nl
         visit = int(0)
+        clock = int(0)  # wave-loop iterations started: the stamp of SYNC events
+        nw = (nl + 63) // 64
         status = int(STATUS_OK)
         while sp > 0:
             sp -= 1
@@ -339,11 +346,12 @@ def _make_kernel(traced: bool):
             depth = bvh.depth[node]
             par = visit % 2
             visit += 1
+            clock += 1
             cbase = p.count_off + par * COUNTER_BYTES
             if wp.static(traced):
-                for j in range(nl):
-                    emit(tb, lane0 + j, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    emit(tb, lane0 + j, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                for w in range(nw):
+                    emit(tb, lane0 + w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    emit(tb, lane0 + w * 64, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
             wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
             wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
             nd = bvh.nodes[node]
@@ -363,9 +371,10 @@ def _make_kernel(traced: bool):
                 nstride = 0
             for st in range(nstride):
                 if child:
+                    clock += 1
                     if wp.static(traced):
-                        for j in range(nl):
-                            emit(tb, lane0 + j, STRIDE_A, wp.uint64(0), depth)
+                        for w in range(nw):
+                            emit(tb, lane0 + w * 64, STRIDE_A, wp.uint64(0), depth)
                 m = wp.min(nl, npairs - st * nl)
                 # every lane's entry and hit record are read before any lane of the stride tests
                 for j in range(m):
@@ -380,6 +389,7 @@ def _make_kernel(traced: bool):
                     s.p_pos0[PB + q] = -1
                     s.p_pos1[PB + q] = -1
                     if wp.static(traced):
+                        emit(tb, lane0 + j, SYNC_A, wp.uint64(clock - 1), depth)
                         emit(tb, lane0 + j, list_pc(p, ai, LREAD_L), list_addr(p, wg, ai), depth)
                         emit(tb, lane0 + j, HIT_READ,
                              p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES), depth)
@@ -462,10 +472,10 @@ def _make_kernel(traced: bool):
                                      depth)
                         n1 += 1
             if wp.static(traced):
-                for j in range(nl):
+                for w in range(nw):
                     if p.barriers != 0:
-                        emit(tb, lane0 + j, BAR_A, wp.uint64(0), depth)
-                    emit(tb, lane0 + j, COUNT_READ, wp.uint64(cbase), depth)
+                        emit(tb, lane0 + w * 64, BAR_A, wp.uint64(0), depth)
+                    emit(tb, lane0 + w * 64, COUNT_READ, wp.uint64(cbase), depth)
             near = wp.where(2 * votes > cnt, 1, 0)
             n_near = wp.where(near == 1, n1, n0)
             n_far = wp.where(near == 1, n0, n1)
@@ -487,15 +497,19 @@ def _make_kernel(traced: bool):
                     nst = wp.where(fits, nstride, 0)
                     for st in range(nst):
                         if child:
+                            clock += 1
                             if wp.static(traced):
-                                for j in range(nl):
-                                    emit(tb, lane0 + j, STRIDE_B, wp.uint64(0), depth)
+                                for w in range(nw):
+                                    emit(tb, lane0 + w * 64, STRIDE_B, wp.uint64(0), depth)
                         m = wp.min(nl, npairs - st * nl)
                         for j in range(m):
                             q = st * nl + j
                             rid = s.p_rid[PB + q]
                             ps0 = s.p_pos0[PB + q]
                             ps1 = s.p_pos1[PB + q]
+                            if wp.static(traced):
+                                if ps0 >= 0 or ps1 >= 0:
+                                    emit(tb, lane0 + j, SYNC_B, wp.uint64(clock - 1), depth)
                             if ps0 >= 0:
                                 s.arena[A + b0 + ps0] = rid
                                 if wp.static(traced):
@@ -506,8 +520,8 @@ def _make_kernel(traced: bool):
                                     emit(tb, lane0 + j, list_pc(p, b1 + ps1, W1_L), list_addr(p, wg, b1 + ps1), depth)
                 if wp.static(traced):
                     if p.barriers != 0:
-                        for j in range(nl):
-                            emit(tb, lane0 + j, BAR_W, wp.uint64(0), depth)
+                        for w in range(nw):
+                            emit(tb, lane0 + w * 64, BAR_W, wp.uint64(0), depth)
             else:
                 near_off = wp.where(near == 1, base1, base0)
                 far_off = wp.where(near == 1, base0, base1)
@@ -545,8 +559,8 @@ def _make_kernel(traced: bool):
                 max_sp = wp.max(max_sp, sp)
             if wp.static(traced):
                 if p.barriers != 0:
-                    for j in range(nl):
-                        emit(tb, lane0 + j, BAR_B, wp.uint64(0), depth)
+                    for w in range(nw):
+                        emit(tb, lane0 + w * 64, BAR_B, wp.uint64(0), depth)
             if status != STATUS_OK:
                 break
         out.wg_arena[tid] = max_arena
