@@ -157,8 +157,7 @@ def _coalesce_kernel(
             # are one range of indices, that of its instructions' lane_event positions.
             wave = int(winstr_wave[k])
             e = evstart[wave_winstr_start[wave]]
-            # positions equal event indices unless uniform events repeat: never read past the events
-            e_end = wp.min(evstart[wave_winstr_start[wave + 1]], wp.int64(ev_addr.shape[0]))
+            e_end = evstart[wave_winstr_start[wave + 1]]
             while e < e_end:
                 touched = touched ^ ev_addr[e]
                 e = e + wp.int64(8)
@@ -287,8 +286,8 @@ def coalesce(program: Program, events: Events, rep: ReplayResult,
     if n_mem == 0:
         return _requests(rep, mem_k, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.uint64),
                          np.zeros(0, bool), np.zeros(0, np.uint8), line_bytes, size, space)
-    # At most this many lines per lane: an access of s bytes at any alignment.
-    ub = rep.winstr_active[mem_k].astype(np.int64) * ((size + line_bytes - 2) // line_bytes + 1)
+    # At most this many lines per event: an access of s bytes at any alignment.
+    ub = np.diff(rep.winstr_event_start)[mem_k] * ((size + line_bytes - 2) // line_bytes + 1)
     # The array table (for instructions wider than the kernel's local one): at most half full
     # even for the widest.
     table_bits = max(6, int(2 * ub.max() - 1).bit_length())
@@ -320,7 +319,7 @@ def coalesce_reference(program: Program, events: Events, rep: ReplayResult,
     """
     shift = np.uint64(_line_shift(line_bytes))
     mem_k, size, space, write = _memory_instructions(program, rep, events)
-    active = rep.winstr_active[mem_k].astype(np.int64)
+    active = np.diff(rep.winstr_event_start)[mem_k]  # events (a uniform instruction has one)
     starts = rep.winstr_event_start[mem_k]
     # Every (instruction, lane) position of the memory instructions, in instruction then lane order.
     pos = np.repeat(starts - np.cumsum(active) + active, active) + np.arange(int(active.sum()))

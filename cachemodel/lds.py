@@ -163,8 +163,7 @@ def _lds_kernel(
             # 64 interleaved per-lane streams defeat the hardware prefetcher).
             wave = int(winstr_wave[k])
             e = evstart[wave_winstr_start[wave]]
-            # positions equal event indices unless uniform events repeat: never read past the events
-            e_end = wp.min(evstart[wave_winstr_start[wave + 1]], wp.int64(ev_addr.shape[0]))
+            e_end = evstart[wave_winstr_start[wave + 1]]
             while e < e_end:
                 touched = touched ^ ev_addr[e]
                 e = e + wp.int64(8)
@@ -175,6 +174,8 @@ def _lds_kernel(
         words = int(0)
         worst = int(0)
         p = evstart[k]
+        # a uniform instruction has one event for all its lanes: every lane reads its word
+        uni = evstart[k + wp.int64(1)] - p == wp.int64(1)
         m = winstr_mask[k]
         while m != wp.uint64(0):
             low = m & (wp.uint64(0) - m)
@@ -188,7 +189,8 @@ def _lds_kernel(
                 worst = 0
                 stamp = stamp + wp.int64(1)
             a = ev_addr[lane_event[p]]
-            p = p + wp.int64(1)
+            if not uni:
+                p = p + wp.int64(1)
             word = wp.uint64(0)
             last = wp.uint64(0)
             if bb_pow2:

@@ -24,9 +24,9 @@ Flow Control"). :func:`replay` reproduces that from the variant's declared
   EXEC while the entry's first lane (the wave's leader) has a next pc in
   FIRST(body); each iteration advances the wave's iteration clock;
 * a uniform instruction (``Instr.uniform``) consumes one event of the leader
-  (the first lane of EXEC) and issues one wave instruction with all of EXEC,
-  every active lane reading that event (a scalar load, an LDS broadcast, a
-  barrier: the hardware runs it for the whole wave once);
+  (the first lane of EXEC) and issues one wave instruction with all of EXEC
+  active (its mask and ``winstr_active``), whose one event stands for every
+  lane: a scalar load, an LDS read of one address, a barrier;
 * ``Sync(pc, then)`` takes the lanes of EXEC whose next event is ``pc`` with
   address equal to the current iteration's clock value, issues the marker
   with them and runs ``then`` with them: a lane's work in a later iteration
@@ -336,9 +336,8 @@ def _replay_kernel(
                     out_evstart[k] = pos
                     k = k + 1
                     c = cur[i]
-                    for a in range(n_act):
-                        lane_event[pos] = c
-                        pos = pos + wp.int64(1)
+                    lane_event[pos] = c
+                    pos = pos + wp.int64(1)
                     at[arg] = at[arg] & ~low
                     c = c + wp.int64(1)
                     cur[i] = c
@@ -472,6 +471,7 @@ _DepthCounts = wp.types.vector(length=256, dtype=wp.int64)
 @wp.kernel(enable_backward=False)
 def _depth_kernel(
     evstart: wp.array(dtype=wp.int64),
+    active: wp.array(dtype=wp.uint8),
     lane_event: wp.array(dtype=wp.int64),
     depth: wp.array(dtype=wp.uint8),
     lane_count: wp.array(dtype=wp.int64),
@@ -491,9 +491,11 @@ def _depth_kernel(
     p = evstart[0]
     while k < wp.int64(n_k):
         end = evstart[k + wp.int64(1)]
+        # a uniform instruction's one event stands for all its active lanes
+        weight = wp.where(end - p == wp.int64(1), wp.int64(active[k]), wp.int64(1))
         while p < end:
             d = int(depth[lane_event[p]])
-            lanes[d] = lanes[d] + wp.int64(1)
+            lanes[d] = lanes[d] + weight
             instrs[d] = instrs[d] + wp.where(stamp[d] != k, wp.int64(1), wp.int64(0))
             stamp[d] = k
             p = p + wp.int64(1)
@@ -526,11 +528,11 @@ class ReplayResult:
         wave_winstr_start: (n_waves+1,) int64, wave w's instructions are
             ``wave_winstr_start[w]:wave_winstr_start[w+1]``.
         lane_event: (E,) int64, event indices (into the replayed Events arrays) of
-            each instruction's active lanes in ascending lane order; every event
-            appears exactly once, except that a uniform instruction's one event
-            appears once for each lane of its EXEC. Wave w's positions are
-            ``lane_event[winstr_event_start[wave_winstr_start[w]]:...]``.
-        n_trace_events: events of the replayed trace (E when no instruction is uniform).
+            each instruction's active lanes in ascending lane order (a uniform
+            instruction has one, its leader's, standing for all its lanes); every
+            event appears exactly once. Wave w's events are
+            ``lane_event[winstr_event_start[wave_winstr_start[w]]:...]``, a
+            permutation of its lanes' event range.
         loop_iterations: (n_waves,) int64, loop bodies each wave ran (an iteration
             of any loop with at least one lane: a scalar branch back each).
     """
@@ -546,11 +548,11 @@ class ReplayResult:
     wave_winstr_start: np.ndarray
     lane_event: np.ndarray
     loop_iterations: np.ndarray
-    n_trace_events: int = -1
 
-    def __post_init__(self):
-        if self.n_trace_events < 0:
-            object.__setattr__(self, "n_trace_events", len(self.lane_event))
+    @property
+    def n_trace_events(self) -> int:
+        """Events of the replayed trace."""
+        return len(self.lane_event)
 
     @property
     def n_winstr(self) -> int:
@@ -559,12 +561,12 @@ class ReplayResult:
 
     @property
     def n_events(self) -> int:
-        """Active lanes summed over the wave instructions (E; the trace's events unless some are uniform)."""
-        return len(self.lane_event)
+        """Active lanes summed over the wave instructions (the trace's events unless some are uniform)."""
+        return int(self.winstr_active.sum(dtype=np.int64))
 
     def winstr_of_position(self) -> np.ndarray:
         """(E,) int64: the wave instruction of each ``lane_event`` position."""
-        return np.repeat(np.arange(self.n_winstr, dtype=np.int64), self.winstr_active.astype(np.int64))
+        return np.repeat(np.arange(self.n_winstr, dtype=np.int64), np.diff(self.winstr_event_start))
 
     def simd_efficiency(self) -> float:
         """Active lanes summed over issued wave instructions / (wave_size x issued); NaN if none issued."""
@@ -599,7 +601,8 @@ class ReplayResult:
         instr = np.zeros(256, np.int64)
         if self.n_winstr:
             wp.launch(_depth_kernel, dim=1, device="cpu", inputs=[
-                _wp(self.winstr_event_start, wp.int64), _wp(self.lane_event, wp.int64), _wp(events.depth, wp.uint8),
+                _wp(self.winstr_event_start, wp.int64), _wp(self.winstr_active, wp.uint8),
+                _wp(self.lane_event, wp.int64), _wp(events.depth, wp.uint8),
                 _wp(lane_events, wp.int64), _wp(instr, wp.int64)])
         return lane_events, instr
 
@@ -651,8 +654,8 @@ class ReplayResult:
                                  f"({p.n_lanes} lanes); only the last part may")
         wave_base = np.cumsum([0] + [p.n_waves for p in parts])
         k_base = np.cumsum([0] + [p.n_winstr for p in parts])
-        e_base = np.cumsum([0] + [p.n_events for p in parts])
-        t_base = np.cumsum([0] + [p.n_trace_events for p in parts])
+        e_base = np.cumsum([0] + [p.n_trace_events for p in parts])
+
         return ReplayResult(
             n_waves=int(wave_base[-1]), wave_size=ws, n_lanes=sum(p.n_lanes for p in parts),
             winstr_wave=np.concatenate([p.winstr_wave + np.int32(b) for p, b in zip(parts, wave_base)]),
@@ -663,9 +666,8 @@ class ReplayResult:
                                               + [np.array([e_base[-1]], np.int64)]),
             wave_winstr_start=np.concatenate([p.wave_winstr_start[:-1] + b for p, b in zip(parts, k_base)]
                                              + [np.array([k_base[-1]], np.int64)]),
-            lane_event=np.concatenate([p.lane_event + b for p, b in zip(parts, t_base)]),
+            lane_event=np.concatenate([p.lane_event + b for p, b in zip(parts, e_base)]),
             loop_iterations=np.concatenate([p.loop_iterations for p in parts]),
-            n_trace_events=int(t_base[-1]),
         )
 
 
@@ -720,22 +722,16 @@ def _replay(program: Program, events: Events, wave_size: int, first_lane: int, f
         return ReplayResult(n_waves=0, wave_size=wave_size, n_lanes=n_lanes, winstr_wave=np.zeros(0, np.int32),
                             winstr_pc=np.zeros(0, np.uint16), winstr_mask=np.zeros(0, np.uint64),
                             winstr_active=np.zeros(0, np.uint8), winstr_event_start=np.zeros(1, np.int64),
-                            wave_winstr_start=np.zeros(1, np.int64), lane_event=z, loop_iterations=z,
-                            n_trace_events=n_ev)
+                            wave_winstr_start=np.zeros(1, np.int64), lane_event=z, loop_iterations=z)
     # A wave instruction has at least one active lane, so there are at most n_ev of them; the
     # kernel fills the buffers from the start and their unused tail is never touched.
     cap = max(n_ev, 1)
-    uniform = np.zeros(65536, bool)
-    uniform[[i.pc for i in program.instrs if i.uniform]] = True
-    n_uniform = int(np.count_nonzero(uniform[events.pc])) if uniform.any() else 0
-    # a uniform event is read by up to every lane of its wave
-    n_pos = n_ev + (wave_size - 1) * n_uniform
     out_wave = np.empty(cap, np.int32)
     out_pc = np.empty(cap, np.uint16)
     out_mask = np.empty(cap, np.uint64)
     out_active = np.empty(cap, np.uint8)
     evstart = np.empty(cap + 1, np.int64)
-    lane_event = np.empty(n_pos, np.int64)
+    lane_event = np.empty(n_ev, np.int64)
     wave_winstr_start = np.empty(n_waves + 1, np.int64)
     wave_loops = np.zeros(n_waves, np.int64)
     err = np.zeros(6, np.int64)
@@ -757,8 +753,7 @@ def _replay(program: Program, events: Events, wave_size: int, first_lane: int, f
     return ReplayResult(
         n_waves=n_waves, wave_size=wave_size, n_lanes=n_lanes, winstr_wave=out_wave[:n_k], winstr_pc=out_pc[:n_k],
         winstr_mask=out_mask[:n_k], winstr_active=out_active[:n_k], winstr_event_start=evstart[:n_k + 1],
-        wave_winstr_start=wave_winstr_start, lane_event=lane_event[:int(evstart[n_k])], loop_iterations=wave_loops,
-        n_trace_events=n_ev)
+        wave_winstr_start=wave_winstr_start, lane_event=lane_event, loop_iterations=wave_loops)
 
 
 def iter_replay(program: Program, events: Events, waves_per_chunk: int = 4096,

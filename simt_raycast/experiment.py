@@ -9,6 +9,7 @@ This is what the ``simt-raycast run`` command and the notebooks call::
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from cachemodel.hardware import FURY_X, GpuConfig
@@ -107,6 +108,9 @@ def compare(scene="bumpy", *, variants=None, kinds=("primary", "ao", "bounce1"),
             tr = run(name, accel, rays, stack_entries=stack_entries)
             check = compare_hits(tr.hits, ref_hits, rays, sc.triangles)
             sim = simulate(tr.program, tr.events, gpu, calibration=calibration, chunk_lanes=chunk_lanes)
+            # the run keeps its statistics, not its events: a comparison of many variants would
+            # otherwise hold every trace at once (cooperative ones have hundreds of events a ray)
+            tr = dataclasses.replace(tr, events=None)
             result.runs.append(Run(kind=kind, variant=name, traversal=tr, check=check, sim=sim))
             if progress is not None:
                 progress(len(rays))
