@@ -124,9 +124,7 @@ def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, 
                  (CB_READ_G, "CB_READ_G", ld, G, LIST_ENTRY_BYTES, 1),
                  (CB_WRITE_L, "CB_WRITE_L", stv, L, LIST_ENTRY_BYTES, 0),
                  (CB_WRITE_G, "CB_WRITE_G", stv, G, LIST_ENTRY_BYTES, 0)]
-    rows += [(BLOCK, "BLOCK", mk, A, 0, 1), (LSYNC, "LSYNC", mk, A, 0, 1), (BSYNC, "BSYNC", mk, A, 0, 1),
-             (WSYNC, "WSYNC", mk, A, 0, 1)]
-    rows.append((SSYNC, "SSYNC", mk, A, 0, 1) if inplace else (CSYNC, "CSYNC", mk, A, 0, 1))
+    rows += [(BLOCK, "BLOCK", mk, A, 0, 1), (LSYNC, "LSYNC", mk, A, 0, 1), (BSYNC, "BSYNC", mk, A, 0, 1)]
     if strided:
         rows.append((LSTRIDE, "LSTRIDE", mk, A, 0, 1))
         if not inplace:
@@ -140,15 +138,19 @@ def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, 
     block = [Op(BLOCK), Sync(BSYNC, Seq(_list_op(LREAD_L, LREAD_G), Op(HIT_READ), If(Op(RAY_READ)))),
              If(Op(CNT_ATOMIC)), *bar_(BAR_1), Op(CNT_READ)]
     if inplace:
-        block.append(Sync(SSYNC, _list_op(SAVE_READ_L, SAVE_READ_G)))
+        block.append(If(_list_op(SAVE_READ_L, SAVE_READ_G)))
     writes = [_list_op(PWRITE_L, PWRITE_G)]
     if inplace:
         writes.append(If(_list_op(SAVE_WRITE_L, SAVE_WRITE_G)))
-    block += [*bar_(BAR_2), Sync(WSYNC, Seq(*writes)), If(Op(CNT_RESET)), *bar_(BAR_3)]
+    # no SYNC stamps needed after the block's reads: a lane that writes (or saves) in this
+    # block read in it, so its next write event is this block's (an If aligns it)
+    block += [*bar_(BAR_2), If(Seq(*writes)), If(Op(CNT_RESET)), *bar_(BAR_3)]
     item = [Op(POP), Op(FETCH_NODE), leaf, WaveLoop(Seq(*block))]
     if not inplace:
         cb = Seq(_list_op(CB_READ_L, CB_READ_G), _list_op(CB_WRITE_L, CB_WRITE_G))
-        item.append(WaveLoop(Seq(Op(CSTRIDE), Sync(CSYNC, cb))) if strided else Sync(CSYNC, cb))
+        # the copy-back lanes of an item read in its first block, and lane j copies in a prefix
+        # of the strides: an If aligns them
+        item.append(WaveLoop(Seq(Op(CSTRIDE), If(cb))) if strided else If(cb))
     item += [If(Op(PUSH)), *bar_(BAR_ITEM)]
     body = Seq(Loop(Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G))), If(Op(PUSH_ROOT)), *bar_(BAR_INIT),
                WaveLoop(Seq(*item)))
@@ -392,7 +394,6 @@ def _make_kernel(traced: bool):
                             e = hi - sv + j
                             s.b_save[BB + j] = s.arena[A + e]
                             if wp.static(traced):
-                                emit(tb, lane0 + j, SSYNC, wp.uint64(clock - 1), depth)
                                 emit(tb, lane0 + j, list_pc(p, e, SAVE_READ_L), list_addr(p, wg, e), depth)
                         if wp.static(traced):
                             if p.barriers != 0:
@@ -408,7 +409,6 @@ def _make_kernel(traced: bool):
                                 e = hi - rj + (j - ka)
                             s.arena[A + e] = s.b_rid[BB + j]
                             if wp.static(traced):
-                                emit(tb, lane0 + j, WSYNC, wp.uint64(clock - 1), depth)
                                 emit(tb, lane0 + j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
                         for j in range(sv):
                             e = nk + a + j
@@ -432,7 +432,6 @@ def _make_kernel(traced: bool):
                                 e = OUT + size - nrej - rj + (j - ka)
                             s.arena[A + e] = s.b_rid[BB + j]
                             if wp.static(traced):
-                                emit(tb, lane0 + j, WSYNC, wp.uint64(clock - 1), depth)
                                 emit(tb, lane0 + j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
                         nk += a
                         nrej += rj
@@ -456,7 +455,6 @@ def _make_kernel(traced: bool):
                             e = stv * p.group + j
                             s.arena[A + e] = s.arena[A + OUT + e]
                             if wp.static(traced):
-                                emit(tb, lane0 + j, CSYNC, wp.uint64(clock - 1), depth)
                                 emit(tb, lane0 + j, list_pc(p, OUT + e, CB_READ_L), list_addr(p, wg, OUT + e), depth)
                                 emit(tb, lane0 + j, list_pc(p, e, CB_WRITE_L), list_addr(p, wg, e), depth)
             if kept > 0:

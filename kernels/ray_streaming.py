@@ -173,7 +173,8 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
         rows.append((STRIDE_B, "STRIDE_B", mk, A, 0, 1))
     if inplace:
         rows.append((BAR_W, "BAR_W", bar, A, 0, 0))
-        rows.append((SYNC_B, "SYNC_B", mk, A, 0, 1))
+        if child:
+            rows.append((SYNC_B, "SYNC_B", mk, A, 0, 1))
     # recorded once per wave by its first lane (cachemodel.program: uniform instructions)
     uniform = {POP, FETCH_NODE, STRIDE_A, STRIDE_B, COUNT_READ, BAR_A, BAR_W, BAR_B}
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
@@ -186,8 +187,9 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
     visit = [Op(POP), Op(FETCH_NODE), phase1, *bar_(BAR_A), Op(COUNT_READ)]
     if inplace:
         writes = Seq(If(_list_op(W0_L, W0_G)), If(_list_op(W1_L, W1_G)))
-        visit += [WaveLoop(Seq(Op(STRIDE_B), Sync(SYNC_B, writes))) if child else Sync(SYNC_B, writes),
-                  *bar_(BAR_W)]
+        # thread per ray: a lane that writes read in this visit, so an If aligns it; per child
+        # a lane may write in stride 1 and not 0, so the strides' writes carry stamps
+        visit += [WaveLoop(Seq(Op(STRIDE_B), Sync(SYNC_B, writes))) if child else writes, *bar_(BAR_W)]
     visit += [If(Seq(Op(RESET), If(Op(PUSH_FAR)), If(Op(PUSH_NEAR)))), *bar_(BAR_B)]
     body = Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
                *bar_(BAR_INIT), WaveLoop(Seq(*visit)))
@@ -508,7 +510,7 @@ def _make_kernel(traced: bool):
                             ps0 = s.p_pos0[PB + q]
                             ps1 = s.p_pos1[PB + q]
                             if wp.static(traced):
-                                if ps0 >= 0 or ps1 >= 0:
+                                if child and (ps0 >= 0 or ps1 >= 0):
                                     emit(tb, lane0 + j, SYNC_B, wp.uint64(clock - 1), depth)
                             if ps0 >= 0:
                                 s.arena[A + b0 + ps0] = rid
