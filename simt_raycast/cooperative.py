@@ -192,7 +192,8 @@ class _Worker:
         self.count = wp.empty(chunk * 4 + 1, dtype=wp.int64, device=dev)
 
 
-_STAGING: dict = {}  # per launching thread: the store a launch records into before the lane sort
+#: Rays per launch at most (see run_cooperative).
+MAX_CHUNK_RAYS = 4096
 
 
 def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: bool = True, keep_events: bool = True,
@@ -294,7 +295,9 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
     mod = kp if partition else ks
     kernel = mod.KERNEL_TRACED if traced else mod.KERNEL_PLAIN
 
-    chunk = max(P, -(-chunk_rays // P) * P)
+    # a launch records into a staging store before the lane sort: a cooperative ray has hundreds
+    # of events, so chunks are kept small enough for that store to stay small
+    chunk = max(P, -(-min(chunk_rays, MAX_CHUNK_RAYS) // P) * P)
     starts = list(range(0, n, chunk))
     n_chunks = len(starts)
     threads = min(threads, n_chunks) if n_chunks else 1
@@ -337,9 +340,9 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
             wk.depth_visits += visits
             wk.depth_entries += entries
             return
-        stage = _STAGING.get(slot)
+        stage = wk.staging
         if stage is None:
-            stage = _STAGING[slot] = _EventStore((hi - lo) * events_per_ray_hint)
+            stage = wk.staging = _EventStore((hi - lo) * events_per_ray_hint)
         stage.used = 0
         want = (hi - lo) * events_per_ray_hint
         while True:

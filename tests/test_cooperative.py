@@ -1,0 +1,201 @@
+"""The cooperative variants (ray streaming, partitioning): hits against Embree, traces, memory, lanes."""
+
+import numpy as np
+import pytest
+
+from cachemodel.replay import replay
+from cachemodel.simulate import simulate
+from kernels import partition as kp
+from kernels import ray_streaming as ks
+from simt_raycast.catalogue import load_scene, scene_dir
+from simt_raycast.cooperative import ListOverflowError, memory_plan
+from simt_raycast.rays import make_rays
+from simt_raycast.reference import compare_hits, reference_for
+from simt_raycast.traverse import VARIANTS, build_accel, get_variant, run
+
+COOP = ("stream-ray-inplace", "stream-ray-copy", "stream-child-inplace", "stream-child-copy",
+        "partition-inplace", "partition-copy")
+ALIASES = {"stream-ray-inplace": "bvh2_static_threadPerRay_inplace", "stream-ray-copy": "bvh2_static_threadPerRay_copy",
+           "stream-child-inplace": "bvh2_static_threadPerRayPerChild_inplace",
+           "stream-child-copy": "bvh2_static_threadPerRayPerChild_copy",
+           "partition-inplace": "bvh2_partitioning_inplace", "partition-copy": "bvh2_partitioning_copy"}
+_ACCEL = {}
+
+
+def accel_of(name):
+    if name not in _ACCEL:
+        _ACCEL[name] = build_accel(load_scene(name))
+    return _ACCEL[name]
+
+
+def test_registry_order_and_aliases():
+    names = list(VARIANTS)
+    assert names[-6:] == list(COOP)  # after the single-ray variants: table order
+    for name, alias in ALIASES.items():
+        assert get_variant(alias).name == name
+
+
+@pytest.mark.parametrize("scene", ["bumpy", "interior"])
+@pytest.mark.parametrize("kind", ["primary", "ao", "bounce1"])
+def test_every_hit_agrees_with_embree(scene, kind):
+    acc = accel_of(scene)
+    sc = acc.scene
+    ref = reference_for(sc)
+    rays = make_rays(sc, kind, 48, 32, order="tile8", seed=5, reference=ref)
+    ref_hits = ref.intersect(rays)
+    stack = run("stack-lds", acc, rays, traced=False)
+    for name in COOP:
+        res = run(name, acc, rays)
+        cmp = compare_hits(res.hits, ref_hits, rays, sc.triangles)
+        assert cmp.n_unexplained == 0, f"{name}: {cmp.summary()}"
+        if not rays.any_hit:
+            # the same closest hits as the single-ray kernel, up to ties at shared edges
+            same = (res.hits.tri == stack.hits.tri) | np.isin(np.arange(len(rays)), cmp.tie_indices)
+            assert same.all(), name
+        replay(res.program, res.events)  # the trace follows the declared program
+        plain = run(name, acc, rays, traced=False)
+        np.testing.assert_array_equal(plain.hits.tri, res.hits.tri)
+        np.testing.assert_array_equal(plain.hits.t, res.hits.t)
+
+
+@pytest.mark.parametrize("name", COOP)
+def test_trace_invariants(name):
+    acc = accel_of("interior")
+    rays = make_rays(acc.scene, "bounce1", 40, 30, seed=2)
+    res = run(name, acc, rays)
+    ev, prog, amap = res.events, res.program, res.address_map
+    assert np.all(ev.lane[1:] >= ev.lane[:-1])
+    # uniform instructions are recorded by each wave's first lane only
+    uniform = np.array([prog.instr(int(p)).uniform for p in ev.pc])
+    assert np.all(ev.lane[uniform] % 64 == 0)
+    assert np.count_nonzero(uniform) > 0
+    # addresses: LDS ones inside the workgroup's allocation, global ones inside their buffers
+    space = prog.table("space")[ev.pc]
+    size = prog.table("size")[ev.pc]
+    lds = space == 2
+    assert np.all(ev.addr[lds] + size[lds] <= prog.lds_bytes_per_wave * prog.waves_per_workgroup)
+    glob = (space == 1) | (space == 4)
+    assert np.all(amap.region_index(ev.addr[glob], size[glob]) >= 0)
+    # the node fetch is a wave-uniform scalar load of a node record
+    fetch = ev.pc == prog.pc("FETCH_NODE")
+    assert prog.instr(prog.pc("FETCH_NODE")).space == 4
+    assert np.all(amap.region_index(ev.addr[fetch]) == [r.name for r in amap.regions].index("nodes"))
+    # every lane stores its ray's hit record once, at the start
+    init = ev.pc == prog.pc("INIT_HIT")
+    np.testing.assert_array_equal(np.sort(ev.lane[init]), np.arange(len(rays)))
+    # leaf thinning: the root's list is the whole packet
+    lens = res.stats["ray_list_length_by_depth"]
+    assert lens[0] == pytest.approx(len(rays) / (-(-len(rays) // 64)), rel=0.3)
+    assert max(lens.values()) <= 64
+    sim = simulate(prog, ev)
+    assert 0 < sim.simd_efficiency <= 1 and sim.n_lanes == len(rays)
+
+
+@pytest.mark.parametrize("name", ["stream-ray-copy", "stream-child-inplace", "partition-copy"])
+def test_lanes_slice_equals_the_cut_of_a_whole_run(name):
+    acc = accel_of("bumpy")
+    rays = make_rays(acc.scene, "bounce1", 40, 30, seed=4)
+    whole = run(name, acc, rays, chunk_rays=128)
+    lo, hi = 320, 517  # hi inside a packet: that packet runs whole, the result is cut
+    part = run(name, acc, rays, lanes=(lo, hi))
+    cut = whole.events.lanes(lo, hi)
+    for f in ("lane", "pc", "addr", "depth"):
+        np.testing.assert_array_equal(getattr(part.events, f), getattr(cut, f))
+    np.testing.assert_array_equal(part.hits.tri, whole.hits.tri[lo:hi])
+    with pytest.raises(ValueError, match="packet"):
+        run(name, acc, rays, lanes=(32, 100))
+
+
+def test_threads_and_chunks_do_not_change_the_trace():
+    acc = accel_of("interior")
+    rays = make_rays(acc.scene, "ao", 40, 30, seed=1)
+    a = run("stream-child-copy", acc, rays, threads=2, chunk_rays=256)
+    b = run("stream-child-copy", acc, rays, threads=1, chunk_rays=4096)
+    for f in ("lane", "pc", "addr", "depth"):
+        np.testing.assert_array_equal(getattr(a.events, f), getattr(b.events, f))
+    assert a.stats == b.stats
+
+
+def test_overflow_is_reported_never_clipped():
+    acc = accel_of("interior")
+    rays = make_rays(acc.scene, "primary", 32, 16)
+    with pytest.raises(ListOverflowError, match="list_entries"):
+        run("stream-ray-copy", acc, rays, list_entries=130)
+    res = run("stream-ray-copy", acc, rays, list_entries=130, allow_overflow=True)
+    bad = res.status == ks.STATUS_OVERFLOW
+    assert bad.any() and np.all(res.hits.tri[bad] == -1)
+    replay(res.program, res.events)  # an overflowed packet's trace still follows the program
+    with pytest.raises(ValueError, match="packet"):
+        run("stream-ray-inplace", acc, rays, list_entries=10)
+
+
+def test_lds_budget_spills_lists_to_global_memory_and_counts_in_occupancy():
+    acc = accel_of("bumpy")
+    sc = acc.scene
+    ref = reference_for(sc)
+    rays = make_rays(sc, "bounce1", 32, 32, seed=3, reference=ref)
+    full = memory_plan("stream-ray-copy", acc)
+    small = memory_plan("stream-ray-copy", acc, lds_budget=2048)
+    assert small.list_entries == full.list_entries and small.list_entries_lds < full.list_entries
+    assert small.lds_bytes <= 2048 and small.global_list_bytes_per_workgroup > 0
+    res = run("stream-ray-copy", acc, rays, lds_budget=2048)
+    assert res.program.lds_bytes_per_wave == small.lds_bytes
+    names = {res.program.instr(int(p)).name for p in np.unique(res.events.pc)}
+    assert {"W0_G", "LREAD_G"} & names  # some list traffic goes to global memory
+    assert compare_hits(res.hits, ref.intersect(rays), rays, sc.triangles).n_unexplained == 0
+    with pytest.raises(ValueError, match="LDS budget"):
+        run("stream-ray-copy", acc, rays, lds_budget=64)
+    with pytest.raises(ValueError, match="workgroup_size"):
+        run("partition-inplace", acc, rays, workgroup_size=96)
+
+
+@pytest.mark.parametrize("name", ["stream-ray-inplace", "stream-child-copy", "partition-inplace"])
+def test_multi_wave_workgroups_record_barriers(name):
+    acc = accel_of("bumpy")
+    sc = acc.scene
+    ref = reference_for(sc)
+    rays = make_rays(sc, "bounce1", 40, 30, seed=6, reference=ref)
+    res = run(name, acc, rays, workgroup_size=128)
+    assert res.program.waves_per_workgroup == 2
+    assert compare_hits(res.hits, ref.intersect(rays), rays, sc.triangles).n_unexplained == 0
+    rep = replay(res.program, res.events)
+    bars = [i.pc for i in res.program.instrs if i.kind.name == "BARRIER" and i.uniform]
+    sel = np.isin(rep.winstr_pc, bars)
+    assert sel.any()
+    # both waves of a workgroup issue the same barrier sequence
+    per_wave = [rep.winstr_pc[sel & (rep.winstr_wave == w)].tolist() for w in range(rep.n_waves)]
+    for w in range(0, rep.n_waves - 1, 2):
+        assert per_wave[w] == per_wave[w + 1] or w + 1 == rep.n_waves - 1
+    one = run(name, acc, rays)
+    assert not any(i.kind.name == "BARRIER" for i in one.program.instrs if i.pc in set(np.unique(one.events.pc)))
+
+
+@pytest.mark.parametrize("inplace", [True, False])
+def test_partition_of_lists_longer_than_the_workgroup(inplace):
+    # packets of 256 rays on 64 lanes: the block loop saves and restores end entries
+    name = "partition-inplace" if inplace else "partition-copy"
+    acc = accel_of("bumpy")
+    sc = acc.scene
+    ref = reference_for(sc)
+    rays = make_rays(sc, "bounce1", 40, 30, seed=8, reference=ref)
+    res = run(name, acc, rays, packet_size=256)
+    assert res.params["rays_per_lane"] == 4
+    assert compare_hits(res.hits, ref.intersect(rays), rays, sc.triangles).n_unexplained == 0
+    replay(res.program, res.events)
+    if inplace:
+        assert np.count_nonzero(res.events.pc == kp.SAVE_READ_L) > 0
+    with pytest.raises(ValueError, match="packet_size"):
+        run("stream-ray-copy", acc, rays, packet_size=128)
+
+
+@pytest.mark.skipif(scene_dir() is None or not (scene_dir() / "sponza.ply").exists(),
+                    reason="sponza.ply not found: set SIMT_RAYCAST_SCENES to the shared scenes folder")
+def test_sponza_bounce_rays():
+    acc = accel_of("sponza")
+    sc = acc.scene
+    ref = reference_for(sc)
+    rays = make_rays(sc, "bounce1", 32, 24, order="tile8", reference=ref)
+    for name in ("stream-ray-inplace", "partition-copy"):
+        res = run(name, acc, rays)
+        assert compare_hits(res.hits, ref.intersect(rays), rays, sc.triangles).n_unexplained == 0
+        replay(res.program, res.events)
