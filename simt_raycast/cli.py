@@ -231,6 +231,8 @@ def cmd_simulate(args) -> int:
     if args.json:
         data = res.to_dict()
         data["trace"] = {"path": str(args.trace), "scene": meta.get("scene"), "rays": meta.get("rays")}
+        if meta.get("stats"):
+            data["traversal_stats"] = meta["stats"]  # the variant's own, e.g. ray-list length by depth
         write_json(args.json, data)
         print(f"written      {args.json}")
     return 0

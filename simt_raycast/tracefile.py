@@ -62,6 +62,8 @@ def save_trace(path, result, accel, rays: RaySet, *, compress: bool = False) -> 
         "rays": {"kind": rays.kind, "count": len(rays), "any_hit": bool(rays.any_hit), "width": rays.width,
                  "height": rays.height, "order": rays.order, "seed": rays.seed, "params": _jsonable(rays.params)},
     }
+    if result.stats:
+        meta["stats"] = _jsonable(result.stats)  # e.g. ray-list length by depth (leaf thinning)
     extras = {
         "ray_origins": rays.origins, "ray_directions": rays.directions, "ray_tmin": rays.tmin,
         "ray_tmax": rays.tmax, "ray_any_hit": np.full(len(rays), int(rays.any_hit), np.uint8),

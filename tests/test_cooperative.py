@@ -199,3 +199,33 @@ def test_sponza_bounce_rays():
         res = run(name, acc, rays)
         assert compare_hits(res.hits, ref.intersect(rays), rays, sc.triangles).n_unexplained == 0
         replay(res.program, res.events)
+
+
+def test_leaf_thinning_plot_shows_every_variant(tmp_path):
+    pytest.importorskip("matplotlib")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from simt_raycast.experiment import compare
+    from simt_raycast.plots import plot_leaf_thinning
+
+    cmp = compare("bumpy", variants=["stack-lds", "stream-ray-inplace", "partition-copy"], kinds=("bounce1",),
+                  resolution=(32, 24))
+    left, right = plot_leaf_thinning(cmp, "bounce1")
+    assert [ln.get_label() for ln in left.lines] == ["stack-lds", "stream-ray-inplace", "partition-copy"]
+    assert [ln.get_label() for ln in right.lines] == ["stream-ray-inplace", "partition-copy"]
+    left.figure.savefig(tmp_path / "thinning.png")
+    with pytest.raises(ValueError, match="no 'ao' runs"):
+        plot_leaf_thinning(cmp, "ao")
+
+
+def test_trace_file_keeps_the_ray_list_lengths(tmp_path):
+    from simt_raycast.tracefile import load_trace, save_trace
+
+    acc = accel_of("bumpy")
+    rays = make_rays(acc.scene, "primary", 16, 16)
+    res = run("bvh2_partitioning_inplace", acc, rays)
+    path = save_trace(tmp_path / "t.npz", res, acc, rays)
+    meta = load_trace(path).meta
+    assert meta["variant"]["name"] == "partition-inplace"
+    assert meta["stats"]["ray_list_length_by_depth"]["0"] == res.stats["ray_list_length_by_depth"][0]
