@@ -189,11 +189,14 @@ class _Worker:
         self.depth_visits = np.zeros(256, np.int64)
         self.depth_entries = np.zeros(256, np.int64)
         self.staging = None
+        self.sorted = None
         self.count = wp.empty(chunk * 4 + 1, dtype=wp.int64, device=dev)
 
 
 #: Rays per launch at most (see run_cooperative).
 MAX_CHUNK_RAYS = 4096
+#: Events a ray is given room for in the result before it grows (address space, not memory).
+EVENTS_PER_RAY_ROOM = 600
 
 
 def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: bool = True, keep_events: bool = True,
@@ -303,8 +306,11 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
     threads = min(threads, n_chunks) if n_chunks else 1
     keep = traced and keep_events
     n_hw = lanes_of(n) if P != G else n
-    result = _EventStore(n * 100) if keep else None
-    side = _EventStore(n * 50) if keep and threads == 2 else None
+    # event memory is allocated, not touched, beyond what the events use: room for the
+    # hundreds of events a cooperative ray has avoids regrowing (and copying) the store
+    per_ray = max(events_per_ray_hint, EVENTS_PER_RAY_ROOM)
+    result = _EventStore(n * per_ray) if keep else None
+    side = _EventStore((n // 2 + chunk) * per_ray) if keep and threads == 2 else None
     placed: dict = {}
     n_events = [0] * n_chunks
     span = [0, n_chunks - 1]
@@ -357,18 +363,24 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
         wk.depth_visits += visits
         wk.depth_entries += entries
         n_events[ci] = used
+        # the lane sort is part of recording: without kept events it sorts into a scratch store
         if keep:
             dest = result if slot == 0 else side
-            dest.reserve(used)
-            first = pc.lane_base
-            n_l = lanes_of(hi) - lanes_of(lo)
-            wp.launch(ks.lane_sort, dim=1, device=dev, inputs=[
-                stage._wp["lane"], stage._wp["pc"], stage._wp["addr"], stage._wp["depth"], used, first, n_l,
-                wk.count, dest._wp["lane"][dest.used:], dest._wp["pc"][dest.used:], dest._wp["addr"][dest.used:],
-                dest._wp["depth"][dest.used:]])
-            if slot == 1:
-                placed[ci] = (dest.used, used)
-            dest.used += used
+        else:
+            dest = wk.sorted
+            if dest is None:
+                dest = wk.sorted = _EventStore(used)
+            dest.used = 0
+        dest.reserve(used)
+        first = pc.lane_base
+        n_l = lanes_of(hi) - lanes_of(lo)
+        wp.launch(ks.lane_sort, dim=1, device=dev, inputs=[
+            stage._wp["lane"], stage._wp["pc"], stage._wp["addr"], stage._wp["depth"], used, first, n_l,
+            wk.count, dest._wp["lane"][dest.used:], dest._wp["pc"][dest.used:], dest._wp["addr"][dest.used:],
+            dest._wp["depth"][dest.used:]])
+        if keep and slot == 1:
+            placed[ci] = (dest.used, used)
+        dest.used += used
 
     def worker(slot: int):
         try:
