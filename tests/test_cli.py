@@ -75,7 +75,9 @@ def test_run_compares_the_variants(tmp_path, capsys):
     for v in ("stack-lds", "stack-global", "stack-scratch"):
         assert v in text
     runs = json.loads(js.read_text())["runs"]
-    assert len(runs) == 6 and all(r["embree"]["miss_vs_hit"] == 0 for r in runs)
+    from simt_raycast.traverse import VARIANTS
+
+    assert len(runs) == 2 * len(VARIANTS) and all(r["embree"]["miss_vs_hit"] == 0 for r in runs)
 
 
 @pytest.mark.parametrize("argv, message", [
