@@ -31,8 +31,12 @@ global memory); any hit treats a ray with a hit as rejected everywhere.
 
 Events are recorded per lane in hardware order by one Warp thread per
 workgroup, then sorted by lane (:func:`kernels.ray_streaming.lane_sort`).
-Barriers and the block loop's uniform instructions keep every lane in every
-block iteration, so the replay aligns iterations exactly.
+Wave-uniform work (POP, FETCH_NODE, the BLOCK and stride heads, CNT_READ,
+barriers) is recorded once per wave by its first lane; items, blocks and
+strides are wave loops, and a lane's reads in one start with a SYNC marker
+stamped with the wave's iteration clock (LSYNC, BSYNC), as in
+:mod:`kernels.ray_streaming`. A lane that writes, saves or copies back in a
+block or item read in it, so those need no stamp.
 """
 
 from __future__ import annotations

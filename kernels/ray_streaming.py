@@ -19,12 +19,14 @@ read for all its lanes before any lane's later instruction writes (the stride's
 hit records are read, then tested). Events come out grouped by instruction;
 :func:`lane_sort` orders them by lane (stable), each lane's in program order.
 
-Per node visit (the program of :func:`program` says the same as a grammar)::
+Per node visit (the program of :func:`program` says the same as a grammar;
+``u`` marks a wave-uniform instruction, recorded once per wave by its first lane)::
 
-    POP            all lanes read the stack top (LDS, one address: a broadcast)
-    FETCH_NODE     all lanes, the node record: a wave-uniform SCALAR load
-    [STRIDE_A]     per stride (thread per ray per child only), all lanes
-      LREAD        lanes with an entry: the ray id (LDS, or global past the budget)
+    POP u          the stack top (LDS, one address for all lanes: a broadcast)
+    FETCH_NODE u   the node record: a wave-uniform SCALAR load
+    [STRIDE_A u]   per stride (thread per ray per child only)
+      SYNC_A       lanes with an entry: the marker stamped with the iteration clock
+      LREAD        the ray id (LDS, or global past the budget)
       HIT_READ     its hit record (best distance, triangle): global
       RAY_READ     its origin and direction (global), then the box test(s)
       FETCH_TRI*   the triangles of hit leaf children
@@ -32,16 +34,19 @@ Per node visit (the program of :func:`program` says the same as a grammar)::
       VOTE         LDS atomic: the ray prefers child 1 first
       ATOM0 [W0]   LDS atomic: position in child 0's list [copy: write it there]
       ATOM1 [W1]   the same for child 1
-    BAR_A          barrier
-    COUNT_READ     all lanes read the counters (LDS broadcast)
-    [STRIDE_B W0 W1 BAR_W]   inplace: the lists written back over the node's list
-    RESET PUSH_FAR PUSH_NEAR lane 0: zero the other counter block, push the children
-    BAR_B          barrier
+    [BAR_A u]      barrier (workgroups of several waves only, see BARRIER_NOTE)
+    COUNT_READ u   the counters (LDS, one address)
+    [STRIDE_B u, SYNC_B, W0, W1, BAR_W u]  inplace: the lists written over the node's
+    RESET PUSH_FAR PUSH_NEAR   lane 0: zero the other counter block, push the children
+    [BAR_B u]
 
-Wave-uniform work (POP, FETCH_NODE, STRIDE, COUNT_READ, barriers) is recorded
-for every lane, so the replay runs each visit and each stride as one loop
-iteration with every lane: a lane without an entry in a stride is inactive in
-that stride's instructions and is never merged into a later one.
+Alignment. The visit loop and the stride loops are ``WaveLoop`` nodes: the
+replay repeats them while the wave's first lane has another iteration, with
+every lane in EXEC, and takes a lane's work in an iteration only when its SYNC
+marker carries that iteration's clock (the number of wave-loop iterations the
+wave has started), so a lane without an entry in a visit or stride is inactive
+in its instructions and never merged into a later one. Recording uniform work
+once per wave keeps a trace at hundreds rather than thousands of events a ray.
 
 Lists. Every list is a range of the workgroup's list arena (``cap`` entries of
 4 bytes): entries below ``lds_entries`` live in LDS, the rest in global memory
