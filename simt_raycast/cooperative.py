@@ -51,8 +51,8 @@ from kernels import stack_traversal as st
 
 from .addressmap import AddressMap
 from .rays import Hits, RaySet
-from .traverse import (WAVE, Accel, StackOverflowError, TraversalResult, Variant, _EventStore, _finish,
-                       register_variant)
+from .traverse import (WAVE, Accel, StackOverflowError, TraversalResult, Variant, _empty_buffers, _EventStore,
+                       _finish, register_variant)
 
 WORKGROUP_SIZES = (64, 128, 256)
 #: Default LDS per workgroup for stacks and lists: 16 KB, what a 64-entry LDS stack takes per
@@ -437,17 +437,6 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
                            seconds=seconds, n_events=int(sum(n_events)) if lanes is None else
                            (len(events) if events is not None else int(sum(n_events))),
                            params=params, stats=stats)
-
-
-_EMPTY: dict = {}
-
-
-def _empty_buffers():
-    if not _EMPTY:
-        from kernels import emitter
-
-        _EMPTY["tb"] = emitter.make_buffers(0, kernels.DEVICE)
-    return _EMPTY["tb"]
 
 
 _VARIANTS = (
