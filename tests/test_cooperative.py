@@ -35,13 +35,26 @@ def test_registry_order_and_aliases():
         assert get_variant(alias).name == name
 
 
-@pytest.mark.parametrize("scene", ["bumpy", "interior"])
-@pytest.mark.parametrize("kind", ["primary", "ao", "bounce1"])
+def _scenes():
+    out = [pytest.param("bumpy", id="bumpy"), pytest.param("interior", id="interior")]
+    folder = scene_dir()
+    for name in ("teapot", "cornell_box", "bunny", "sponza", "conference"):
+        out.append(pytest.param(name, id=name, marks=pytest.mark.skipif(
+            folder is None or not (folder / f"{name}.ply").exists(),
+            reason=f"{name}.ply not found: set SIMT_RAYCAST_SCENES to the shared scenes folder")))
+    return out
+
+
+@pytest.mark.parametrize("scene", _scenes())
+@pytest.mark.parametrize("kind", ["primary", "ao", "bounce1", "bounce2"])
 def test_every_hit_agrees_with_embree(scene, kind):
     acc = accel_of(scene)
     sc = acc.scene
     ref = reference_for(sc)
-    rays = make_rays(sc, kind, 48, 32, order="tile8", seed=5, reference=ref)
+    size = (48, 32) if scene in ("bumpy", "interior") else (24, 16)
+    rays = make_rays(sc, kind, *size, order="tile8", seed=5, ao_samples=2, reference=ref)
+    if len(rays) == 0:
+        pytest.skip(f"no {kind} rays survive on {scene}")
     ref_hits = ref.intersect(rays)
     stack = run("stack-lds", acc, rays, traced=False)
     for name in COOP:
@@ -49,9 +62,10 @@ def test_every_hit_agrees_with_embree(scene, kind):
         cmp = compare_hits(res.hits, ref_hits, rays, sc.triangles)
         assert cmp.n_unexplained == 0, f"{name}: {cmp.summary()}"
         if not rays.any_hit:
-            # the same closest hits as the single-ray kernel, up to ties at shared edges
-            same = (res.hits.tri == stack.hits.tri) | np.isin(np.arange(len(rays)), cmp.tie_indices)
-            assert same.all(), name
+            # the same closest hits as the single-ray kernel, up to ties (another triangle at the
+            # same distance: a shared edge, or coplanar triangles)
+            other = res.hits.tri != stack.hits.tri
+            np.testing.assert_allclose(res.hits.t[other], stack.hits.t[other], rtol=1e-5, err_msg=name)
         replay(res.program, res.events)  # the trace follows the declared program
         plain = run(name, acc, rays, traced=False)
         np.testing.assert_array_equal(plain.hits.tri, res.hits.tri)
@@ -229,3 +243,30 @@ def test_trace_file_keeps_the_ray_list_lengths(tmp_path):
     meta = load_trace(path).meta
     assert meta["variant"]["name"] == "partition-inplace"
     assert meta["stats"]["ray_list_length_by_depth"]["0"] == res.stats["ray_list_length_by_depth"][0]
+
+
+def test_simulate_json_reports_the_ray_list_lengths(tmp_path, capsys):
+    import json
+
+    from simt_raycast.cli import main
+
+    out, js = tmp_path / "t.npz", tmp_path / "t.json"
+    assert main(["trace-dump", "--variant", "bvh2_static_threadPerRayPerChild_copy", "--resolution", "24x16",
+                 "--rays", "bounce1", "--out", str(out), "--no-progress"]) == 0
+    assert "DISAGREE" not in capsys.readouterr().out
+    assert main(["simulate", str(out), "--json", str(js), "--no-progress"]) == 0
+    data = json.loads(js.read_text())
+    assert data["traversal_stats"]["ray_list_length_by_depth"]["0"] > 1
+    assert data["simd_efficiency_by_depth"]
+
+
+def test_workgroups_of_four_waves():
+    acc = accel_of("bumpy")
+    sc = acc.scene
+    ref = reference_for(sc)
+    rays = make_rays(sc, "ao", 40, 30, seed=2, reference=ref)
+    for name in ("stream-ray-copy", "partition-copy"):
+        res = run(name, acc, rays, workgroup_size=256)
+        assert res.program.waves_per_workgroup == 4
+        assert compare_hits(res.hits, ref.intersect(rays), rays, sc.triangles).n_unexplained == 0
+        replay(res.program, res.events)
