@@ -26,8 +26,10 @@ bytes, plus the work stack (8 bytes an item). ``copy`` writes the blocks'
 kept entries from the front and rejected ones from the back of a separate
 output list, then copies the ``s`` entries back.
 
-Closest hit culls box tests with the ray's best distance (its hit record in
-global memory); any hit treats a ray with a hit as rejected everywhere.
+Closest hit culls box tests with the ray's best distance, kept as the tmax of
+its ray record in global memory (RAY_READ reads it with the ray; a closer hit
+stores the hit record and the new tmax); any hit treats a ray with a hit as
+rejected everywhere.
 
 Events are recorded per lane in hardware order by one Warp thread per
 workgroup, then sorted by lane (:func:`kernels.ray_streaming.lane_sort`).
@@ -65,7 +67,7 @@ STACK_ENTRY_BYTES = 8  #: record * 2 + child, size (int32 each)
 COUNTER_BYTES = 8  #: kept, rejected (int32 each)
 
 (INIT_HIT, LIST_INIT_L, LIST_INIT_G, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, LSTRIDE, LEAF_LREAD_L, LEAF_LREAD_G,
- LEAF_HIT_READ, LEAF_RAY_READ, FETCH_TRI, HIT_WRITE, LREAD_L, LREAD_G, HIT_READ, RAY_READ, CNT_ATOMIC, BAR_1,
+ TMAX_WRITE, LEAF_RAY_READ, FETCH_TRI, HIT_WRITE, LREAD_L, LREAD_G, _UNUSED_PC, RAY_READ, CNT_ATOMIC, BAR_1,
  CNT_READ, SAVE_READ_L, SAVE_READ_G, BAR_2, PWRITE_L, PWRITE_G, SAVE_WRITE_L, SAVE_WRITE_G, CNT_RESET, BAR_3,
  CSTRIDE, CB_READ_L, CB_READ_G, CB_WRITE_L, CB_WRITE_G, PUSH, BAR_ITEM, BLOCK, LSYNC, BSYNC, SSYNC, WSYNC,
  CSYNC) = range(43)
@@ -99,13 +101,12 @@ def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, 
         (FETCH_NODE, "FETCH_NODE", ld, S, NODE_BYTES, 0),
         (LEAF_LREAD_L, "LEAF_LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
         (LEAF_LREAD_G, "LEAF_LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),
-        (LEAF_HIT_READ, "LEAF_HIT_READ", ld, G, HIT_BYTES, 0),
+        (TMAX_WRITE, "TMAX_WRITE", stv, G, 4, 0),
         (LEAF_RAY_READ, "LEAF_RAY_READ", ld, G, RAY_BYTES, PART_BOX_VALU_OPS),
         (FETCH_TRI, "FETCH_TRI", ld, G, TRI_BYTES, TRIANGLE_VALU_OPS),
         (HIT_WRITE, "HIT_WRITE", stv, G, HIT_BYTES, 0),
         (LREAD_L, "LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
         (LREAD_G, "LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),
-        (HIT_READ, "HIT_READ", ld, G, HIT_BYTES, 0),
         (RAY_READ, "RAY_READ", ld, G, RAY_BYTES, PART_BOX_VALU_OPS),
         (CNT_ATOMIC, "CNT_ATOMIC", at, L, COUNTER_BYTES, PREFIX_VALU_OPS),
         (BAR_1, "BAR_1", bar, A, 0, 0),
@@ -136,10 +137,10 @@ def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, 
     # recorded once per wave by its first lane (cachemodel.program: uniform instructions)
     uniform = {POP, FETCH_NODE, LSTRIDE, BLOCK, CNT_READ, CSTRIDE, BAR_1, BAR_2, BAR_3, BAR_ITEM}
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
-    leaf_work = Seq(_list_op(LEAF_LREAD_L, LEAF_LREAD_G), Op(LEAF_HIT_READ),
-                    If(Seq(Op(LEAF_RAY_READ), Loop(Op(FETCH_TRI)), If(Op(HIT_WRITE)))))
+    leaf_work = Seq(_list_op(LEAF_LREAD_L, LEAF_LREAD_G), Op(LEAF_RAY_READ), Loop(Op(FETCH_TRI)),
+                    If(Seq(Op(HIT_WRITE), Op(TMAX_WRITE))))
     leaf = WaveLoop(Seq(Op(LSTRIDE), Sync(LSYNC, leaf_work))) if strided else Sync(LSYNC, leaf_work)
-    block = [Op(BLOCK), Sync(BSYNC, Seq(_list_op(LREAD_L, LREAD_G), Op(HIT_READ), If(Op(RAY_READ)))),
+    block = [Op(BLOCK), Sync(BSYNC, Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ))),
              If(Op(CNT_ATOMIC)), *bar_(BAR_1), Op(CNT_READ)]
     if inplace:
         block.append(If(_list_op(SAVE_READ_L, SAVE_READ_G)))
@@ -316,14 +317,11 @@ def _make_kernel(traced: bool):
                         if wp.static(traced):
                             emit(tb, lane0 + j, LSYNC, wp.uint64(clock - 1), depth)
                             emit(tb, lane0 + j, list_pc(p, e, LEAF_LREAD_L), list_addr(p, wg, e), depth)
-                            emit(tb, lane0 + j, LEAF_HIT_READ,
-                                 p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES), depth)
+                            emit(tb, lane0 + j, LEAF_RAY_READ,
+                                 p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES), depth)
                         if p.any_hit != 0 and s.best_tri[r] >= 0:
                             continue
                         out.nodes[r] = out.nodes[r] + 1
-                        if wp.static(traced):
-                            emit(tb, lane0 + j, LEAF_RAY_READ,
-                                 p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES), depth)
                         pre = s.pre[r]
                         tmin = rays.tmin[r]
                         best = s.best_t[r]
@@ -348,6 +346,9 @@ def _make_kernel(traced: bool):
                                 if wp.static(traced):
                                     emit(tb, lane0 + j, HIT_WRITE,
                                          p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
+                                    emit(tb, lane0 + j, TMAX_WRITE,
+                                         p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28),
+                                         depth + 1)
             else:
                 nk = int(0)
                 hi = size
@@ -370,13 +371,10 @@ def _make_kernel(traced: bool):
                         if wp.static(traced):
                             emit(tb, lane0 + j, BSYNC, wp.uint64(clock - 1), depth)
                             emit(tb, lane0 + j, list_pc(p, e, LREAD_L), list_addr(p, wg, e), depth)
-                            emit(tb, lane0 + j, HIT_READ, p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES),
+                            emit(tb, lane0 + j, RAY_READ, p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES),
                                  depth)
                         if not (p.any_hit != 0 and s.best_tri[r] >= 0):
                             out.nodes[r] = out.nodes[r] + 1
-                            if wp.static(traced):
-                                emit(tb, lane0 + j, RAY_READ,
-                                     p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES), depth)
                             if ray_box(s.pre[r], lo, hi_b, rays.tmin[r], s.best_t[r]) >= 0.0:
                                 keep = 1
                         s.b_keep[BB + j] = keep

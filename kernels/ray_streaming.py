@@ -27,10 +27,11 @@ Per node visit (the program of :func:`program` says the same as a grammar;
     [STRIDE_A u]   per stride (thread per ray per child only)
       SYNC_A       lanes with an entry: the marker stamped with the iteration clock
       LREAD        the ray id (LDS, or global past the budget)
-      HIT_READ     its hit record (best distance, triangle): global
-      RAY_READ     its origin and direction (global), then the box test(s)
+      RAY_READ     its record: origin, tmin, direction and the current best distance
+                   as tmax (global), then the box test(s)
       FETCH_TRI*   the triangles of hit leaf children
-      HIT_UPDATE   a closer hit: a store (per ray) or an atomic minimum (per child)
+      HIT_UPDATE   a closer hit: its hit record (distance, triangle), a store (per ray)
+      TMAX_UPDATE  or an atomic minimum (per child), and the ray's tmax likewise
       VOTE         LDS atomic: the ray prefers child 1 first
       ATOM0 [W0]   LDS atomic: position in child 0's list [copy: write it there]
       ATOM1 [W1]   the same for child 1
@@ -117,7 +118,7 @@ FAMILY_CHILD = 1
 
 # Program counters.
 (INIT_HIT, LIST_INIT_L, LIST_INIT_G, RESET_INIT, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, STRIDE_A, LREAD_L,
- LREAD_G, HIT_READ, RAY_READ, FETCH_TRI, HIT_UPDATE, VOTE, ATOM0, W0_L, W0_G, ATOM1, W1_L, W1_G, BAR_A,
+ LREAD_G, TMAX_UPDATE, RAY_READ, FETCH_TRI, HIT_UPDATE, VOTE, ATOM0, W0_L, W0_G, ATOM1, W1_L, W1_G, BAR_A,
  COUNT_READ, STRIDE_B, BAR_W, RESET, PUSH_FAR, PUSH_NEAR, BAR_B, SYNC_A, SYNC_B) = range(32)
 
 
@@ -153,7 +154,7 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
         (FETCH_NODE, "FETCH_NODE", ld, S, NODE_BYTES, 0),
         (LREAD_L, "LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
         (LREAD_G, "LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),
-        (HIT_READ, "HIT_READ", ld, G, HIT_BYTES, 0),
+        (TMAX_UPDATE, "TMAX_ATOMIC" if child else "TMAX_WRITE", at if child else stv, G, 4, 0),
         (RAY_READ, "RAY_READ", ld, G, RAY_BYTES, box_ops),
         (FETCH_TRI, "FETCH_TRI", ld, G, TRI_BYTES, TRIANGLE_VALU_OPS),
         (HIT_UPDATE, "HIT_ATOMIC" if child else "HIT_WRITE", at if child else stv, G, HIT_BYTES, 0),
@@ -185,9 +186,9 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
     w0 = [_list_op(W0_L, W0_G)] if copy else []
     w1 = [_list_op(W1_L, W1_G)] if copy else []
-    lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(HIT_READ),
-                    If(Seq(Op(RAY_READ), Loop(Op(FETCH_TRI)), If(Op(HIT_UPDATE)), If(Op(VOTE)),
-                           If(Seq(Op(ATOM0), *w0)), If(Seq(Op(ATOM1), *w1)))))
+    lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
+                    If(Seq(Op(HIT_UPDATE), Op(TMAX_UPDATE))), If(Op(VOTE)), If(Seq(Op(ATOM0), *w0)),
+                    If(Seq(Op(ATOM1), *w1)))
     phase1 = WaveLoop(Seq(Op(STRIDE_A), Sync(SYNC_A, lane_work))) if child else Sync(SYNC_A, lane_work)
     visit = [Op(POP), Op(FETCH_NODE), phase1, *bar_(BAR_A), Op(COUNT_READ)]
     if inplace:
@@ -398,8 +399,8 @@ def _make_kernel(traced: bool):
                     if wp.static(traced):
                         emit(tb, lane0 + j, SYNC_A, wp.uint64(clock - 1), depth)
                         emit(tb, lane0 + j, list_pc(p, ai, LREAD_L), list_addr(p, wg, ai), depth)
-                        emit(tb, lane0 + j, HIT_READ,
-                             p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES), depth)
+                        emit(tb, lane0 + j, RAY_READ, p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES),
+                             depth)
                 for j in range(m):
                     q = st * nl + j
                     rid = s.p_rid[PB + q]
@@ -409,9 +410,6 @@ def _make_kernel(traced: bool):
                         continue  # the ray is done: it leaves every list
                     k = wp.where(child, q % 2, -1)  # the lane's child, -1: both
                     out.nodes[r] = out.nodes[r] + wp.where(k == 1, 0, 1)
-                    if wp.static(traced):
-                        emit(tb, lane0 + j, RAY_READ, p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES),
-                             depth)
                     pre = s.pre[r]
                     tmin = rays.tmin[r]
                     e0 = float(-1.0)
@@ -444,6 +442,8 @@ def _make_kernel(traced: bool):
                         if wp.static(traced):
                             emit(tb, lane0 + j, HIT_UPDATE,
                                  p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
+                            emit(tb, lane0 + j, TMAX_UPDATE,
+                                 p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28), depth + 1)
                         # per ray: the lane owns the record; per child: an atomic minimum of
                         # (distance, triangle), the order of the packed 64-bit value
                         cur_t = s.best_t[r]
