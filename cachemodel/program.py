@@ -255,6 +255,8 @@ def _check(node: Node | None, follow: frozenset, pcs: set, where: str) -> None:
     if isinstance(node, Sync):
         if node.pc not in pcs:
             raise ValueError(f"{where}: Sync({node.pc}) uses a pc the program does not declare")
+        if node.pc in follow:
+            raise ValueError(f"{where}: Sync({node.pc}) can also be followed by pc {node.pc}")
         _check(node.then, follow, pcs, f"{where}.then")
         return
     raise TypeError(f"{where}: not a program node: {node!r}")

@@ -240,8 +240,13 @@ def test_trace_file_keeps_the_ray_list_lengths(tmp_path):
     rays = make_rays(acc.scene, "primary", 16, 16)
     res = run("bvh2_partitioning_inplace", acc, rays)
     path = save_trace(tmp_path / "t.npz", res, acc, rays)
-    meta = load_trace(path).meta
+    lt = load_trace(path)
+    meta = lt.meta
     assert meta["variant"]["name"] == "partition-inplace"
+    # the file alone passes an independent check: Embree on its rays against its hits
+    ref = reference_for(acc.scene)
+    assert compare_hits(lt.hits, ref.intersect(lt.rays), lt.rays, acc.scene.triangles).n_unexplained == 0
+    replay(lt.trace.program, lt.trace.events)
     assert meta["stats"]["ray_list_length_by_depth"]["0"] == res.stats["ray_list_length_by_depth"][0]
 
 

@@ -155,5 +155,7 @@ def test_program_rules_for_wave_loops():
         Program("p", (u, m), Seq(Sync(1), WaveLoop(Op(0))))
     with pytest.raises(ValueError, match="uniform Op"):
         Program("p", (u, m), WaveLoop(Seq(Op(1), Op(0))))
+    with pytest.raises(ValueError, match="followed by pc 1"):
+        Program("p", (u, m), WaveLoop(Seq(Op(0), Sync(1), Sync(1))))
     p = _program()
     assert Program.from_dict(p.to_dict()) == p
