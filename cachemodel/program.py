@@ -13,6 +13,9 @@ variant therefore declares its program as a small structured tree:
 * :class:`WaveLoop` -- a wave-uniform loop (cooperative kernels): it repeats
   while the wave's first lane has another iteration, every lane that entered
   it stays in EXEC throughout;
+* :class:`Prefix` -- inside a wave loop, the first ``n`` lanes of the wave
+  (``if (lane < count)`` with a uniform count): the leader records a uniform
+  marker whose address is ``n``; no per-lane event is needed;
 * :class:`Sync` -- inside a wave loop, the lanes that have work in this
   iteration: a lane's work starts with a SYNC event whose address is the
   wave's iteration clock (see below), so a lane idle in an iteration is
@@ -177,7 +180,19 @@ class Sync:
     then: "Node | None" = None
 
 
-Node = Union[Op, Seq, If, Loop, WaveLoop, Sync]
+@dataclass(frozen=True)
+class Prefix:
+    """The first ``n`` lanes of the wave run ``then``; ``n`` is the address of the leader's ``pc`` event.
+
+    ``pc`` is a uniform MARKER (the wave's ``if (lane < count)``); lanes past ``n``, or
+    not in EXEC, skip ``then``.
+    """
+
+    pc: int
+    then: "Node | None" = None
+
+
+Node = Union[Op, Seq, If, Loop, WaveLoop, Sync, Prefix]
 
 
 # --- grammar analysis -------------------------------------------------------
@@ -204,6 +219,8 @@ def _first(node: Node | None) -> tuple[frozenset, bool]:
         return _first(node.body)[0], True
     if isinstance(node, Sync):
         return frozenset([node.pc]), True
+    if isinstance(node, Prefix):
+        return frozenset([node.pc]), False
     raise TypeError(f"not a program node: {node!r}")
 
 
@@ -259,6 +276,11 @@ def _check(node: Node | None, follow: frozenset, pcs: set, where: str) -> None:
             raise ValueError(f"{where}: Sync({node.pc}) can also be followed by pc {node.pc}")
         _check(node.then, follow, pcs, f"{where}.then")
         return
+    if isinstance(node, Prefix):
+        if node.pc not in pcs:
+            raise ValueError(f"{where}: Prefix({node.pc}) uses a pc the program does not declare")
+        _check(node.then, follow, pcs, f"{where}.then")
+        return
     raise TypeError(f"{where}: not a program node: {node!r}")
 
 
@@ -284,6 +306,12 @@ def _check_uniform(node, by_pc: dict, where: str, in_wave_loop: bool) -> None:
         if not (isinstance(head, Op) and by_pc[head.pc].uniform):
             raise ValueError(f"{where}: a WaveLoop body must start with a uniform Op (its loop head)")
         _check_uniform(node.body, by_pc, where, True)
+    elif isinstance(node, Prefix):
+        if not in_wave_loop:
+            raise ValueError(f"{where}: Prefix({node.pc}) outside a WaveLoop")
+        if by_pc[node.pc].kind != Kind.MARKER or not by_pc[node.pc].uniform:
+            raise ValueError(f"{where}: Prefix({node.pc}) needs a uniform MARKER instruction")
+        _check_uniform(node.then, by_pc, where, True)
     elif isinstance(node, Sync):
         if not in_wave_loop:
             raise ValueError(f"{where}: Sync({node.pc}) outside a WaveLoop")
@@ -307,6 +335,8 @@ def _node_to_json(node: Node | None):
         return ["waveloop", _node_to_json(node.body)]
     if isinstance(node, Sync):
         return ["sync", node.pc, _node_to_json(node.then)]
+    if isinstance(node, Prefix):
+        return ["prefix", node.pc, _node_to_json(node.then)]
     raise TypeError(f"not a program node: {node!r}")
 
 
@@ -328,6 +358,8 @@ def _node_from_json(obj) -> Node | None:
         return WaveLoop(_node_from_json(obj[1]))
     if tag == "sync":
         return Sync(int(obj[1]), _node_from_json(obj[2]))
+    if tag == "prefix":
+        return Prefix(int(obj[1]), _node_from_json(obj[2]))
     raise ValueError(f"program body: unknown node tag {tag!r}")
 
 

@@ -27,6 +27,10 @@ Flow Control"). :func:`replay` reproduces that from the variant's declared
   (the first lane of EXEC) and issues one wave instruction with all of EXEC
   active (its mask and ``winstr_active``), whose one event stands for every
   lane: a scalar load, an LDS read of one address, a barrier;
+* ``Prefix(pc, then)`` consumes the leader's uniform ``pc`` event, issues it
+  with all of EXEC, and runs ``then`` with the lanes of EXEC among the wave's
+  first ``n`` (``n`` = that event's address; lanes are counted from the wave's
+  first lane): ``if (lane < count)`` with a wave-uniform count;
 * ``Sync(pc, then)`` takes the lanes of EXEC whose next event is ``pc`` with
   address equal to the current iteration's clock value, issues the marker
   with them and runs ``then`` with them: a lane's work in a later iteration
@@ -58,7 +62,7 @@ import numpy as np
 import warp as wp
 
 from . import _warp  # noqa: F401  (initialises Warp quietly)
-from .program import MAX_PCS, If, Loop, Op, Program, Seq, Sync, WaveLoop, _first
+from .program import MAX_PCS, If, Loop, Op, Prefix, Program, Seq, Sync, WaveLoop, _first
 from .trace import Events
 
 #: Lanes in a GCN wavefront (AMD GCN3 ISA guide, sec. 1 "Introduction": 64 work-items a wavefront).
@@ -83,9 +87,10 @@ OP_HALT = 8
 OP_UEXEC = 9  # arg: pc. A uniform instruction: the leader's event, issued with all of EXEC.
 OP_SYNC = 10  # arg: END_IF index; mask: 1 << pc. EXEC = lanes at (pc, addr == clock - 1).
 OP_WLOOP_TEST = 11  # arg: LOOP_END index; mask: FIRST(body). Iterate while the leader wants to.
+OP_PREFIX = 12  # arg: END_IF index; mask: 1 << pc. The leader's event gives n: EXEC = first n lanes.
 
 _OPNAMES = ["EXEC", "IF", "ELSE", "END_IF", "LOOP_BEGIN", "LOOP_TEST", "LOOP_BACK", "LOOP_END", "HALT", "UEXEC",
-            "SYNC", "WLOOP_TEST"]
+            "SYNC", "WLOOP_TEST", "PREFIX"]
 
 # Error codes the kernel writes.
 ERR_WRONG_PC = 1  # an active lane's next event has another pc than the Op
@@ -120,7 +125,8 @@ class Bytecode:
         """A readable disassembly, one row a line (for debugging and error reports)."""
         rows = []
         for i, (op, arg) in enumerate(self.code):
-            extra = f" mask={int(self.mask[i]):#x}" if op in (OP_IF, OP_LOOP_TEST, OP_SYNC, OP_WLOOP_TEST) else ""
+            extra = (f" mask={int(self.mask[i]):#x}" if op in (OP_IF, OP_LOOP_TEST, OP_SYNC, OP_WLOOP_TEST, OP_PREFIX)
+                     else "")
             rows.append(f"{i:4d} {_OPNAMES[op]:<10} {arg}{extra}")
         return "\n".join(rows)
 
@@ -164,6 +170,11 @@ def compile_program(program: Program) -> Bytecode:
             i_sync = emit(OP_SYNC, 0, 1 << node.pc)
             deepest = walk(node.then, depth + 2)
             code[i_sync][1] = emit(OP_END_IF)
+            return deepest
+        if isinstance(node, Prefix):
+            i_pre = emit(OP_PREFIX, 0, 1 << node.pc)
+            deepest = walk(node.then, depth + 2)
+            code[i_pre][1] = emit(OP_END_IF)
             return deepest
         if isinstance(node, WaveLoop):
             emit(OP_LOOP_BEGIN)
@@ -385,6 +396,53 @@ def _replay_kernel(
                             s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
                         at[s] = at[s] | low
                         m = m ^ low
+                else:
+                    ip = arg
+            elif op == OP_PREFIX:
+                pcm = code_mask[ip]
+                slot = wp.bit_count(pcm - wp.uint64(1))
+                taking = wp.uint64(0)
+                if exec_mask != wp.uint64(0):
+                    low = exec_mask & (wp.uint64(0) - exec_mask)
+                    i = wp.bit_count(low - wp.uint64(1))
+                    if (at[slot] & low) == wp.uint64(0):
+                        p = wp.int64(_NO_PC)
+                        if cur[i] < end[i]:
+                            p = wp.int64(ev_pc[cur[i]])
+                        err[0] = wp.where(p == wp.int64(_NO_PC), wp.int64(ERR_LANE_ENDED), wp.int64(ERR_WRONG_PC))
+                        err[1] = wp.int64(lane0 + i)
+                        err[2] = cur[i]
+                        err[3] = wp.int64(slot)
+                        err[4] = p
+                        err[5] = wp.int64(w)
+                        return
+                    c = cur[i]
+                    n_first = ev_addr[c]
+                    first = wp.uint64(0xFFFFFFFFFFFFFFFF)
+                    if n_first < wp.uint64(64):
+                        first = (wp.uint64(1) << n_first) - wp.uint64(1)
+                    taking = exec_mask & first
+                    out_wave[k] = wp.int32(w)
+                    out_pc[k] = wp.uint16(slot)
+                    out_mask[k] = exec_mask
+                    out_active[k] = wp.uint8(wp.bit_count(exec_mask))
+                    out_evstart[k] = pos
+                    k = k + 1
+                    lane_event[pos] = c
+                    pos = pos + wp.int64(1)
+                    at[slot] = at[slot] & ~low
+                    c = c + wp.int64(1)
+                    cur[i] = c
+                    s = int(_AT_ENDED)
+                    if c < end[i]:
+                        s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
+                    at[s] = at[s] | low
+                stack[sp] = exec_mask
+                stack[sp + 1] = exec_mask & ~taking
+                sp = sp + 2
+                if taking != wp.uint64(0):
+                    exec_mask = taking
+                    ip = ip + 1
                 else:
                     ip = arg
             elif op == OP_WLOOP_TEST:

@@ -36,8 +36,8 @@ workgroup, then sorted by lane (:func:`kernels.ray_streaming.lane_sort`).
 Wave-uniform work (POP, FETCH_NODE, the BLOCK and stride heads, CNT_READ,
 barriers) is recorded once per wave by its first lane; items, blocks and
 strides are wave loops, and a lane's reads in one start with a SYNC marker
-stamped with the wave's iteration clock (LSYNC, BSYNC), as in
-:mod:`kernels.ray_streaming`. A lane that writes, saves or copies back in a
+guarded by a uniform PREFIX marker carrying the wave's count of lanes with an
+entry (LPREFIX, BPREFIX), as in :mod:`kernels.ray_streaming`. A lane that writes, saves or copies back in a
 block or item read in it, so those need no stamp.
 """
 
@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from cachemodel.program import If, Instr, Kind, Loop, Op, Program, Seq, Space, Sync, WaveLoop
+from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, WaveLoop
 
 from .emitter import TraceBuffers, emit
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
@@ -69,7 +69,7 @@ COUNTER_BYTES = 8  #: kept, rejected (int32 each)
 (INIT_HIT, LIST_INIT_L, LIST_INIT_G, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, LSTRIDE, LEAF_LREAD_L, LEAF_LREAD_G,
  TMAX_WRITE, LEAF_RAY_READ, FETCH_TRI, HIT_WRITE, LREAD_L, LREAD_G, RAY_READ, CNT_ATOMIC, BAR_1,
  CNT_READ, SAVE_READ_L, SAVE_READ_G, BAR_2, PWRITE_L, PWRITE_G, SAVE_WRITE_L, SAVE_WRITE_G, CNT_RESET, BAR_3,
- CSTRIDE, CB_READ_L, CB_READ_G, CB_WRITE_L, CB_WRITE_G, PUSH, BAR_ITEM, BLOCK, LSYNC, BSYNC, SSYNC, WSYNC,
+ CSTRIDE, CB_READ_L, CB_READ_G, CB_WRITE_L, CB_WRITE_G, PUSH, BAR_ITEM, BLOCK, LPREFIX, BPREFIX, SSYNC, WSYNC,
  CSYNC) = range(42)
 
 
@@ -129,18 +129,18 @@ def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, 
                  (CB_READ_G, "CB_READ_G", ld, G, LIST_ENTRY_BYTES, 1),
                  (CB_WRITE_L, "CB_WRITE_L", stv, L, LIST_ENTRY_BYTES, 0),
                  (CB_WRITE_G, "CB_WRITE_G", stv, G, LIST_ENTRY_BYTES, 0)]
-    rows += [(BLOCK, "BLOCK", mk, A, 0, 1), (LSYNC, "LSYNC", mk, A, 0, 1), (BSYNC, "BSYNC", mk, A, 0, 1)]
+    rows += [(BLOCK, "BLOCK", mk, A, 0, 1), (LPREFIX, "LPREFIX", mk, A, 0, 1), (BPREFIX, "BPREFIX", mk, A, 0, 1)]
     if strided:
         rows.append((LSTRIDE, "LSTRIDE", mk, A, 0, 1))
         if not inplace:
             rows.append((CSTRIDE, "CSTRIDE", mk, A, 0, 1))
     # recorded once per wave by its first lane (cachemodel.program: uniform instructions)
-    uniform = {POP, FETCH_NODE, LSTRIDE, BLOCK, CNT_READ, CSTRIDE, BAR_1, BAR_2, BAR_3, BAR_ITEM}
+    uniform = {POP, FETCH_NODE, LSTRIDE, BLOCK, LPREFIX, BPREFIX, CNT_READ, CSTRIDE, BAR_1, BAR_2, BAR_3, BAR_ITEM}
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
     leaf_work = Seq(_list_op(LEAF_LREAD_L, LEAF_LREAD_G), Op(LEAF_RAY_READ), Loop(Op(FETCH_TRI)),
                     If(Seq(Op(HIT_WRITE), Op(TMAX_WRITE))))
-    leaf = WaveLoop(Seq(Op(LSTRIDE), Sync(LSYNC, leaf_work))) if strided else Sync(LSYNC, leaf_work)
-    block = [Op(BLOCK), Sync(BSYNC, Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ))),
+    leaf = WaveLoop(Seq(Op(LSTRIDE), Prefix(LPREFIX, leaf_work))) if strided else Prefix(LPREFIX, leaf_work)
+    block = [Op(BLOCK), Prefix(BPREFIX, Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ))),
              If(Op(CNT_ATOMIC)), *bar_(BAR_1), Op(CNT_READ)]
     if inplace:
         block.append(If(_list_op(SAVE_READ_L, SAVE_READ_G)))
@@ -310,12 +310,14 @@ def _make_kernel(traced: bool):
                             for w in range(nw):
                                 emit(tb, lane0 + w * 64, LSTRIDE, wp.uint64(0), depth)
                     m = wp.min(p.group, size - stv * p.group)
+                    if wp.static(traced):
+                        for w in range(nw):  # lanes 0 .. m-1 have an entry
+                            emit(tb, lane0 + w * 64, LPREFIX, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
                     for j in range(m):
                         e = stv * p.group + j
                         rid = s.arena[A + e]
                         r = r0 + rid
                         if wp.static(traced):
-                            emit(tb, lane0 + j, LSYNC, wp.uint64(clock - 1), depth)
                             emit(tb, lane0 + j, list_pc(p, e, LEAF_LREAD_L), list_addr(p, wg, e), depth)
                             emit(tb, lane0 + j, LEAF_RAY_READ,
                                  p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES), depth)
@@ -350,6 +352,11 @@ def _make_kernel(traced: bool):
                                          p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28),
                                          depth + 1)
             else:
+                if wp.static(traced):
+                    if p.strided == 0:
+                        # the leaf pass's guard, issued with no lane: the uniform branch past it
+                        for w in range(nw):
+                            emit(tb, lane0 + w * 64, LPREFIX, wp.uint64(0), depth)
                 nk = int(0)
                 hi = size
                 nrej = int(0)
@@ -362,6 +369,7 @@ def _make_kernel(traced: bool):
                     if wp.static(traced):
                         for w in range(nw):
                             emit(tb, lane0 + w * 64, BLOCK, wp.uint64(0), depth)
+                            emit(tb, lane0 + w * 64, BPREFIX, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
                     for j in range(m):
                         e = start + j
                         rid = s.arena[A + e]
@@ -369,7 +377,6 @@ def _make_kernel(traced: bool):
                         s.b_rid[BB + j] = rid
                         keep = int(0)
                         if wp.static(traced):
-                            emit(tb, lane0 + j, BSYNC, wp.uint64(clock - 1), depth)
                             emit(tb, lane0 + j, list_pc(p, e, LREAD_L), list_addr(p, wg, e), depth)
                             emit(tb, lane0 + j, RAY_READ, p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES),
                                  depth)

@@ -25,7 +25,7 @@ Per node visit (the program of :func:`program` says the same as a grammar;
     POP u          the stack top (LDS, one address for all lanes: a broadcast)
     FETCH_NODE u   the node record: a wave-uniform SCALAR load
     [STRIDE_A u]   per stride (thread per ray per child only)
-      SYNC_A       lanes with an entry: the marker stamped with the iteration clock
+      PREFIX_A u   ``if (lane < entries)``: the marker carries the wave's count of lanes with an entry
       LREAD        the ray id (LDS, or global past the budget)
       RAY_READ     its record: origin, tmin, direction and the current best distance
                    as tmax (global), then the box test(s)
@@ -77,7 +77,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from cachemodel.program import If, Instr, Kind, Loop, Op, Program, Seq, Space, Sync, WaveLoop
+from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, Sync, WaveLoop
 
 from .emitter import TraceBuffers, emit
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
@@ -119,7 +119,7 @@ FAMILY_CHILD = 1
 # Program counters.
 (INIT_HIT, LIST_INIT_L, LIST_INIT_G, RESET_INIT, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, STRIDE_A, LREAD_L,
  LREAD_G, TMAX_UPDATE, RAY_READ, FETCH_TRI, HIT_UPDATE, VOTE, ATOM0, W0_L, W0_G, ATOM1, W1_L, W1_G, BAR_A,
- COUNT_READ, STRIDE_B, BAR_W, RESET, PUSH_FAR, PUSH_NEAR, BAR_B, SYNC_A, SYNC_B) = range(32)
+ COUNT_READ, STRIDE_B, BAR_W, RESET, PUSH_FAR, PUSH_NEAR, BAR_B, PREFIX_A, SYNC_B) = range(32)
 
 
 def _list_op(pc_lds: int, pc_global: int):
@@ -172,7 +172,7 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
         (PUSH_NEAR, "PUSH_NEAR", stv, L, STACK_ENTRY_BYTES, 0),
         (BAR_B, "BAR_B", bar, A, 0, 0),
     ]
-    rows.append((SYNC_A, "SYNC_A", mk, A, 0, 1))
+    rows.append((PREFIX_A, "PREFIX_A", mk, A, 0, 1))
     if child:
         rows.append((STRIDE_A, "STRIDE_A", mk, A, 0, 1))
     if child and inplace:
@@ -182,14 +182,14 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
         if child:
             rows.append((SYNC_B, "SYNC_B", mk, A, 0, 1))
     # recorded once per wave by its first lane (cachemodel.program: uniform instructions)
-    uniform = {POP, FETCH_NODE, STRIDE_A, STRIDE_B, COUNT_READ, BAR_A, BAR_W, BAR_B}
+    uniform = {POP, FETCH_NODE, STRIDE_A, STRIDE_B, PREFIX_A, COUNT_READ, BAR_A, BAR_W, BAR_B}
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
     w0 = [_list_op(W0_L, W0_G)] if copy else []
     w1 = [_list_op(W1_L, W1_G)] if copy else []
     lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
                     If(Seq(Op(HIT_UPDATE), Op(TMAX_UPDATE))), If(Op(VOTE)), If(Seq(Op(ATOM0), *w0)),
                     If(Seq(Op(ATOM1), *w1)))
-    phase1 = WaveLoop(Seq(Op(STRIDE_A), Sync(SYNC_A, lane_work))) if child else Sync(SYNC_A, lane_work)
+    phase1 = WaveLoop(Seq(Op(STRIDE_A), Prefix(PREFIX_A, lane_work))) if child else Prefix(PREFIX_A, lane_work)
     visit = [Op(POP), Op(FETCH_NODE), phase1, *bar_(BAR_A), Op(COUNT_READ)]
     if inplace:
         writes = Seq(If(_list_op(W0_L, W0_G)), If(_list_op(W1_L, W1_G)))
@@ -377,6 +377,11 @@ def _make_kernel(traced: bool):
             nstride = (npairs + nl - 1) // nl
             if not fits:
                 nstride = 0
+                if wp.static(traced):
+                    if not child:
+                        # the guard of the lanes' work, issued with no lane: the packet overflowed
+                        for w in range(nw):
+                            emit(tb, lane0 + w * 64, PREFIX_A, wp.uint64(0), depth)
             for st in range(nstride):
                 if child:
                     clock += 1
@@ -384,7 +389,10 @@ def _make_kernel(traced: bool):
                         for w in range(nw):
                             emit(tb, lane0 + w * 64, STRIDE_A, wp.uint64(0), depth)
                 m = wp.min(nl, npairs - st * nl)
-                # every lane's entry and hit record are read before any lane of the stride tests
+                if wp.static(traced):
+                    for w in range(nw):  # lanes 0 .. m-1 have an entry
+                        emit(tb, lane0 + w * 64, PREFIX_A, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                # every lane's entry and ray record are read before any lane of the stride tests
                 for j in range(m):
                     q = st * nl + j
                     e = wp.where(child, q // 2, q)
@@ -397,7 +405,6 @@ def _make_kernel(traced: bool):
                     s.p_pos0[PB + q] = -1
                     s.p_pos1[PB + q] = -1
                     if wp.static(traced):
-                        emit(tb, lane0 + j, SYNC_A, wp.uint64(clock - 1), depth)
                         emit(tb, lane0 + j, list_pc(p, ai, LREAD_L), list_addr(p, wg, ai), depth)
                         emit(tb, lane0 + j, RAY_READ, p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES),
                              depth)

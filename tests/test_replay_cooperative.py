@@ -9,7 +9,7 @@ import pytest
 
 from cachemodel.coalescer import coalesce, coalesce_reference
 from cachemodel.lds import lds_conflicts
-from cachemodel.program import Instr, Kind, Op, Program, Seq, Space, Sync, WaveLoop
+from cachemodel.program import Instr, Kind, Op, Prefix, Program, Seq, Space, Sync, WaveLoop
 from cachemodel.replay import ReplayError, replay
 from cachemodel.trace import Events
 
@@ -159,3 +159,23 @@ def test_program_rules_for_wave_loops():
         Program("p", (u, m), WaveLoop(Seq(Op(0), Sync(1), Sync(1))))
     p = _program()
     assert Program.from_dict(p.to_dict()) == p
+
+
+def test_prefix_runs_the_first_n_lanes_without_their_own_marker():
+    # 4-lane wave, 2 iterations; the leader's GUARD event carries n: 3 lanes, then 1 lane
+    guard = 5
+    instrs = (Instr(HEAD, "HEAD", Kind.LOAD, Space.SCALAR, 64, uniform=True),
+              Instr(guard, "GUARD", Kind.MARKER, uniform=True),
+              Instr(WORK, "WORK", Kind.LOAD, Space.GLOBAL, 4))
+    prog = Program("prefix", instrs, WaveLoop(Seq(Op(HEAD), Prefix(guard, Op(WORK)))))
+    lanes = [[(HEAD, 4096), (guard, 3), (WORK, 0), (HEAD, 4160), (guard, 1), (WORK, 4)],
+             [(WORK, 8)], [(WORK, 12)],
+             [(WORK, 16)]]  # lane 3 is past both counts: its event is left over
+    with pytest.raises(ReplayError, match="lane 3"):
+        replay(prog, _events(lanes, 4), wave_size=4)
+    lanes[3] = []
+    rep = replay(prog, _events(lanes, 4), wave_size=4)
+    # lanes with events at entry: 0, 1, 2 (EXEC 0b0111)
+    assert [(int(p), int(m)) for p, m in zip(rep.winstr_pc, rep.winstr_mask)] == [
+        (HEAD, 0b0111), (guard, 0b0111), (WORK, 0b0111), (HEAD, 0b0111), (guard, 0b0111), (WORK, 0b0001)]
+    assert list(np.diff(rep.winstr_event_start)) == [1, 1, 3, 1, 1, 1]
