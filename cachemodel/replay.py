@@ -632,6 +632,26 @@ class ReplayResult:
             return float("nan")
         return self.n_events / (self.wave_size * self.n_winstr)
 
+    def vector_simd_efficiency(self, program: Program) -> float:
+        """SIMD efficiency of the vector instructions only; NaN if none issued.
+
+        :meth:`simd_efficiency` counts every wave instruction, and a uniform one with
+        all of EXEC active. Wave-uniform scalar work (a uniform instruction that is a
+        SCALAR load, a barrier or a marker: ``s_load``, ``s_barrier``, a loop head)
+        runs on the scalar unit, not on the SIMD's lanes; this leaves it out, so that
+        cooperative kernels compare with single-ray ones on their vector work.
+        """
+        uniform = np.zeros(MAX_PCS, bool)
+        scalar_unit = np.zeros(MAX_PCS, bool)
+        for ins in program.instrs:
+            uniform[ins.pc] = ins.uniform
+            scalar_unit[ins.pc] = ins.uniform and (ins.space.name == "SCALAR" or ins.kind.name in ("BARRIER", "MARKER"))
+        keep = ~scalar_unit[self.winstr_pc]
+        n = int(np.count_nonzero(keep))
+        if n == 0:
+            return float("nan")
+        return float(self.winstr_active[keep].sum(dtype=np.int64)) / (self.wave_size * n)
+
     def instructions_by_pc(self) -> dict[int, int]:
         """Wave instructions issued per pc (pcs that issued none are left out)."""
         counts = np.bincount(self.winstr_pc, minlength=MAX_PCS)
