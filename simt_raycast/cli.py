@@ -580,6 +580,7 @@ def cmd_table(args) -> int:
     from .table import METRICS, check_metrics, measure
     from .traverse import VARIANTS, get_variant
 
+    out = check_output_path(args.out, "--out") if args.out else None
     gpu, cal = _gpu_and_calibration(args)
     scenes = _split(args.scenes)
     kinds = _split(args.rays)
@@ -601,10 +602,10 @@ def cmd_table(args) -> int:
                         ao_samples=args.ao_samples, stack_entries=args.stack_entries, leaf_size=args.leaf_size,
                         chunk_lanes=args.chunk_lanes)
     text = table.format(args.format, metrics)
-    if args.out:
-        with atomic_write(args.out, "w") as f:
+    if out is not None:
+        with atomic_write(out, "w") as f:
             f.write(text if text.endswith("\n") else text + "\n")
-        print(f"written      {args.out}")
+        print(f"written      {out}")
     else:
         print(text.rstrip("\n"))
     return 0
@@ -612,13 +613,19 @@ def cmd_table(args) -> int:
 
 def cmd_picture(args) -> int:
     from .plots import save_pixel_picture
+    from .traverse import get_variant
 
+    out = check_output_path(args.out, "--out")
+    if out.suffix.lower() != ".png":
+        raise CliError(f"--out {out}: the picture is a PNG; give a file name ending in .png")
     gpu, cal = _gpu_and_calibration(args)
     variants = _split(args.variant)
     if not 1 <= len(variants) <= 2:
         raise CliError(f"--variant takes one variant or two separated by a comma, got {args.variant!r}")
+    for v in variants:
+        get_variant(v)
     w, h = args.resolution
-    path = save_pixel_picture(args.out, args.scene, variants, kind=args.rays, metric=args.metric, resolution=(w, h),
+    path = save_pixel_picture(out, args.scene, variants, kind=args.rays, metric=args.metric, resolution=(w, h),
                               order=args.order, seed=args.seed, ao_samples=args.ao_samples,
                               stack_entries=args.stack_entries, leaf_size=args.leaf_size, gpu=gpu, calibration=cal,
                               chunk_lanes=args.chunk_lanes)
