@@ -143,7 +143,7 @@ def _add_variant_args(p: argparse.ArgumentParser) -> None:
 
 
 def _add_treelet_and_entry_args(g) -> None:
-    g.add_argument("--treelet-nodes", type=int, default=None,
+    g.add_argument("--treelet-nodes", type=_int_at_least(1), default=None,
                    help="tree nodes per treelet of the treelet variants (default: 4096 below 16384 nodes, "
                         "else 65536, as the Fury X measurements)")
     g.add_argument("--stack-entry-bytes", type=int, choices=(2, 4), default=None,
@@ -524,12 +524,13 @@ def _add_study_parsers(sub, fmt) -> None:
     g.add_argument("--scenes", default="bumpy", help="comma-separated scenes (names or mesh paths)")
     g.add_argument("--variants", default="all", help="comma-separated variants or measurement names, or 'all'")
     g.add_argument("--rays", default=",".join(RAY_KINDS), help="comma-separated ray types, in column order")
-    g.add_argument("--resolution", type=_resolution, default=(256, 192), help="primary ray resolution WxH")
-    g.add_argument("--order", choices=ORDERS, default="tile8", help="dispatch order of primary rays")
-    g.add_argument("--seed", type=int, default=0, help="seed of AO and bounce sampling")
-    g.add_argument("--ao-samples", type=int, default=1, help="AO rays per primary hit")
-    g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
-    g.add_argument("--leaf-size", type=int, default=1, help="maximum triangles per BVH leaf")
+    g.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, help="primary ray resolution WxH")
+    g.add_argument("--order", choices=ORDERS, default=DEFAULT_ORDER, help="dispatch order of primary rays")
+    g.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of AO and bounce sampling")
+    g.add_argument("--ao-samples", type=_int_at_least(1), default=1, help="AO rays per primary hit")
+    g.add_argument("--stack-entries", type=_int_at_least(1), default=64, help="traversal stack capacity per lane")
+    _add_treelet_and_entry_args(g)
+    g.add_argument("--leaf-size", type=_int_at_least(1), default=1, help="maximum triangles per BVH leaf")
     _add_hw_args(p)
     g = p.add_argument_group("output")
     g.add_argument("--metric", default=None,
@@ -547,7 +548,10 @@ def _add_study_parsers(sub, fmt) -> None:
     g = p.add_argument_group("traversal")
     g.add_argument("--variant", default="stack-lds",
                    help="variant, or two comma-separated variants drawn side by side on one colour scale")
-    g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
+    g.add_argument("--stack-entries", type=_int_at_least(1), default=64, help="traversal stack capacity per lane")
+    g.add_argument("--lds-layout", choices=("interleaved", "contiguous"), default="interleaved",
+                   help="LDS stack layout: entry i of all lanes together, or each lane's entries together")
+    _add_treelet_and_entry_args(g)
     _add_hw_args(p)
     g = p.add_argument_group("output")
     from .plots import PIXEL_METRICS
@@ -574,6 +578,12 @@ def _split(text: str) -> list:
     return [x.strip() for x in text.split(",") if x.strip()]
 
 
+def _variant_params(args) -> dict:
+    """--treelet-nodes and --stack-entry-bytes as the variants' keyword parameters (only those given)."""
+    return {k: v for k, v in (("treelet_nodes", args.treelet_nodes), ("stack_entry_bytes", args.stack_entry_bytes))
+            if v is not None}
+
+
 def cmd_table(args) -> int:
     from cachemodel.atomicio import atomic_write
 
@@ -582,14 +592,17 @@ def cmd_table(args) -> int:
 
     out = check_output_path(args.out, "--out") if args.out else None
     gpu, cal = _gpu_and_calibration(args)
-    scenes = _split(args.scenes)
-    kinds = _split(args.rays)
+    scenes = list(dict.fromkeys(_split(args.scenes)))  # a name given twice is one block, traced once
+    kinds = list(dict.fromkeys(_split(args.rays)))
     for k in kinds:
         if k not in RAY_KINDS:
             raise CliError(f"unknown ray type {k!r}; choose from {', '.join(RAY_KINDS)}")
     if not scenes or not kinds:
         raise CliError("--scenes and --rays need at least one entry each")
-    variants = list(VARIANTS) if args.variants == "all" else [get_variant(v).name for v in _split(args.variants)]
+    variants = list(VARIANTS) if args.variants == "all" else list(
+        dict.fromkeys(get_variant(v).name for v in _split(args.variants)))  # an alias and its name: one row
+    if not variants:
+        raise CliError("--variants names no variant")
     metrics = None if args.metric is None else (list(METRICS) if args.metric == "all" else _split(args.metric))
     if metrics is not None:
         check_metrics(metrics)
@@ -600,7 +613,7 @@ def cmd_table(args) -> int:
         table = measure(scenes, variants=variants, kinds=kinds, resolution=args.resolution, gpu=gpu,
                         calibration=cal, progress=bar.update, order=args.order, seed=args.seed,
                         ao_samples=args.ao_samples, stack_entries=args.stack_entries, leaf_size=args.leaf_size,
-                        chunk_lanes=args.chunk_lanes)
+                        chunk_lanes=args.chunk_lanes, **_variant_params(args))
     text = table.format(args.format, metrics)
     if out is not None:
         with atomic_write(out, "w") as f:
@@ -628,7 +641,7 @@ def cmd_picture(args) -> int:
     path = save_pixel_picture(out, args.scene, variants, kind=args.rays, metric=args.metric, resolution=(w, h),
                               order=args.order, seed=args.seed, ao_samples=args.ao_samples,
                               stack_entries=args.stack_entries, leaf_size=args.leaf_size, gpu=gpu, calibration=cal,
-                              chunk_lanes=args.chunk_lanes)
+                              chunk_lanes=args.chunk_lanes, lds_layout=args.lds_layout, **_variant_params(args))
     print(f"written      {path}")
     return 0
 

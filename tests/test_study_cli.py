@@ -35,3 +35,30 @@ def test_picture_wants_a_png_name_and_known_variants_before_the_work(tmp_path, c
     assert "ending in .png" in _err(capsys)
     assert main(["picture", "--variant", "stack-lds,nope", "--out", str(tmp_path / "b1.png")]) == 2
     assert "unknown traversal variant 'nope'" in _err(capsys)
+
+
+def test_table_and_picture_arguments_read_as_typed_and_reach_the_variants(monkeypatch, tmp_path, capsys):
+    from simt_raycast.cli import build_parser
+
+    sub = build_parser()._subparsers._group_actions[0].choices
+    for name in ("table", "picture"):
+        helptext = " ".join(sub[name].format_help().split())
+        assert "(default: 256x192)" in helptext and "(256, 192)" not in helptext, name
+        assert "--treelet-nodes" in helptext and "--stack-entry-bytes" in helptext, name
+    seen = {}
+
+    def fake_measure(scenes, **kw):
+        seen.update(kw, scenes=scenes)
+        return table.VariantTable(hardware="fury-x", resolution=kw["resolution"])
+
+    monkeypatch.setattr(table, "measure", fake_measure)
+    assert main(["table", "--scenes", "bumpy,bumpy", "--rays", "primary,ao,primary", "--no-progress",
+                 "--variants", "stack-lds,singular_localStack,implicit", "--treelet-nodes", "64",
+                 "--stack-entry-bytes", "2"]) == 0
+    assert seen["scenes"] == ["bumpy"] and seen["kinds"] == ["primary", "ao"]
+    assert seen["variants"] == ["stack-lds", "implicit"]  # an alias and its name are one row, traced once
+    assert seen["treelet_nodes"] == 64 and seen["stack_entry_bytes"] == 2
+    for bad in (["--seed", "-1"], ["--ao-samples", "0"], ["--treelet-nodes", "0"], ["--leaf-size", "0"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["table", "--no-progress"] + bad)
+        assert exc.value.code == 2 and "must be at least" in _err(capsys)
