@@ -94,6 +94,7 @@ class Comparison:
     accel: Accel
     gpu: GpuConfig
     runs: list = field(default_factory=list)
+    resolution: tuple = ()  #: primary ray resolution (width, height) the runs were traced at
 
     def rows(self) -> list:
         return [r.row() for r in self.runs]
@@ -215,7 +216,7 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
     sc = load_scene(scene) if isinstance(scene, str) else scene
     accel = build_accel(sc, leaf_size=leaf_size)
     ref = reference_for(sc)
-    result = Comparison(scene=sc.name, accel=accel, gpu=gpu)
+    result = Comparison(scene=sc.name, accel=accel, gpu=gpu, resolution=(int(w), int(h)))
     for kind in kinds:
         rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=ref)
         ref_hits = _reference_hits(ref, rays, int(chunk_lanes))

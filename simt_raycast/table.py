@@ -162,7 +162,14 @@ class VariantTable:
 
     @classmethod
     def from_comparison(cls, comparison, resolution=None) -> "VariantTable":
-        """The table of one :class:`~simt_raycast.experiment.Comparison` (one scene)."""
+        """The table of one :class:`~simt_raycast.experiment.Comparison` (one scene).
+
+        Args:
+            comparison: its runs.
+            resolution: the primary ray resolution for the title (default: the comparison's own).
+        """
+        if not resolution:
+            resolution = getattr(comparison, "resolution", ())
         t = cls(hardware=comparison.gpu.name, resolution=tuple(resolution) if resolution else ())
         t.add_runs(comparison.accel.scene, comparison.runs)
         return t

@@ -139,3 +139,9 @@ def test_measure_and_the_command(tmp_path, capsys):
     assert main(["table", "--scenes", "bumpy", "--rays", "primary", "--metric", "speed", "--resolution", "8x8",
                  "--variants", "stack-lds", "--no-progress"]) == 2
     assert "unknown metric" in capsys.readouterr().err
+
+
+def test_a_table_of_a_comparison_names_its_resolution_without_being_told(cmp):
+    assert cmp.resolution == RES
+    title = VariantTable.from_comparison(cmp).text().splitlines()[0]
+    assert title == "bumpy (4,604 triangles), fury-x model, 32x24: Mrays/s"
