@@ -42,8 +42,12 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-#: Top-level keys of a sweep file and their defaults (each may also be a list: an axis).
-RAY_SETTINGS = {"resolution": "128x96", "order": "tile8", "seed": 0, "ao_samples": 1}
+#: Top-level keys of a sweep file and their defaults, those of ``simt-raycast run`` and ``compare()``
+#: (each may also be a list: an axis).
+RAY_SETTINGS = {"resolution": "256x192", "order": "tile8", "seed": 0, "ao_samples": 1}
+
+#: compare()'s own keyword parameters that a [kernel] table may set; the rest go to the variants' runners.
+_COMPARE_KERNEL_PARAMS = ("stack_entries", "leaf_size", "chunk_lanes")
 
 #: Metrics of a cell's result, in column order.
 RESULT_COLUMNS = ("n_rays", "mrays_per_s", "simd_efficiency", "lines_per_request", "l1_hit_rate", "l2_hit_rate",
@@ -100,7 +104,7 @@ class SweepSpec:
         from .rays import RAY_KINDS
         from .traverse import VARIANTS, get_variant
 
-        scenes = []
+        scenes, loaded = [], []
         for s in self.scenes:
             src = self._path_or_name(s)
             try:
@@ -108,6 +112,7 @@ class SweepSpec:
             except (ValueError, FileNotFoundError) as exc:
                 raise SweepError(f"sweep {self.name}: scene {s!r}: {exc}") from None
             scenes.append((sc.name, src, sc.sha256))
+            loaded.append(sc)
         variants = list(VARIANTS) if self.variants == ["all"] else []
         if not variants:
             try:
@@ -122,7 +127,8 @@ class SweepSpec:
             cal = load_calibration(self._path_or_name(self.calibration) if self.calibration else None)
         except (ValueError, FileNotFoundError) as exc:
             raise SweepError(f"sweep {self.name}: {exc}") from None
-        _check_kernel_params(self.name, self.kernel)
+        _check_settings(self.name, self.settings)
+        _check_kernel_params(self.name, self.kernel, loaded, variants)
         hw_names, hw_axes = list(self.hardware_params), list(self.hardware_params.values())
         gpus = {}
         for combo in itertools.product(*hw_axes):
@@ -264,18 +270,63 @@ def apply_hardware(base, overrides: dict, where: str = "hardware"):
     return apply(base, tree, "")
 
 
-def _check_kernel_params(name: str, kernel: dict) -> None:
+def _check_settings(name: str, settings: dict) -> None:
+    """Refuse a ray setting that no cell could run with (before any task starts), naming it."""
+    from .rays import ORDERS
+
+    for v in settings.get("order", []):
+        if v not in ORDERS:
+            raise SweepError(f"sweep {name}: order {v!r} is not one of {', '.join(ORDERS)}")
+    for key, lo in (("seed", 0), ("ao_samples", 1)):
+        for v in settings.get(key, []):
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise SweepError(f"sweep {name}: {key} must be an integer >= {lo}, got {v!r}")
+
+
+def _check_kernel_params(name: str, kernel: dict, scenes=(), variants=()) -> None:
+    """Refuse, before any task starts, a [kernel] entry no cell could run with.
+
+    The names are checked against compare()'s own parameters, and every combination of values is handed to
+    each variant's runner on each scene with no lanes to trace (the run declares its program and checks its
+    parameters, as the first step of every cell does), so a misspelt name, a value out of range or 16-bit
+    stack entries on a tree too large for them are named here, not as failed cells.
+    """
     from .experiment import compare
 
     sig = inspect.signature(compare).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.values()):
-        return
     reserved = {"scene", "variants", "kinds", "resolution", "order", "seed", "ao_samples", "gpu", "calibration",
-                "progress"}
+                "progress", "keep_per_ray"}
     for k in kernel:
-        if k in reserved or k not in sig:
+        if k in reserved:
+            raise SweepError(f"sweep {name}: [kernel] {k} is not a kernel parameter"
+                             + ("; set it at the top of the sweep file" if k in RAY_SETTINGS else ""))
+        if k not in sig and not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.values()):
             raise SweepError(f"sweep {name}: kernel parameter {k!r} is not a parameter of compare(); "
                              f"these are: {', '.join(p for p in sig if p not in reserved)}")
+    if not scenes or not variants:
+        return
+    from .rays import make_rays
+    from .traverse import build_accel, run
+
+    names, axes = list(kernel), list(kernel.values())
+    for sc in scenes:
+        accels = {}
+        rays = make_rays(sc, "primary", 1, 1)
+        for combo in itertools.product(*axes):
+            params = dict(zip(names, combo))
+            where = f"sweep {name}: [kernel] " + ", ".join(f"{k} = {x!r}" for k, x in params.items())
+            for k in ("leaf_size", "chunk_lanes"):
+                x = params.pop(k, 1)
+                if isinstance(x, bool) or not isinstance(x, int) or x < 1:
+                    raise SweepError(f"{where}: {k} must be an integer >= 1, got {x!r}")
+            leaf = dict(zip(names, combo)).get("leaf_size", 1)
+            if leaf not in accels:
+                accels[leaf] = build_accel(sc, leaf_size=leaf)
+            for variant in variants:
+                try:
+                    run(variant, accels[leaf], rays, lanes=(0, 0), **params)
+                except (TypeError, ValueError) as exc:
+                    raise SweepError(f"{where}: {variant} on {sc.name} refuses it: {exc}") from None
 
 
 def _resolution(text, where: str) -> tuple:
@@ -423,9 +474,22 @@ def run_sweep(spec: SweepSpec, out, *, scheduler: str | None = None, workers: in
         A :class:`SweepSummary`.
     """
     say = log or (lambda _line: None)
+    if not (in_process or scheduler) and workers is not None and int(workers) < 1:
+        raise SweepError(f"--workers must be at least 1, got {workers}")
     cells = spec.cells()
     out = Path(out)
     cdir = out / "cells"
+    for p in (out, cdir):
+        if p.exists() and not p.is_dir():
+            raise SweepError(f"results folder {out}: {p} exists and is not a folder")
+    if not dry_run:
+        try:  # a folder that cannot be made or written is refused before any cell runs
+            cdir.mkdir(parents=True, exist_ok=True)
+            if not os.access(cdir, os.W_OK | os.X_OK):
+                raise PermissionError(13, "Permission denied", str(cdir))
+        except OSError as exc:
+            raise SweepError(f"results folder {out}: cannot write {exc.filename or cdir} "
+                             f"({exc.strerror or exc})") from None
     done = {c.key for c in cells if _read_result(cdir / f"{c.key}.json") is not None}
     todo = [c for c in cells if c.key not in done]
     summary = SweepSummary(cells=len(cells), cached=len(done))

@@ -167,3 +167,39 @@ def test_parquet_table_when_pyarrow_is_there(tmp_path):
     s = run_sweep(spec, tmp_path / "r", in_process=True)
     t = pq.read_table(s.parquet)
     assert t.num_rows == 2 and "mrays_per_s" in t.column_names
+
+
+@pytest.mark.parametrize("extra, message", [
+    ("[kernel]\nstack_entrys = 3\n", "unexpected parameters ['stack_entrys']"),
+    ("[kernel]\nstack_entries = [64, 0]\n", "stack_entries = 0: stack-lds on bumpy refuses it"),
+    ("[kernel]\nleaf_size = 0\n", "leaf_size must be an integer >= 1"),
+    ("[kernel]\nresolution = '8x8'\n", "resolution is not a kernel parameter"),
+    ("seed = -1\n", "seed must be an integer >= 0"),
+    ("ao_samples = [1, 0]\n", "ao_samples must be an integer >= 1"),
+    ("order = 'zigzag'\n", "order 'zigzag' is not one of"),
+])
+def test_a_setting_no_cell_can_run_with_is_refused_while_planning(extra, message):
+    # before this, these passed --dry-run and failed on the workers, one failed cell each
+    head, _, _ = SPEC.format(res="16x16").partition("[hardware_params]")
+    text = head.replace("resolution", extra.strip() + "\nresolution") if not extra.startswith("[") else head + extra
+    with pytest.raises(SweepError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        parse_sweep(text, name="bad").cells()
+
+
+def test_kernel_parameters_of_the_variants_are_planned(tmp_path):
+    text = SPEC.format(res="16x16").split("[hardware_params]")[0] + "[kernel]\nstack_entries = [16, 64]\n"
+    cells = parse_sweep(text.replace('"stack-global"', '"implicit"'), name="k").cells()
+    assert sorted({c.inputs["stack_entries"] for c in cells}) == [16, 64] and len(cells) == 4
+
+
+def test_the_default_resolution_is_the_commands_and_results_need_a_folder(tmp_path):
+    from simt_raycast.rays import DEFAULT_RESOLUTION
+
+    (cell,) = parse_sweep('variants = ["stack-lds"]', name="d").cells()
+    assert cell.inputs["resolution"] == "{}x{}".format(*DEFAULT_RESOLUTION)
+    spec = parse_sweep(SPEC.format(res="16x16").split("[hardware_params]")[0], name="f")
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(SweepError, match="exists and is not a folder"):
+        run_sweep(spec, tmp_path / "afile", in_process=True)
+    with pytest.raises(SweepError, match="cannot write"):
+        run_sweep(spec, tmp_path / "afile" / "sub", in_process=True)
