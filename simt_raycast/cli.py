@@ -9,6 +9,7 @@ print one line on stderr and exit with status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -245,6 +246,11 @@ def main(argv=None) -> int:
         return args.func(args)
     except (CliError, TraceFormatError, ValueError, StackOverflowError) as exc:
         return fail(str(exc))
+    except BrokenPipeError:
+        # the reader of our output left (``| head``): not an error of ours; stop quietly, as other tools do
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as exc:
         where = exc.filename if exc.filename is not None else ""
         if exc.filename2 is not None:

@@ -62,3 +62,17 @@ def test_table_and_picture_arguments_read_as_typed_and_reach_the_variants(monkey
         with pytest.raises(SystemExit) as exc:
             main(["table", "--no-progress"] + bad)
         assert exc.value.code == 2 and "must be at least" in _err(capsys)
+
+
+def test_a_reader_that_leaves_early_is_not_an_error(monkeypatch, capsys):
+    # `simt-raycast sweep FILE --dry-run | head` used to end in "simt-raycast: error: [Errno 32] Broken pipe"
+    class Closed:
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def flush(self):
+            pass
+
+    monkeypatch.setattr("sys.stdout", Closed())
+    assert main(["scenes"]) == 141
+    assert "error" not in capsys.readouterr().err
