@@ -373,6 +373,11 @@ def _check_calibration_file(path) -> None:
         raise CliError(f"calibration file {p}: invalid TOML: {exc}") from None
     except UnicodeDecodeError:
         raise CliError(f"calibration file {p}: not UTF-8 text") from None
+    known = [f.name for f in dataclasses.fields(Calibration)]
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise CliError(f"calibration file {p}: unknown keys {', '.join(unknown)}; a calibration has "
+                       f"{', '.join(known)} (see 'simt-raycast calibrate')")
     for f in dataclasses.fields(Calibration):
         if f.name not in data:
             continue

@@ -76,3 +76,12 @@ def test_a_reader_that_leaves_early_is_not_an_error(monkeypatch, capsys):
     monkeypatch.setattr("sys.stdout", Closed())
     assert main(["scenes"]) == 141
     assert "error" not in capsys.readouterr().err
+
+
+def test_a_wrong_calibration_file_is_named(tmp_path, capsys):
+    bad = tmp_path / "l1.toml"
+    bad.write_text('scenes = ["bumpy"]\n')
+    assert main(["run", "--resolution", "8x8", "--calibration", str(bad), "--no-progress"]) == 2
+    err = _err(capsys)
+    assert f"calibration file {bad}: unknown keys scenes" in err and "latency_scale" in err
+
