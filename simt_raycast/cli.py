@@ -461,8 +461,9 @@ def cmd_run(args) -> int:
     if variants is not None:
         if not variants:
             raise CliError("--variants names no variant")
-        for v in variants:
-            get_variant(v)
+        # a variant named twice, or by its name and a measurement alias, is one run
+        variants = list(dict.fromkeys(get_variant(v).name for v in variants))
+    kinds = tuple(dict.fromkeys(kinds))
     w, h = args.resolution
     n_var = len(VARIANTS) if variants is None else len(variants)
     check_memory(w, h, kinds, ao_samples=args.ao_samples, n_variants=n_var, keep_per_ray=False,

@@ -85,3 +85,9 @@ def test_a_wrong_calibration_file_is_named(tmp_path, capsys):
     err = _err(capsys)
     assert f"calibration file {bad}: unknown keys scenes" in err and "latency_scale" in err
 
+
+def test_run_traces_a_variant_named_twice_once(capsys):
+    assert main(["run", "--resolution", "8x8", "--variants", "stack-lds,singular_localStack",
+                 "--rays", "primary,primary", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "1 variant" in out and out.count("primary  ") == 1
