@@ -9,7 +9,7 @@ way (SIMD efficiency = all active lanes over all lane slots, hit rates = all
 hits over all accesses, ...), never averaged over ray types.
 
 A cell whose hits disagree with Embree (unexplained differences, not ties on
-shared edges) is marked with ``*`` in text and Markdown and carries its count
+shared edges nor grazes at silhouettes) is marked with ``*`` in text and Markdown and carries its count
 in CSV and JSON::
 
     from simt_raycast.table import measure
@@ -203,6 +203,8 @@ class VariantTable:
     def _grid(self, block: SceneBlock, metric: str):
         cols = [TOTAL] + list(block.kinds)
         rows = []
+        # in a block with a mark, unmarked values get a blank in its place so that the digits stay aligned
+        pad = " " if any(c.embree_unexplained for c in block.cells.values()) else ""
         for v in block.variants:
             cells = []
             for k in cols:
@@ -210,7 +212,7 @@ class VariantTable:
                     cells.append("")
                     continue
                 c = block.cell(v, k)
-                cells.append(_fmt(metric, c.value(metric)) + (MARK if c.embree_unexplained else ""))
+                cells.append(_fmt(metric, c.value(metric)) + (MARK if c.embree_unexplained else pad))
             rows.append([v, ", ".join(_aliases(v))] + cells)
         return ["variant", "measurement name"] + cols, rows
 
@@ -220,7 +222,8 @@ class VariantTable:
 
     def _footnote(self, block: SceneBlock) -> str:
         bad = sum(c.embree_unexplained for c in block.cells.values())
-        return f"{MARK} hits differ from Embree ({bad:,} rays, ties on shared edges excluded)" if bad else ""
+        return (f"{MARK} hits differ from Embree ({bad:,} rays; ties at shared edges and grazes at silhouette edges, "
+                "which are explained, excluded)") if bad else ""
 
     def text(self, metric: str = "mrays_per_s") -> str:
         """Plain-text blocks, one per scene, of one metric."""
@@ -243,7 +246,8 @@ class VariantTable:
             out += [f"**{self._title(b, metric)}**", "",
                     "| " + " | ".join(header) + " |",
                     "|" + "|".join(["---", "---"] + ["---:"] * (len(header) - 2)) + "|"]
-            out += ["| " + " | ".join([f"`{r[0]}`"] + [x.replace("*", "\\*") for x in r[1:]]) + " |" for r in rows]
+            out += ["| " + " | ".join([f"`{r[0]}`"] + [x.rstrip().replace("*", "\\*") for x in r[1:]]) + " |"
+                    for r in rows]
             if self._footnote(b):
                 out += ["", self._footnote(b).replace("*", "\\*", 1)]
             out.append("")

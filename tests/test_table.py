@@ -145,3 +145,18 @@ def test_a_table_of_a_comparison_names_its_resolution_without_being_told(cmp):
     assert cmp.resolution == RES
     title = VariantTable.from_comparison(cmp).text().splitlines()[0]
     assert title == "bumpy (4,604 triangles), fury-x model, 32x24: Mrays/s"
+
+
+def test_a_mark_keeps_the_digits_of_its_column_aligned(cmp):
+    runs = list(cmp.runs)
+    runs[1] = dataclasses.replace(runs[1], check=dataclasses.replace(runs[1].check, t_mismatch=1))
+    t = VariantTable(hardware="fury-x", resolution=RES)
+    t.add_runs(cmp.accel.scene, runs)
+    lines = t.text().splitlines()
+    body = lines[3:3 + len(VARIANTS)]
+    # every value's decimal point in the same place on every row, marked or not
+    points = {tuple(i for i, ch in enumerate(ln) if ch == ".") for ln in body}
+    assert len(points) == 1 and len(next(iter(points))) == 1 + len(KINDS), "\n".join(body)
+    assert "grazes" in lines[3 + len(VARIANTS)]
+    md = t.markdown()
+    assert "\\* |" in md and " |" in md and "  |" not in md  # no padding blanks in Markdown cells
