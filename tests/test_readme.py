@@ -4,6 +4,8 @@ import pathlib
 import re
 import tomllib
 
+import pytest
+
 from cachemodel.hardware import FURY_X, GpuConfig, load_hardware
 
 README = pathlib.Path(__file__).resolve().parent.parent / "README.md"
@@ -33,3 +35,28 @@ def test_readme_commands_use_existing_options():
         if not argv or "|" in line:
             continue
         parser.parse_args(argv)  # exits on an unknown option
+
+
+def test_readme_shell_session_commands_parse_too():
+    # the Studies section shows its commands as a session ("$ simt-raycast table ...")
+    from simt_raycast.cli import build_parser
+
+    text = re.sub(r"\\\n\s*", " ", README.read_text())
+    lines = re.findall(r"^\$ simt-raycast (.+?)(?:\s+#.*)?$", text, flags=re.M)
+    assert any(ln.startswith("table") for ln in lines) and any(ln.startswith("sweep") for ln in lines)
+    for line in lines:
+        build_parser().parse_args(line.split())
+
+
+def test_the_sweep_example_plans_the_grid_it_describes():
+    pytest.importorskip("distributed")
+    from simt_raycast.catalogue import scene_dir
+    from simt_raycast.sweep import parse_sweep
+
+    if scene_dir() is None:
+        pytest.skip("the sweep example needs sponza from the shared scenes folder (SIMT_RAYCAST_SCENES)")
+    (block,) = [b for b in _toml_blocks() if b.startswith("# l1.toml")]
+    cells = parse_sweep(block, name="l1").cells()
+    assert len(cells) == 6  # as the README's session prints: "sweep l1: 6 cells"
+    assert {c.inputs["hw.l1.size_bytes"] for c in cells} == {8192, 16384, 32768}
+    assert "sweep l1: 6 cells" in README.read_text()
