@@ -476,7 +476,7 @@ def cmd_run(args) -> int:
                       keep_per_ray=False, progress=bar.update)
     sc = cmp.accel.scene
     print(f"{sc.name}: {sc.n_triangles:,} triangles, BVH {cmp.accel.bvh.n_nodes:,} nodes; {gpu.name} model, "
-          f"{w}x{h} {args.order} primary rays, {n_var} variant{'' if n_var == 1 else 's'}")
+          f"{w}x{h} pixels in {args.order} order, {n_var} variant{'' if n_var == 1 else 's'}")
     print(cmp.text())
     if js is not None:
         from .traverse import variant_stats

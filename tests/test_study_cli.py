@@ -91,3 +91,9 @@ def test_run_traces_a_variant_named_twice_once(capsys):
                  "--rays", "primary,primary", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "1 variant" in out and out.count("primary  ") == 1
+
+
+def test_run_header_does_not_call_bounce_rays_primary(capsys):
+    assert main(["run", "--resolution", "8x8", "--variants", "stack-lds", "--rays", "bounce1", "--no-progress"]) == 0
+    head = capsys.readouterr().out.splitlines()[0]
+    assert "8x8 pixels in tile8 order, 1 variant" in head and "primary" not in head
