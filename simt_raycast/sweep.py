@@ -138,7 +138,7 @@ class SweepSpec:
         cal_d = dataclasses.asdict(cal)
         k_names, k_axes = list(self.kernel), list(self.kernel.values())
         s_names, s_axes = list(self.settings), list(self.settings.values())
-        cells = []
+        cells, seen = [], set()
         for (name, src, sha), variant, kind, s_combo, hw_combo, k_combo in itertools.product(
                 scenes, variants, self.rays, itertools.product(*s_axes), gpus, itertools.product(*k_axes)):
             settings = dict(zip(s_names, s_combo))
@@ -157,6 +157,9 @@ class SweepSpec:
                     "ao_samples": settings["ao_samples"], "hardware": self._path_or_name(self.hardware),
                     "hardware_params": over, "calibration": self._path_or_name(self.calibration)
                     if self.calibration else None, "kernel": kernel}
+            if key in seen:  # a value listed twice on an axis (or a scene by name and by path) is one cell
+                continue
+            seen.add(key)
             cells.append(SweepCell(inputs=inputs, key=key, task=task))
         return cells
 

@@ -203,3 +203,10 @@ def test_the_default_resolution_is_the_commands_and_results_need_a_folder(tmp_pa
         run_sweep(spec, tmp_path / "afile", in_process=True)
     with pytest.raises(SweepError, match="cannot write"):
         run_sweep(spec, tmp_path / "afile" / "sub", in_process=True)
+
+
+def test_a_value_listed_twice_is_one_cell():
+    text = 'scenes = ["bumpy", "bumpy"]\nvariants = ["stack-lds", "singular_localStack"]\nrays = ["primary", "primary"]\n'
+    text += 'resolution = ["16x16", "16X16"]\n[hardware_params]\nl1.size_bytes = [16384, 16384]\n'
+    cells = parse_sweep(text, name="dup").cells()
+    assert len(cells) == 1  # it was 8 cells: the same result computed 8 times and 8 rows in the table
