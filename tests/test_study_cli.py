@@ -97,3 +97,12 @@ def test_run_header_does_not_call_bounce_rays_primary(capsys):
     assert main(["run", "--resolution", "8x8", "--variants", "stack-lds", "--rays", "bounce1", "--no-progress"]) == 0
     head = capsys.readouterr().out.splitlines()[0]
     assert "8x8 pixels in tile8 order, 1 variant" in head and "primary" not in head
+
+
+def test_every_command_help_says_what_it_does():
+    from simt_raycast.cli import build_parser
+
+    sub = build_parser()._subparsers._group_actions[0]
+    for action in sub._choices_actions:
+        text = sub.choices[action.dest].format_help()
+        assert " ".join(action.help.split()[:4]).lower() in " ".join(text.split()).lower(), action.dest
