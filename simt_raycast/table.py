@@ -141,8 +141,14 @@ class SceneBlock:
 
     def cell(self, variant: str, kind: str) -> Cell:
         """The cell of a variant and a ray type, or of its pooled row for ``kind == "total"``."""
+        if variant not in self.variants:
+            raise ValueError(f"variant {variant!r} is not in the table of {self.scene}; it has "
+                             f"{', '.join(self.variants)}")
         if kind == TOTAL:
             return sum((self.cells[(variant, k)] for k in self.kinds if (variant, k) in self.cells), Cell())
+        if (variant, kind) not in self.cells:
+            raise ValueError(f"ray type {kind!r} is not in the table of {self.scene} for {variant}; it has "
+                             f"{', '.join([TOTAL] + [k for k in self.kinds if (variant, k) in self.cells])}")
         return self.cells[(variant, kind)]
 
 
@@ -189,8 +195,18 @@ class VariantTable:
         block.variants = _registry_order(block.variants)
 
     def value(self, scene: str, variant: str, kind: str, metric: str):
-        """One cell's value; ``kind`` may be ``"total"``."""
-        return self._block(scene).cell(variant, kind).value(metric)
+        """One cell's value; ``variant`` may be a measurement name, ``kind`` may be ``"total"``.
+
+        Raises:
+            ValueError: the scene, variant or ray type is not in the table, or the metric is unknown.
+        """
+        from .traverse import VARIANTS
+
+        block = self._block(scene)
+        if variant not in block.variants:
+            alias = next((n for n, v in VARIANTS.items() if variant in v.aliases), None)
+            variant = alias or variant
+        return block.cell(variant, kind).value(metric)
 
     def _block(self, scene: str) -> SceneBlock:
         for b in self.blocks:

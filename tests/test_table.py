@@ -160,3 +160,15 @@ def test_a_mark_keeps_the_digits_of_its_column_aligned(cmp):
     assert "grazes" in lines[3 + len(VARIANTS)]
     md = t.markdown()
     assert "\\* |" in md and " |" in md and "  |" not in md  # no padding blanks in Markdown cells
+
+
+def test_asking_for_a_cell_that_was_not_measured_names_it(table):
+    with pytest.raises(ValueError, match="ray type 'bounce3' is not in the table of bumpy"):
+        table.value("bumpy", "stack-lds", "bounce3", "mrays_per_s")
+    with pytest.raises(ValueError, match="variant 'nope' is not in the table"):
+        table.value("bumpy", "nope", "primary", "mrays_per_s")
+    # the measurements' name of a row finds it
+    assert table.value("bumpy", "singular_localStack", "ao", "l1_hit_rate") == table.value(
+        "bumpy", "stack-lds", "ao", "l1_hit_rate")
+    with pytest.raises(ValueError, match="scene 'sponza' is not in the table"):
+        table.value("sponza", "stack-lds", "primary", "mrays_per_s")
