@@ -177,7 +177,7 @@ def check_memory(width: int, height: int, kinds=DEFAULT_KINDS, *, ao_samples: in
 def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEFAULT_RESOLUTION,
             order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, stack_entries: int = 64,
             leaf_size: int = 1, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None,
-            chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None,
+            chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None, on_run=None,
             **params) -> Comparison:
     """Trace and simulate every variant on every ray type of a scene, streaming.
 
@@ -194,6 +194,7 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
         keep_per_ray: keep each run's hits and per-ray counters in ``Run.traversal``
             (24 bytes a ray a run); False keeps only the statistics.
         progress: called with the number of rays finished after each slice.
+        on_run: called with each :class:`Run` as soon as it is finished (e.g. to count runs).
         params: further parameters of the variants, passed to :func:`simt_raycast.traverse.run`
             (e.g. ``treelet_nodes``, ``stack_entry_bytes``).
 
@@ -224,6 +225,8 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
             result.runs.append(_stream_run(name, kind, accel, rays, ref_hits, gpu=gpu, calibration=calibration,
                                            chunk_lanes=int(chunk_lanes), keep_per_ray=keep_per_ray,
                                            progress=progress, stack_entries=stack_entries, **params))
+            if on_run is not None:
+                on_run(result.runs[-1])
         del rays, ref_hits
     return result
 

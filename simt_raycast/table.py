@@ -369,12 +369,13 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
 
     gpu = FURY_X if gpu is None else gpu
     table = VariantTable(hardware=gpu.name, resolution=tuple(resolution))
-    tick = None if progress is None else (lambda _rays: progress(1))
+    # one tick a finished run (compare's own progress counts slices, several a run on large frames)
+    tick = None if progress is None else (lambda _run: progress(1))
     for s in scenes:
         sc = load_scene(s) if isinstance(s, str) else s
         for kind in kinds:
             cmp = compare(sc, variants=variants, kinds=(kind,), resolution=tuple(resolution), gpu=gpu,
-                          calibration=calibration, progress=tick, **params)
+                          calibration=calibration, on_run=tick, **params)
             table.add_runs(sc, cmp.runs)
             del cmp
     return table

@@ -172,3 +172,12 @@ def test_asking_for_a_cell_that_was_not_measured_names_it(table):
         "bumpy", "stack-lds", "ao", "l1_hit_rate")
     with pytest.raises(ValueError, match="scene 'sponza' is not in the table"):
         table.value("sponza", "stack-lds", "primary", "mrays_per_s")
+
+
+def test_progress_counts_runs_not_slices():
+    # 160x120 primary rays in slices of whole dispatch rounds (16,384 lanes for the LDS stack's 4 waves a CU):
+    # two slices a run; the bar's total is runs, so one tick a run
+    ticks = []
+    measure(["bumpy"], variants=["stack-lds"], kinds=("primary", "ao"), resolution=(160, 120), chunk_lanes=1,
+            progress=ticks.append)
+    assert ticks == [1, 1]
