@@ -441,7 +441,10 @@ def _connect(scheduler, workers, in_process):
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler), None
+        try:
+            return Client(scheduler), None
+        except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
+            raise SweepError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler there ({exc})") from None
     if in_process:
         # One worker thread in this process: the traversal keeps per-process trace buffers,
         # so two runs must not share a process; nothing to spawn, so it starts in a second.

@@ -210,3 +210,9 @@ def test_a_value_listed_twice_is_one_cell():
     text += 'resolution = ["16x16", "16X16"]\n[hardware_params]\nl1.size_bytes = [16384, 16384]\n'
     cells = parse_sweep(text, name="dup").cells()
     assert len(cells) == 1  # it was 8 cells: the same result computed 8 times and 8 rows in the table
+
+
+def test_a_scheduler_address_that_is_not_one_is_named(tmp_path):
+    spec = parse_sweep(SPEC.format(res="8x8").split("[hardware_params]")[0], name="s")
+    with pytest.raises(SweepError, match="--scheduler nonsense: cannot connect"):
+        run_sweep(spec, tmp_path / "r", scheduler="nonsense")
