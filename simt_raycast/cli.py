@@ -269,14 +269,17 @@ def main(argv=None) -> int:
 
 
 def cmd_scenes(args) -> int:
-    from .catalogue import list_scenes, scene_dir
+    from .catalogue import SCENES_ENV_VAR, _where_looked, list_scenes, scene_dir
 
     folder = scene_dir()
     for name in list_scenes():
         print(name)
     if folder is None:
-        print("(no scene folder found: set SIMT_RAYCAST_SCENES to a folder of meshes for the file scenes)",
-              file=sys.stderr)
+        if os.environ.get(SCENES_ENV_VAR):
+            why = f"{_where_looked()} is not a folder"
+        else:
+            why = f"looked for {_where_looked()}"
+        print(f"(no scene folder, so only the built-in scenes: {why})", file=sys.stderr)
     return 0
 
 

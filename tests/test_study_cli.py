@@ -106,3 +106,11 @@ def test_every_command_help_says_what_it_does():
     for action in sub._choices_actions:
         text = sub.choices[action.dest].format_help()
         assert " ".join(action.help.split()[:4]).lower() in " ".join(text.split()).lower(), action.dest
+
+
+def test_scenes_says_why_a_folder_set_by_the_user_gives_nothing(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("SIMT_RAYCAST_SCENES", str(tmp_path / "missing"))
+    assert main(["scenes"]) == 0
+    out, err = capsys.readouterr()
+    assert out.split() == ["bumpy", "interior"]
+    assert f"$SIMT_RAYCAST_SCENES={tmp_path / 'missing'} is not a folder" in err
