@@ -113,7 +113,7 @@ class Comparison:
 
     def to_dict(self) -> dict:
         return {"scene": {"name": self.accel.scene.name, "sha256": self.accel.scene.sha256},
-                "hardware": self.gpu.name,
+                "hardware": self.gpu.name, "resolution": list(self.resolution),
                 "runs": [dict(r.sim.to_dict(), rays_kind=r.kind, embree=r.check.summary()) for r in self.runs]}
 
 

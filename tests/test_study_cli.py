@@ -114,3 +114,13 @@ def test_scenes_says_why_a_folder_set_by_the_user_gives_nothing(monkeypatch, tmp
     out, err = capsys.readouterr()
     assert out.split() == ["bumpy", "interior"]
     assert f"$SIMT_RAYCAST_SCENES={tmp_path / 'missing'} is not a folder" in err
+
+
+def test_run_json_says_at_what_resolution_it_ran(tmp_path):
+    import json
+
+    js = tmp_path / "r.json"
+    assert main(["run", "--resolution", "8x4", "--variants", "stack-lds", "--rays", "primary", "--no-progress",
+                 "--json", str(js)]) == 0
+    d = json.loads(js.read_text())
+    assert d["resolution"] == [8, 4] and d["runs"][0]["rays_kind"] == "primary"
