@@ -647,6 +647,11 @@ def cmd_picture(args) -> int:
     from .plots import save_pixel_picture
     from .traverse import get_variant
 
+    try:  # an optional dependency (extra "plot"): say so before any work, not with a traceback after it
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise CliError("picture needs matplotlib, which is not installed: pip install 'simt-raycast[plot]' "
+                       "(or pip install matplotlib)") from None
     out = check_output_path(args.out, "--out")
     if out.suffix.lower() != ".png":
         raise CliError(f"--out {out}: the picture is a PNG; give a file name ending in .png")

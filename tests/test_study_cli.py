@@ -124,3 +124,11 @@ def test_run_json_says_at_what_resolution_it_ran(tmp_path):
                  "--json", str(js)]) == 0
     d = json.loads(js.read_text())
     assert d["resolution"] == [8, 4] and d["runs"][0]["rays_kind"] == "primary"
+
+
+def test_picture_without_matplotlib_says_how_to_get_it(monkeypatch, tmp_path, capsys, no_work):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
+    assert main(["picture", "--out", str(tmp_path / "b1.png")]) == 2
+    assert "picture needs matplotlib" in _err(capsys)
