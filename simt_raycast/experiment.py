@@ -183,9 +183,9 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
 
     Args:
         scene: a scene name or path (see :func:`simt_raycast.catalogue.load_scene`) or a Scene.
-        variants: variant names (default: all).
-        kinds: ray types, from primary, ao, bounce1, bounce2, bounce3.
-        resolution: primary ray resolution (width, height).
+        variants: variant names or measurement names, or one as a string (default: all).
+        kinds: ray types, from primary, ao, bounce1, bounce2, bounce3 (or one, as a string).
+        resolution: primary ray resolution (width, height), or ``"WxH"``.
         order, seed, ao_samples: how rays are made (see :func:`simt_raycast.rays.make_rays`).
         stack_entries, leaf_size: traversal stack capacity and BVH leaf size.
         gpu, calibration: the GPU model.
@@ -205,13 +205,15 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
         ValueError: an unknown ray type or variant, a bad parameter, or a request
             whose estimated memory (:func:`memory_estimate`) exceeds the machine's.
     """
+    kinds = as_names(kinds)
     for k in kinds:
         if k not in RAY_KINDS:
             raise ValueError(f"unknown ray type {k!r}; choose from {', '.join(RAY_KINDS)}")
     if int(chunk_lanes) < 1:
         raise ValueError(f"chunk_lanes must be >= 1, got {chunk_lanes}")
-    names = list(VARIANTS) if variants is None else [get_variant(v).name for v in variants]
-    w, h = resolution
+    names = list(VARIANTS) if variants is None else list(dict.fromkeys(get_variant(v).name
+                                                                       for v in as_names(variants)))
+    w, h = as_resolution(resolution)
     check_memory(w, h, kinds, ao_samples=ao_samples, n_variants=len(names), keep_per_ray=keep_per_ray,
                  slice_lanes=chunk_lanes)
     sc = load_scene(scene) if isinstance(scene, str) else scene
@@ -229,6 +231,26 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
                 on_run(result.runs[-1])
         del rays, ref_hits
     return result
+
+
+def as_names(names) -> tuple:
+    """Names given as one string (``"primary"``) or as a sequence of them, as a tuple."""
+    return (names,) if isinstance(names, str) else tuple(names)
+
+
+def as_resolution(resolution) -> tuple:
+    """``(width, height)`` from a pair or a ``"WxH"`` string; raises ValueError naming anything else."""
+    if isinstance(resolution, str):
+        try:
+            w, h = (int(x) for x in resolution.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"resolution must look like 256x192 or (256, 192), got {resolution!r}") from None
+        return w, h
+    try:
+        w, h = resolution
+    except (TypeError, ValueError):
+        raise ValueError(f"resolution must be (width, height) or 'WxH', got {resolution!r}") from None
+    return w, h
 
 
 def _reference_hits(ref, rays, step: int) -> Hits:

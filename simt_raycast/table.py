@@ -350,10 +350,10 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     are reduced to table cells at once, so memory holds one ray type's runs at a time.
 
     Args:
-        scenes: scene names, paths or Scenes.
+        scenes: scene names, paths or Scenes (or one of them).
         variants: variant names or aliases (default: every registered variant).
-        kinds: ray types.
-        resolution: primary ray resolution (width, height).
+        kinds: ray types (or one, as a string).
+        resolution: primary ray resolution (width, height), or ``"WxH"``.
         gpu, calibration: the GPU model (default: Fury X, shipped calibration).
         progress: called with 1 after each run finished (the grid has scenes x kinds x variants runs).
         **params: passed to :func:`~simt_raycast.experiment.compare` (order, seed, ao_samples,
@@ -365,9 +365,12 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     from cachemodel.hardware import FURY_X
 
     from .catalogue import load_scene
-    from .experiment import compare
+    from .experiment import as_names, as_resolution, compare
 
     gpu = FURY_X if gpu is None else gpu
+    resolution = as_resolution(resolution)
+    scenes = [scenes] if isinstance(scenes, str) or not isinstance(scenes, (list, tuple)) else scenes
+    kinds = list(dict.fromkeys(as_names(kinds)))
     table = VariantTable(hardware=gpu.name, resolution=tuple(resolution))
     # one tick a finished run (compare's own progress counts slices, several a run on large frames)
     tick = None if progress is None else (lambda _run: progress(1))

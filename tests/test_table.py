@@ -181,3 +181,13 @@ def test_progress_counts_runs_not_slices():
     measure(["bumpy"], variants=["stack-lds"], kinds=("primary", "ao"), resolution=(160, 120), chunk_lanes=1,
             progress=ticks.append)
     assert ticks == [1, 1]
+
+
+def test_one_name_as_a_string_is_one_name_not_its_letters():
+    # compare(kinds="primary") said "unknown ray type 'p'"; measure("bumpy") "unknown scene 'b'"
+    c = compare("bumpy", kinds="primary", variants="singular_localStack", resolution="8x8")
+    assert [(r.kind, r.variant) for r in c.runs] == [("primary", "stack-lds")] and c.resolution == (8, 8)
+    t = measure("bumpy", kinds="ao", variants=["stack-lds"], resolution="8x8")
+    assert [b.scene for b in t.blocks] == ["bumpy"] and t.blocks[0].kinds == ["ao"]
+    with pytest.raises(ValueError, match="resolution must look like 256x192"):
+        compare("bumpy", resolution="256 by 192")
