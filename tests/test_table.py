@@ -191,3 +191,12 @@ def test_one_name_as_a_string_is_one_name_not_its_letters():
     assert [b.scene for b in t.blocks] == ["bumpy"] and t.blocks[0].kinds == ["ao"]
     with pytest.raises(ValueError, match="resolution must look like 256x192"):
         compare("bumpy", resolution="256 by 192")
+
+
+def test_every_metric_of_a_cell_is_the_run_row_of_the_same_configuration(cmp, table):
+    # the table's cells are rebuilt from counts; each must equal what `run` prints for the run
+    for r in cmp.runs:
+        row = r.row()
+        for m in ("mrays_per_s", "simd_efficiency", "lines_per_request", "l1_hit_rate", "l2_hit_rate"):
+            assert table.value("bumpy", r.variant, r.kind, m) == pytest.approx(row[m], rel=1e-12), (r.variant, m)
+        assert table.value("bumpy", r.variant, r.kind, "bound") == row["bound"]
