@@ -216,3 +216,16 @@ def test_a_scheduler_address_that_is_not_one_is_named(tmp_path):
     spec = parse_sweep(SPEC.format(res="8x8").split("[hardware_params]")[0], name="s")
     with pytest.raises(SweepError, match="--scheduler nonsense: cannot connect"):
         run_sweep(spec, tmp_path / "r", scheduler="nonsense")
+
+
+def test_a_sweep_cell_equals_the_run_of_the_same_configuration(tmp_path):
+    from simt_raycast.experiment import compare
+
+    text = 'scenes = ["bumpy"]\nvariants = ["implicit"]\nrays = ["ao"]\nresolution = "16x16"\n[kernel]\ntreelet_nodes = 512\n'
+    s = run_sweep(parse_sweep(text, name="one"), tmp_path / "r", in_process=True)
+    (rec,) = [json.loads(f.read_text()) for f in (tmp_path / "r" / "cells").glob("*.json")]
+    assert s.computed == 1
+    (r,) = compare("bumpy", variants=["implicit"], kinds=("ao",), resolution=(16, 16), treelet_nodes=512).runs
+    row = r.row()
+    for k in ("mrays_per_s", "simd_efficiency", "lines_per_request", "l1_hit_rate", "l2_hit_rate", "bound"):
+        assert rec["metrics"][k] == row[k], k
