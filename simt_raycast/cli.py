@@ -190,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ray_args(p, several=True,
                   resolution_help="primary ray resolution WxH (a 64-CU GPU needs about 512x384 to be full)")
     g = p.add_argument_group("traversal")
-    g.add_argument("--variants", default="all", help="comma-separated variants, or 'all'")
+    g.add_argument("--variants", default="all", help="comma-separated variants or measurement names, or 'all'")
     g.add_argument("--stack-entries", type=_int_at_least(1), default=64, help="traversal stack capacity per lane")
     _add_treelet_and_entry_args(g)
     _add_hw_args(p)

@@ -5,7 +5,7 @@ A sweep file names the grid. Every list is an axis; the grid is their product::
     scenes = ["bumpy"]                    # names or mesh paths
     variants = ["stack-lds", "stack-global"]   # or "all"
     rays = ["primary", "bounce1"]
-    resolution = "128x96"                 # or a list of them
+    resolution = "128x96"                 # or a list of them (default 256x192, as simt-raycast run)
     order = "tile8"                       # also: seed, ao_samples (scalars or lists)
     hardware = "fury-x"                   # the base GPU: a preset or a TOML file
 
