@@ -4,7 +4,9 @@
 names the scene (with its content hash), the BVH and layout parameters, the
 address map, the variant and its run parameters and the ray set, and whose
 extra arrays hold every ray and its hit, so anyone can check the hits
-independently (e.g. with Embree) from the file alone:
+independently (e.g. with Embree) from the file alone. In the ``.npz`` file
+each is the member ``x_<name>`` (``numpy.load(path)["x_hit_tri"]``); the
+loaders here give them back by name:
 
 ==================  =========  ==========================================
 extra array         dtype      meaning

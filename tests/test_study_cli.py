@@ -1,5 +1,7 @@
 """The study commands (table, picture, sweep) as a new user meets them: errors before the work, one line."""
 
+from pathlib import Path
+
 import pytest
 
 from simt_raycast import plots, table
@@ -132,3 +134,21 @@ def test_picture_without_matplotlib_says_how_to_get_it(monkeypatch, tmp_path, ca
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
     assert main(["picture", "--out", str(tmp_path / "b1.png")]) == 2
     assert "picture needs matplotlib" in _err(capsys)
+
+
+def test_a_trace_file_holds_the_ray_and_hit_members_the_docs_name(tmp_path, capsys):
+    import re
+
+    import numpy as np
+
+    from simt_raycast.tracefile import RAY_EXTRAS
+
+    out = tmp_path / "t.npz"
+    assert main(["trace-dump", "--variant", "singular_implicit", "--rays", "ao", "--resolution", "8x8",
+                 "--out", str(out), "--no-progress"]) == 0
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    named = set(re.findall(r"`(x_(?:ray|hit)_\w+)`", readme))
+    assert named == {f"x_{n}" for n in RAY_EXTRAS}
+    with np.load(out) as z:
+        assert named <= set(z.files)
+        assert len(z["x_hit_tri"]) == len(z["x_ray_origins"]) > 0
