@@ -377,8 +377,9 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     for s in scenes:
         sc = load_scene(s) if isinstance(s, str) else s
         for kind in kinds:
+            # a cell needs a run's statistics and Embree check only: its per-ray arrays are not kept
             cmp = compare(sc, variants=variants, kinds=(kind,), resolution=tuple(resolution), gpu=gpu,
-                          calibration=calibration, on_run=tick, **params)
+                          calibration=calibration, on_run=tick, **{"keep_per_ray": False, **params})
             table.add_runs(sc, cmp.runs)
             del cmp
     return table

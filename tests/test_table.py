@@ -200,3 +200,18 @@ def test_every_metric_of_a_cell_is_the_run_row_of_the_same_configuration(cmp, ta
         for m in ("mrays_per_s", "simd_efficiency", "lines_per_request", "l1_hit_rate", "l2_hit_rate"):
             assert table.value("bumpy", r.variant, r.kind, m) == pytest.approx(row[m], rel=1e-12), (r.variant, m)
         assert table.value("bumpy", r.variant, r.kind, "bound") == row["bound"]
+
+
+def test_measure_keeps_no_per_ray_arrays(monkeypatch):
+    from simt_raycast import experiment
+
+    seen = []
+    real = experiment.compare
+
+    def spy(*a, **k):
+        seen.append(k.get("keep_per_ray"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(experiment, "compare", spy)
+    t = measure(["bumpy"], variants=["stack-lds"], kinds=("primary",), resolution=(8, 8))
+    assert seen == [False] and t.value("bumpy", "stack-lds", "primary", "mrays_per_s") > 0
