@@ -94,8 +94,9 @@ class SweepSpec:
         """Expand the grid (scenes x variants x rays x settings x hardware x kernel), checking every cell.
 
         Raises:
-            SweepError: an unknown scene, variant, ray type or hardware field, or a hardware
-                combination the model rejects (the message names it).
+            SweepError: an unknown scene, variant, ray type or hardware field, a hardware
+                combination the model rejects, a bad order, seed or AO count, or a kernel
+                parameter a variant refuses (the message names it).
         """
         from cachemodel.hardware import load_hardware
         from cachemodel.timing import load_calibration
@@ -478,6 +479,10 @@ def run_sweep(spec: SweepSpec, out, *, scheduler: str | None = None, workers: in
 
     Returns:
         A :class:`SweepSummary`.
+
+    Raises:
+        SweepError: before any cell runs: a grid that cannot run (see :meth:`SweepSpec.cells`), a results
+            folder that is a file or cannot be written, ``workers`` below 1, an unreachable scheduler.
     """
     say = log or (lambda _line: None)
     if not (in_process or scheduler) and workers is not None and int(workers) < 1:
