@@ -9,6 +9,7 @@ print one line on stderr and exit with status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -143,7 +144,7 @@ def _add_variant_args(p: argparse.ArgumentParser) -> None:
 
 
 def _add_treelet_and_entry_args(g) -> None:
-    g.add_argument("--treelet-nodes", type=int, default=None,
+    g.add_argument("--treelet-nodes", type=_int_at_least(1), default=None,
                    help="tree nodes per treelet of the treelet variants (default: 4096 below 16384 nodes, "
                         "else 65536, as the Fury X measurements)")
     g.add_argument("--stack-entry-bytes", type=int, choices=(2, 4), default=None,
@@ -189,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ray_args(p, several=True,
                   resolution_help="primary ray resolution WxH (a 64-CU GPU needs about 512x384 to be full)")
     g = p.add_argument_group("traversal")
-    g.add_argument("--variants", default="all", help="comma-separated variants, or 'all'")
+    g.add_argument("--variants", default="all", help="comma-separated variants or measurement names, or 'all'")
     g.add_argument("--stack-entries", type=_int_at_least(1), default=64, help="traversal stack capacity per lane")
     _add_treelet_and_entry_args(g)
     _add_hw_args(p)
@@ -213,6 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_calibrate)
     _add_study_parsers(sub, fmt)
+    for action in sub._choices_actions:  # each command's --help opens with what it does, as the list says
+        cmd = sub.choices[action.dest]
+        if cmd.description is None and action.help:
+            cmd.description = action.help[0].upper() + action.help[1:] + "."
     return parser
 
 
@@ -245,6 +250,11 @@ def main(argv=None) -> int:
         return args.func(args)
     except (CliError, TraceFormatError, ValueError, StackOverflowError) as exc:
         return fail(str(exc))
+    except BrokenPipeError:
+        # the reader of our output left (``| head``): not an error of ours; stop quietly, as other tools do
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as exc:
         where = exc.filename if exc.filename is not None else ""
         if exc.filename2 is not None:
@@ -259,14 +269,17 @@ def main(argv=None) -> int:
 
 
 def cmd_scenes(args) -> int:
-    from .catalogue import list_scenes, scene_dir
+    from .catalogue import SCENES_ENV_VAR, _where_looked, list_scenes, scene_dir
 
     folder = scene_dir()
     for name in list_scenes():
         print(name)
     if folder is None:
-        print("(no scene folder found: set SIMT_RAYCAST_SCENES to a folder of meshes for the file scenes)",
-              file=sys.stderr)
+        if os.environ.get(SCENES_ENV_VAR):
+            why = f"{_where_looked()} is not a folder"
+        else:
+            why = f"looked for {_where_looked()}"
+        print(f"(no scene folder, so only the built-in scenes: {why})", file=sys.stderr)
     return 0
 
 
@@ -367,6 +380,11 @@ def _check_calibration_file(path) -> None:
         raise CliError(f"calibration file {p}: invalid TOML: {exc}") from None
     except UnicodeDecodeError:
         raise CliError(f"calibration file {p}: not UTF-8 text") from None
+    known = [f.name for f in dataclasses.fields(Calibration)]
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise CliError(f"calibration file {p}: unknown keys {', '.join(unknown)}; a calibration has "
+                       f"{', '.join(known)} (see 'simt-raycast calibrate')")
     for f in dataclasses.fields(Calibration):
         if f.name not in data:
             continue
@@ -450,8 +468,9 @@ def cmd_run(args) -> int:
     if variants is not None:
         if not variants:
             raise CliError("--variants names no variant")
-        for v in variants:
-            get_variant(v)
+        # a variant named twice, or by its name and a measurement alias, is one run
+        variants = list(dict.fromkeys(get_variant(v).name for v in variants))
+    kinds = tuple(dict.fromkeys(kinds))
     w, h = args.resolution
     n_var = len(VARIANTS) if variants is None else len(variants)
     check_memory(w, h, kinds, ao_samples=args.ao_samples, n_variants=n_var, keep_per_ray=False,
@@ -464,7 +483,7 @@ def cmd_run(args) -> int:
                       keep_per_ray=False, progress=bar.update)
     sc = cmp.accel.scene
     print(f"{sc.name}: {sc.n_triangles:,} triangles, BVH {cmp.accel.bvh.n_nodes:,} nodes; {gpu.name} model, "
-          f"{w}x{h} {args.order} primary rays, {n_var} variant{'' if n_var == 1 else 's'}")
+          f"{w}x{h} pixels in {args.order} order, {n_var} variant{'' if n_var == 1 else 's'}")
     print(cmp.text())
     if js is not None:
         from .traverse import variant_stats
@@ -524,12 +543,13 @@ def _add_study_parsers(sub, fmt) -> None:
     g.add_argument("--scenes", default="bumpy", help="comma-separated scenes (names or mesh paths)")
     g.add_argument("--variants", default="all", help="comma-separated variants or measurement names, or 'all'")
     g.add_argument("--rays", default=",".join(RAY_KINDS), help="comma-separated ray types, in column order")
-    g.add_argument("--resolution", type=_resolution, default=(256, 192), help="primary ray resolution WxH")
-    g.add_argument("--order", choices=ORDERS, default="tile8", help="dispatch order of primary rays")
-    g.add_argument("--seed", type=int, default=0, help="seed of AO and bounce sampling")
-    g.add_argument("--ao-samples", type=int, default=1, help="AO rays per primary hit")
-    g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
-    g.add_argument("--leaf-size", type=int, default=1, help="maximum triangles per BVH leaf")
+    g.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, help="primary ray resolution WxH")
+    g.add_argument("--order", choices=ORDERS, default=DEFAULT_ORDER, help="dispatch order of primary rays")
+    g.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of AO and bounce sampling")
+    g.add_argument("--ao-samples", type=_int_at_least(1), default=1, help="AO rays per primary hit")
+    g.add_argument("--stack-entries", type=_int_at_least(1), default=64, help="traversal stack capacity per lane")
+    _add_treelet_and_entry_args(g)
+    g.add_argument("--leaf-size", type=_int_at_least(1), default=1, help="maximum triangles per BVH leaf")
     _add_hw_args(p)
     g = p.add_argument_group("output")
     g.add_argument("--metric", default=None,
@@ -547,7 +567,10 @@ def _add_study_parsers(sub, fmt) -> None:
     g = p.add_argument_group("traversal")
     g.add_argument("--variant", default="stack-lds",
                    help="variant, or two comma-separated variants drawn side by side on one colour scale")
-    g.add_argument("--stack-entries", type=int, default=64, help="traversal stack capacity per lane")
+    g.add_argument("--stack-entries", type=_int_at_least(1), default=64, help="traversal stack capacity per lane")
+    g.add_argument("--lds-layout", choices=("interleaved", "contiguous"), default="interleaved",
+                   help="LDS stack layout: entry i of all lanes together, or each lane's entries together")
+    _add_treelet_and_entry_args(g)
     _add_hw_args(p)
     g = p.add_argument_group("output")
     from .plots import PIXEL_METRICS
@@ -574,21 +597,31 @@ def _split(text: str) -> list:
     return [x.strip() for x in text.split(",") if x.strip()]
 
 
+def _variant_params(args) -> dict:
+    """--treelet-nodes and --stack-entry-bytes as the variants' keyword parameters (only those given)."""
+    return {k: v for k, v in (("treelet_nodes", args.treelet_nodes), ("stack_entry_bytes", args.stack_entry_bytes))
+            if v is not None}
+
+
 def cmd_table(args) -> int:
     from cachemodel.atomicio import atomic_write
 
     from .table import METRICS, check_metrics, measure
     from .traverse import VARIANTS, get_variant
 
+    out = check_output_path(args.out, "--out") if args.out else None
     gpu, cal = _gpu_and_calibration(args)
-    scenes = _split(args.scenes)
-    kinds = _split(args.rays)
+    scenes = list(dict.fromkeys(_split(args.scenes)))  # a name given twice is one block, traced once
+    kinds = list(dict.fromkeys(_split(args.rays)))
     for k in kinds:
         if k not in RAY_KINDS:
             raise CliError(f"unknown ray type {k!r}; choose from {', '.join(RAY_KINDS)}")
     if not scenes or not kinds:
         raise CliError("--scenes and --rays need at least one entry each")
-    variants = list(VARIANTS) if args.variants == "all" else [get_variant(v).name for v in _split(args.variants)]
+    variants = list(VARIANTS) if args.variants == "all" else list(
+        dict.fromkeys(get_variant(v).name for v in _split(args.variants)))  # an alias and its name: one row
+    if not variants:
+        raise CliError("--variants names no variant")
     metrics = None if args.metric is None else (list(METRICS) if args.metric == "all" else _split(args.metric))
     if metrics is not None:
         check_metrics(metrics)
@@ -599,12 +632,12 @@ def cmd_table(args) -> int:
         table = measure(scenes, variants=variants, kinds=kinds, resolution=args.resolution, gpu=gpu,
                         calibration=cal, progress=bar.update, order=args.order, seed=args.seed,
                         ao_samples=args.ao_samples, stack_entries=args.stack_entries, leaf_size=args.leaf_size,
-                        chunk_lanes=args.chunk_lanes)
+                        chunk_lanes=args.chunk_lanes, **_variant_params(args))
     text = table.format(args.format, metrics)
-    if args.out:
-        with atomic_write(args.out, "w") as f:
+    if out is not None:
+        with atomic_write(out, "w") as f:
             f.write(text if text.endswith("\n") else text + "\n")
-        print(f"written      {args.out}")
+        print(f"written      {out}")
     else:
         print(text.rstrip("\n"))
     return 0
@@ -612,16 +645,27 @@ def cmd_table(args) -> int:
 
 def cmd_picture(args) -> int:
     from .plots import save_pixel_picture
+    from .traverse import get_variant
 
+    try:  # an optional dependency (extra "plot"): say so before any work, not with a traceback after it
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise CliError("picture needs matplotlib, which is not installed: pip install 'simt-raycast[plot]' "
+                       "(or pip install matplotlib)") from None
+    out = check_output_path(args.out, "--out")
+    if out.suffix.lower() != ".png":
+        raise CliError(f"--out {out}: the picture is a PNG; give a file name ending in .png")
     gpu, cal = _gpu_and_calibration(args)
     variants = _split(args.variant)
     if not 1 <= len(variants) <= 2:
         raise CliError(f"--variant takes one variant or two separated by a comma, got {args.variant!r}")
+    for v in variants:
+        get_variant(v)
     w, h = args.resolution
-    path = save_pixel_picture(args.out, args.scene, variants, kind=args.rays, metric=args.metric, resolution=(w, h),
+    path = save_pixel_picture(out, args.scene, variants, kind=args.rays, metric=args.metric, resolution=(w, h),
                               order=args.order, seed=args.seed, ao_samples=args.ao_samples,
                               stack_entries=args.stack_entries, leaf_size=args.leaf_size, gpu=gpu, calibration=cal,
-                              chunk_lanes=args.chunk_lanes)
+                              chunk_lanes=args.chunk_lanes, lds_layout=args.lds_layout, **_variant_params(args))
     print(f"written      {path}")
     return 0
 

@@ -94,6 +94,7 @@ class Comparison:
     accel: Accel
     gpu: GpuConfig
     runs: list = field(default_factory=list)
+    resolution: tuple = ()  #: primary ray resolution (width, height) the runs were traced at
 
     def rows(self) -> list:
         return [r.row() for r in self.runs]
@@ -112,7 +113,7 @@ class Comparison:
 
     def to_dict(self) -> dict:
         return {"scene": {"name": self.accel.scene.name, "sha256": self.accel.scene.sha256},
-                "hardware": self.gpu.name,
+                "hardware": self.gpu.name, "resolution": list(self.resolution),
                 "runs": [dict(r.sim.to_dict(), rays_kind=r.kind, embree=r.check.summary()) for r in self.runs]}
 
 
@@ -176,15 +177,15 @@ def check_memory(width: int, height: int, kinds=DEFAULT_KINDS, *, ao_samples: in
 def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEFAULT_RESOLUTION,
             order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, stack_entries: int = 64,
             leaf_size: int = 1, gpu: GpuConfig = FURY_X, calibration: Calibration | None = None,
-            chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None,
+            chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None, on_run=None,
             **params) -> Comparison:
     """Trace and simulate every variant on every ray type of a scene, streaming.
 
     Args:
         scene: a scene name or path (see :func:`simt_raycast.catalogue.load_scene`) or a Scene.
-        variants: variant names (default: all).
-        kinds: ray types, from primary, ao, bounce1, bounce2, bounce3.
-        resolution: primary ray resolution (width, height).
+        variants: variant names or measurement names, or one as a string (default: all).
+        kinds: ray types, from primary, ao, bounce1, bounce2, bounce3 (or one, as a string).
+        resolution: primary ray resolution (width, height), or ``"WxH"``.
         order, seed, ao_samples: how rays are made (see :func:`simt_raycast.rays.make_rays`).
         stack_entries, leaf_size: traversal stack capacity and BVH leaf size.
         gpu, calibration: the GPU model.
@@ -193,6 +194,7 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
         keep_per_ray: keep each run's hits and per-ray counters in ``Run.traversal``
             (24 bytes a ray a run); False keeps only the statistics.
         progress: called with the number of rays finished after each slice.
+        on_run: called with each :class:`Run` as soon as it is finished (e.g. to count runs).
         params: further parameters of the variants, passed to :func:`simt_raycast.traverse.run`
             (e.g. ``treelet_nodes``, ``stack_entry_bytes``).
 
@@ -203,19 +205,21 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
         ValueError: an unknown ray type or variant, a bad parameter, or a request
             whose estimated memory (:func:`memory_estimate`) exceeds the machine's.
     """
+    kinds = as_names(kinds)
     for k in kinds:
         if k not in RAY_KINDS:
             raise ValueError(f"unknown ray type {k!r}; choose from {', '.join(RAY_KINDS)}")
     if int(chunk_lanes) < 1:
         raise ValueError(f"chunk_lanes must be >= 1, got {chunk_lanes}")
-    names = list(VARIANTS) if variants is None else [get_variant(v).name for v in variants]
-    w, h = resolution
+    names = list(VARIANTS) if variants is None else list(dict.fromkeys(get_variant(v).name
+                                                                       for v in as_names(variants)))
+    w, h = as_resolution(resolution)
     check_memory(w, h, kinds, ao_samples=ao_samples, n_variants=len(names), keep_per_ray=keep_per_ray,
                  slice_lanes=chunk_lanes)
     sc = load_scene(scene) if isinstance(scene, str) else scene
     accel = build_accel(sc, leaf_size=leaf_size)
     ref = reference_for(sc)
-    result = Comparison(scene=sc.name, accel=accel, gpu=gpu)
+    result = Comparison(scene=sc.name, accel=accel, gpu=gpu, resolution=(int(w), int(h)))
     for kind in kinds:
         rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=ref)
         ref_hits = _reference_hits(ref, rays, int(chunk_lanes))
@@ -223,8 +227,30 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEF
             result.runs.append(_stream_run(name, kind, accel, rays, ref_hits, gpu=gpu, calibration=calibration,
                                            chunk_lanes=int(chunk_lanes), keep_per_ray=keep_per_ray,
                                            progress=progress, stack_entries=stack_entries, **params))
+            if on_run is not None:
+                on_run(result.runs[-1])
         del rays, ref_hits
     return result
+
+
+def as_names(names) -> tuple:
+    """Names given as one string (``"primary"``) or as a sequence of them, as a tuple."""
+    return (names,) if isinstance(names, str) else tuple(names)
+
+
+def as_resolution(resolution) -> tuple:
+    """``(width, height)`` from a pair or a ``"WxH"`` string; raises ValueError naming anything else."""
+    if isinstance(resolution, str):
+        try:
+            w, h = (int(x) for x in resolution.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"resolution must look like 256x192 or (256, 192), got {resolution!r}") from None
+        return w, h
+    try:
+        w, h = resolution
+    except (TypeError, ValueError):
+        raise ValueError(f"resolution must be (width, height) or 'WxH', got {resolution!r}") from None
+    return w, h
 
 
 def _reference_hits(ref, rays, step: int) -> Hits:

@@ -9,7 +9,7 @@ way (SIMD efficiency = all active lanes over all lane slots, hit rates = all
 hits over all accesses, ...), never averaged over ray types.
 
 A cell whose hits disagree with Embree (unexplained differences, not ties on
-shared edges) is marked with ``*`` in text and Markdown and carries its count
+shared edges nor grazes at silhouettes) is marked with ``*`` in text and Markdown and carries its count
 in CSV and JSON::
 
     from simt_raycast.table import measure
@@ -141,8 +141,14 @@ class SceneBlock:
 
     def cell(self, variant: str, kind: str) -> Cell:
         """The cell of a variant and a ray type, or of its pooled row for ``kind == "total"``."""
+        if variant not in self.variants:
+            raise ValueError(f"variant {variant!r} is not in the table of {self.scene}; it has "
+                             f"{', '.join(self.variants)}")
         if kind == TOTAL:
             return sum((self.cells[(variant, k)] for k in self.kinds if (variant, k) in self.cells), Cell())
+        if (variant, kind) not in self.cells:
+            raise ValueError(f"ray type {kind!r} is not in the table of {self.scene} for {variant}; it has "
+                             f"{', '.join([TOTAL] + [k for k in self.kinds if (variant, k) in self.cells])}")
         return self.cells[(variant, kind)]
 
 
@@ -162,7 +168,14 @@ class VariantTable:
 
     @classmethod
     def from_comparison(cls, comparison, resolution=None) -> "VariantTable":
-        """The table of one :class:`~simt_raycast.experiment.Comparison` (one scene)."""
+        """The table of one :class:`~simt_raycast.experiment.Comparison` (one scene).
+
+        Args:
+            comparison: its runs.
+            resolution: the primary ray resolution for the title (default: the comparison's own).
+        """
+        if not resolution:
+            resolution = getattr(comparison, "resolution", ())
         t = cls(hardware=comparison.gpu.name, resolution=tuple(resolution) if resolution else ())
         t.add_runs(comparison.accel.scene, comparison.runs)
         return t
@@ -182,8 +195,18 @@ class VariantTable:
         block.variants = _registry_order(block.variants)
 
     def value(self, scene: str, variant: str, kind: str, metric: str):
-        """One cell's value; ``kind`` may be ``"total"``."""
-        return self._block(scene).cell(variant, kind).value(metric)
+        """One cell's value; ``variant`` may be a measurement name, ``kind`` may be ``"total"``.
+
+        Raises:
+            ValueError: the scene, variant or ray type is not in the table, or the metric is unknown.
+        """
+        from .traverse import VARIANTS
+
+        block = self._block(scene)
+        if variant not in block.variants:
+            alias = next((n for n, v in VARIANTS.items() if variant in v.aliases), None)
+            variant = alias or variant
+        return block.cell(variant, kind).value(metric)
 
     def _block(self, scene: str) -> SceneBlock:
         for b in self.blocks:
@@ -196,6 +219,8 @@ class VariantTable:
     def _grid(self, block: SceneBlock, metric: str):
         cols = [TOTAL] + list(block.kinds)
         rows = []
+        # in a block with a mark, unmarked values get a blank in its place so that the digits stay aligned
+        pad = " " if any(c.embree_unexplained for c in block.cells.values()) else ""
         for v in block.variants:
             cells = []
             for k in cols:
@@ -203,7 +228,7 @@ class VariantTable:
                     cells.append("")
                     continue
                 c = block.cell(v, k)
-                cells.append(_fmt(metric, c.value(metric)) + (MARK if c.embree_unexplained else ""))
+                cells.append(_fmt(metric, c.value(metric)) + (MARK if c.embree_unexplained else pad))
             rows.append([v, ", ".join(_aliases(v))] + cells)
         return ["variant", "measurement name"] + cols, rows
 
@@ -213,7 +238,8 @@ class VariantTable:
 
     def _footnote(self, block: SceneBlock) -> str:
         bad = sum(c.embree_unexplained for c in block.cells.values())
-        return f"{MARK} hits differ from Embree ({bad:,} rays, ties on shared edges excluded)" if bad else ""
+        return (f"{MARK} hits differ from Embree ({bad:,} rays; ties at shared edges and grazes at silhouette edges, "
+                "which are explained, excluded)") if bad else ""
 
     def text(self, metric: str = "mrays_per_s") -> str:
         """Plain-text blocks, one per scene, of one metric."""
@@ -236,7 +262,8 @@ class VariantTable:
             out += [f"**{self._title(b, metric)}**", "",
                     "| " + " | ".join(header) + " |",
                     "|" + "|".join(["---", "---"] + ["---:"] * (len(header) - 2)) + "|"]
-            out += ["| " + " | ".join([f"`{r[0]}`"] + [x.replace("*", "\\*") for x in r[1:]]) + " |" for r in rows]
+            out += ["| " + " | ".join([f"`{r[0]}`"] + [x.rstrip().replace("*", "\\*") for x in r[1:]]) + " |"
+                    for r in rows]
             if self._footnote(b):
                 out += ["", self._footnote(b).replace("*", "\\*", 1)]
             out.append("")
@@ -323,10 +350,10 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     are reduced to table cells at once, so memory holds one ray type's runs at a time.
 
     Args:
-        scenes: scene names, paths or Scenes.
+        scenes: scene names, paths or Scenes (or one of them).
         variants: variant names or aliases (default: every registered variant).
-        kinds: ray types.
-        resolution: primary ray resolution (width, height).
+        kinds: ray types (or one, as a string).
+        resolution: primary ray resolution (width, height), or ``"WxH"``.
         gpu, calibration: the GPU model (default: Fury X, shipped calibration).
         progress: called with 1 after each run finished (the grid has scenes x kinds x variants runs).
         **params: passed to :func:`~simt_raycast.experiment.compare` (order, seed, ao_samples,
@@ -338,16 +365,21 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     from cachemodel.hardware import FURY_X
 
     from .catalogue import load_scene
-    from .experiment import compare
+    from .experiment import as_names, as_resolution, compare
 
     gpu = FURY_X if gpu is None else gpu
+    resolution = as_resolution(resolution)
+    scenes = [scenes] if isinstance(scenes, str) or not isinstance(scenes, (list, tuple)) else scenes
+    kinds = list(dict.fromkeys(as_names(kinds)))
     table = VariantTable(hardware=gpu.name, resolution=tuple(resolution))
-    tick = None if progress is None else (lambda _rays: progress(1))
+    # one tick a finished run (compare's own progress counts slices, several a run on large frames)
+    tick = None if progress is None else (lambda _run: progress(1))
     for s in scenes:
         sc = load_scene(s) if isinstance(s, str) else s
         for kind in kinds:
+            # a cell needs a run's statistics and Embree check only: its per-ray arrays are not kept
             cmp = compare(sc, variants=variants, kinds=(kind,), resolution=tuple(resolution), gpu=gpu,
-                          calibration=calibration, progress=tick, **params)
+                          calibration=calibration, on_run=tick, **{"keep_per_ray": False, **params})
             table.add_runs(sc, cmp.runs)
             del cmp
     return table

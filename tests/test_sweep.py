@@ -167,3 +167,65 @@ def test_parquet_table_when_pyarrow_is_there(tmp_path):
     s = run_sweep(spec, tmp_path / "r", in_process=True)
     t = pq.read_table(s.parquet)
     assert t.num_rows == 2 and "mrays_per_s" in t.column_names
+
+
+@pytest.mark.parametrize("extra, message", [
+    ("[kernel]\nstack_entrys = 3\n", "unexpected parameters ['stack_entrys']"),
+    ("[kernel]\nstack_entries = [64, 0]\n", "stack_entries = 0: stack-lds on bumpy refuses it"),
+    ("[kernel]\nleaf_size = 0\n", "leaf_size must be an integer >= 1"),
+    ("[kernel]\nresolution = '8x8'\n", "resolution is not a kernel parameter"),
+    ("seed = -1\n", "seed must be an integer >= 0"),
+    ("ao_samples = [1, 0]\n", "ao_samples must be an integer >= 1"),
+    ("order = 'zigzag'\n", "order 'zigzag' is not one of"),
+])
+def test_a_setting_no_cell_can_run_with_is_refused_while_planning(extra, message):
+    # before this, these passed --dry-run and failed on the workers, one failed cell each
+    head, _, _ = SPEC.format(res="16x16").partition("[hardware_params]")
+    text = head.replace("resolution", extra.strip() + "\nresolution") if not extra.startswith("[") else head + extra
+    with pytest.raises(SweepError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        parse_sweep(text, name="bad").cells()
+
+
+def test_kernel_parameters_of_the_variants_are_planned(tmp_path):
+    text = SPEC.format(res="16x16").split("[hardware_params]")[0] + "[kernel]\nstack_entries = [16, 64]\n"
+    cells = parse_sweep(text.replace('"stack-global"', '"implicit"'), name="k").cells()
+    assert sorted({c.inputs["stack_entries"] for c in cells}) == [16, 64] and len(cells) == 4
+
+
+def test_the_default_resolution_is_the_commands_and_results_need_a_folder(tmp_path):
+    from simt_raycast.rays import DEFAULT_RESOLUTION
+
+    (cell,) = parse_sweep('variants = ["stack-lds"]', name="d").cells()
+    assert cell.inputs["resolution"] == "{}x{}".format(*DEFAULT_RESOLUTION)
+    spec = parse_sweep(SPEC.format(res="16x16").split("[hardware_params]")[0], name="f")
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(SweepError, match="exists and is not a folder"):
+        run_sweep(spec, tmp_path / "afile", in_process=True)
+    with pytest.raises(SweepError, match="cannot write"):
+        run_sweep(spec, tmp_path / "afile" / "sub", in_process=True)
+
+
+def test_a_value_listed_twice_is_one_cell():
+    text = 'scenes = ["bumpy", "bumpy"]\nvariants = ["stack-lds", "singular_localStack"]\nrays = ["primary", "primary"]\n'
+    text += 'resolution = ["16x16", "16X16"]\n[hardware_params]\nl1.size_bytes = [16384, 16384]\n'
+    cells = parse_sweep(text, name="dup").cells()
+    assert len(cells) == 1  # it was 8 cells: the same result computed 8 times and 8 rows in the table
+
+
+def test_a_scheduler_address_that_is_not_one_is_named(tmp_path):
+    spec = parse_sweep(SPEC.format(res="8x8").split("[hardware_params]")[0], name="s")
+    with pytest.raises(SweepError, match="--scheduler nonsense: cannot connect"):
+        run_sweep(spec, tmp_path / "r", scheduler="nonsense")
+
+
+def test_a_sweep_cell_equals_the_run_of_the_same_configuration(tmp_path):
+    from simt_raycast.experiment import compare
+
+    text = 'scenes = ["bumpy"]\nvariants = ["implicit"]\nrays = ["ao"]\nresolution = "16x16"\n[kernel]\ntreelet_nodes = 512\n'
+    s = run_sweep(parse_sweep(text, name="one"), tmp_path / "r", in_process=True)
+    (rec,) = [json.loads(f.read_text()) for f in (tmp_path / "r" / "cells").glob("*.json")]
+    assert s.computed == 1
+    (r,) = compare("bumpy", variants=["implicit"], kinds=("ao",), resolution=(16, 16), treelet_nodes=512).runs
+    row = r.row()
+    for k in ("mrays_per_s", "simd_efficiency", "lines_per_request", "l1_hit_rate", "l2_hit_rate", "bound"):
+        assert rec["metrics"][k] == row[k], k

@@ -139,3 +139,79 @@ def test_measure_and_the_command(tmp_path, capsys):
     assert main(["table", "--scenes", "bumpy", "--rays", "primary", "--metric", "speed", "--resolution", "8x8",
                  "--variants", "stack-lds", "--no-progress"]) == 2
     assert "unknown metric" in capsys.readouterr().err
+
+
+def test_a_table_of_a_comparison_names_its_resolution_without_being_told(cmp):
+    assert cmp.resolution == RES
+    title = VariantTable.from_comparison(cmp).text().splitlines()[0]
+    assert title == "bumpy (4,604 triangles), fury-x model, 32x24: Mrays/s"
+
+
+def test_a_mark_keeps_the_digits_of_its_column_aligned(cmp):
+    runs = list(cmp.runs)
+    runs[1] = dataclasses.replace(runs[1], check=dataclasses.replace(runs[1].check, t_mismatch=1))
+    t = VariantTable(hardware="fury-x", resolution=RES)
+    t.add_runs(cmp.accel.scene, runs)
+    lines = t.text().splitlines()
+    body = lines[3:3 + len(VARIANTS)]
+    # every value's decimal point in the same place on every row, marked or not
+    points = {tuple(i for i, ch in enumerate(ln) if ch == ".") for ln in body}
+    assert len(points) == 1 and len(next(iter(points))) == 1 + len(KINDS), "\n".join(body)
+    assert "grazes" in lines[3 + len(VARIANTS)]
+    md = t.markdown()
+    assert "\\* |" in md and " |" in md and "  |" not in md  # no padding blanks in Markdown cells
+
+
+def test_asking_for_a_cell_that_was_not_measured_names_it(table):
+    with pytest.raises(ValueError, match="ray type 'bounce3' is not in the table of bumpy"):
+        table.value("bumpy", "stack-lds", "bounce3", "mrays_per_s")
+    with pytest.raises(ValueError, match="variant 'nope' is not in the table"):
+        table.value("bumpy", "nope", "primary", "mrays_per_s")
+    # the measurements' name of a row finds it
+    assert table.value("bumpy", "singular_localStack", "ao", "l1_hit_rate") == table.value(
+        "bumpy", "stack-lds", "ao", "l1_hit_rate")
+    with pytest.raises(ValueError, match="scene 'sponza' is not in the table"):
+        table.value("sponza", "stack-lds", "primary", "mrays_per_s")
+
+
+def test_progress_counts_runs_not_slices():
+    # 160x120 primary rays in slices of whole dispatch rounds (16,384 lanes for the LDS stack's 4 waves a CU):
+    # two slices a run; the bar's total is runs, so one tick a run
+    ticks = []
+    measure(["bumpy"], variants=["stack-lds"], kinds=("primary", "ao"), resolution=(160, 120), chunk_lanes=1,
+            progress=ticks.append)
+    assert ticks == [1, 1]
+
+
+def test_one_name_as_a_string_is_one_name_not_its_letters():
+    # compare(kinds="primary") said "unknown ray type 'p'"; measure("bumpy") "unknown scene 'b'"
+    c = compare("bumpy", kinds="primary", variants="singular_localStack", resolution="8x8")
+    assert [(r.kind, r.variant) for r in c.runs] == [("primary", "stack-lds")] and c.resolution == (8, 8)
+    t = measure("bumpy", kinds="ao", variants=["stack-lds"], resolution="8x8")
+    assert [b.scene for b in t.blocks] == ["bumpy"] and t.blocks[0].kinds == ["ao"]
+    with pytest.raises(ValueError, match="resolution must look like 256x192"):
+        compare("bumpy", resolution="256 by 192")
+
+
+def test_every_metric_of_a_cell_is_the_run_row_of_the_same_configuration(cmp, table):
+    # the table's cells are rebuilt from counts; each must equal what `run` prints for the run
+    for r in cmp.runs:
+        row = r.row()
+        for m in ("mrays_per_s", "simd_efficiency", "lines_per_request", "l1_hit_rate", "l2_hit_rate"):
+            assert table.value("bumpy", r.variant, r.kind, m) == pytest.approx(row[m], rel=1e-12), (r.variant, m)
+        assert table.value("bumpy", r.variant, r.kind, "bound") == row["bound"]
+
+
+def test_measure_keeps_no_per_ray_arrays(monkeypatch):
+    from simt_raycast import experiment
+
+    seen = []
+    real = experiment.compare
+
+    def spy(*a, **k):
+        seen.append(k.get("keep_per_ray"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(experiment, "compare", spy)
+    t = measure(["bumpy"], variants=["stack-lds"], kinds=("primary",), resolution=(8, 8))
+    assert seen == [False] and t.value("bumpy", "stack-lds", "primary", "mrays_per_s") > 0
