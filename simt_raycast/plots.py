@@ -9,6 +9,12 @@ from __future__ import annotations
 import numpy as np
 
 
+#: Readable axis labels of the headline metrics (keys of ``Run.row()``).
+METRIC_LABELS = {"mrays_per_s": "Mrays/s", "simd_efficiency": "SIMD efficiency", "lines_per_request":
+                 "cache lines per memory instruction", "l1_hit_rate": "L1 hit rate", "l2_hit_rate": "L2 hit rate",
+                 "bank_conflict_rate": "LDS bank-conflict cycles per LDS cycle", "waves_per_cu": "waves per CU"}
+
+
 def _axes(ax):
     if ax is not None:
         return ax
@@ -46,8 +52,8 @@ def metric_by_variant(comparison, metric: str = "mrays_per_s", ax=None):
         vals = [next((r[metric] for r in rows if r["rays"] == k and r["variant"] == v), np.nan) for k in kinds]
         ax.bar(x + i * width, vals, width, label=v)
     ax.set_xticks(x + width * (len(variants) - 1) / 2, kinds)
-    ax.set_ylabel(metric.replace("_", " "))
-    ax.set_title(f"{comparison.scene} on {comparison.gpu.name}")
+    ax.set_ylabel(METRIC_LABELS.get(metric, metric.replace("_", " ")))
+    ax.set_title(f"{comparison.scene} on {comparison.gpu.name}: {METRIC_LABELS.get(metric, metric)}")
     ax.legend()
     return ax
 
@@ -57,7 +63,7 @@ def metric_by_variant(comparison, metric: str = "mrays_per_s", ax=None):
 #: Per-pixel metric -> its colour-bar label. Per-ray counts come from the traversal; per-wave
 #: numbers from the simulation's ``per_wave`` statistics, given to every ray of the wave.
 PIXEL_METRICS = {
-    "nodes": "inner nodes fetched",
+    "nodes": "nodes fetched",
     "tris": "triangles tested",
     "simd_efficiency": "SIMD efficiency of the wave that traced the pixel",
     "l1_misses": "L1 misses of the pixel's wave, per ray of the wave",
@@ -198,7 +204,8 @@ def save_pixel_picture(path, scene, variants, *, kind: str = "primary", metric: 
         raise ValueError(f"unknown per-pixel metric {metric!r}; choose from {', '.join(PIXEL_METRICS)}")
     sc = load_scene(scene) if isinstance(scene, str) else scene
     w, h = resolution
-    cmp = compare(sc, variants=list(variants), kinds=(kind,), resolution=(w, h), order=order, seed=seed,
+    variants = [variants] if isinstance(variants, str) else list(variants)
+    cmp = compare(sc, variants=variants, kinds=(kind,), resolution=(w, h), order=order, seed=seed,
                   ao_samples=ao_samples, **compare_kwargs)
     # the same deterministic rays compare traced, for their pixels
     rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=reference_for(sc))
