@@ -20,6 +20,21 @@ Flow Control"). :func:`replay` reproduces that from the variant's declared
   FIRST(then), then ``orelse`` with the rest, and restores EXEC;
 * ``Loop(body)`` repeats ``body`` with the lanes of its entry EXEC whose next
   pc is in FIRST(body) until there are none;
+* ``WaveLoop(body)`` (cooperative kernels) repeats ``body`` with its entry
+  EXEC while the entry's first lane (the wave's leader) has a next pc in
+  FIRST(body); each iteration advances the wave's iteration clock;
+* a uniform instruction (``Instr.uniform``) consumes one event of the leader
+  (the first lane of EXEC) and issues one wave instruction with all of EXEC
+  active (its mask and ``winstr_active``), whose one event stands for every
+  lane: a scalar load, an LDS read of one address, a barrier;
+* ``Prefix(pc, then)`` consumes the leader's uniform ``pc`` event, issues it
+  with all of EXEC, and runs ``then`` with the lanes of EXEC among the wave's
+  first ``n`` (``n`` = that event's address; lanes are counted from the wave's
+  first lane): ``if (lane < count)`` with a wave-uniform count;
+* ``Sync(pc, then)`` takes the lanes of EXEC whose next event is ``pc`` with
+  address equal to the current iteration's clock value, issues the marker
+  with them and runs ``then`` with them: a lane's work in a later iteration
+  waits for that iteration, so no lane is ever merged into the wrong one;
 * at the end every lane must have consumed all of its events.
 
 A trace that does not follow its program raises :class:`ReplayError`.
@@ -47,7 +62,7 @@ import numpy as np
 import warp as wp
 
 from . import _warp  # noqa: F401  (initialises Warp quietly)
-from .program import MAX_PCS, If, Loop, Op, Program, Seq, _first
+from .program import MAX_PCS, If, Loop, Op, Prefix, Program, Seq, Sync, WaveLoop, _first
 from .trace import Events
 
 #: Lanes in a GCN wavefront (AMD GCN3 ISA guide, sec. 1 "Introduction": 64 work-items a wavefront).
@@ -69,8 +84,13 @@ OP_LOOP_TEST = 5  # arg: LOOP_END index; mask: FIRST(body).
 OP_LOOP_BACK = 6  # arg: LOOP_TEST index.
 OP_LOOP_END = 7  # restore the loop's entry EXEC.
 OP_HALT = 8
+OP_UEXEC = 9  # arg: pc. A uniform instruction: the leader's event, issued with all of EXEC.
+OP_SYNC = 10  # arg: END_IF index; mask: 1 << pc. EXEC = lanes at (pc, addr == clock - 1).
+OP_WLOOP_TEST = 11  # arg: LOOP_END index; mask: FIRST(body). Iterate while the leader wants to.
+OP_PREFIX = 12  # arg: END_IF index; mask: 1 << pc. The leader's event gives n: EXEC = first n lanes.
 
-_OPNAMES = ["EXEC", "IF", "ELSE", "END_IF", "LOOP_BEGIN", "LOOP_TEST", "LOOP_BACK", "LOOP_END", "HALT"]
+_OPNAMES = ["EXEC", "IF", "ELSE", "END_IF", "LOOP_BEGIN", "LOOP_TEST", "LOOP_BACK", "LOOP_END", "HALT", "UEXEC",
+            "SYNC", "WLOOP_TEST", "PREFIX"]
 
 # Error codes the kernel writes.
 ERR_WRONG_PC = 1  # an active lane's next event has another pc than the Op
@@ -105,7 +125,8 @@ class Bytecode:
         """A readable disassembly, one row a line (for debugging and error reports)."""
         rows = []
         for i, (op, arg) in enumerate(self.code):
-            extra = f" mask={int(self.mask[i]):#x}" if op in (OP_IF, OP_LOOP_TEST) else ""
+            extra = (f" mask={int(self.mask[i]):#x}" if op in (OP_IF, OP_LOOP_TEST, OP_SYNC, OP_WLOOP_TEST, OP_PREFIX)
+                     else "")
             rows.append(f"{i:4d} {_OPNAMES[op]:<10} {arg}{extra}")
         return "\n".join(rows)
 
@@ -143,8 +164,25 @@ def compile_program(program: Program) -> Bytecode:
         if node is None:
             return depth
         if isinstance(node, Op):
-            emit(OP_EXEC, node.pc)
+            emit(OP_UEXEC if program.instr(node.pc).uniform else OP_EXEC, node.pc)
             return depth
+        if isinstance(node, Sync):
+            i_sync = emit(OP_SYNC, 0, 1 << node.pc)
+            deepest = walk(node.then, depth + 2)
+            code[i_sync][1] = emit(OP_END_IF)
+            return deepest
+        if isinstance(node, Prefix):
+            i_pre = emit(OP_PREFIX, 0, 1 << node.pc)
+            deepest = walk(node.then, depth + 2)
+            code[i_pre][1] = emit(OP_END_IF)
+            return deepest
+        if isinstance(node, WaveLoop):
+            emit(OP_LOOP_BEGIN)
+            i_test = emit(OP_WLOOP_TEST, 0, _pc_mask(_first(node.body)[0]))
+            deepest = walk(node.body, depth + 1)
+            emit(OP_LOOP_BACK, i_test)
+            code[i_test][1] = emit(OP_LOOP_END)
+            return deepest
         if isinstance(node, Seq):
             return max([walk(c, depth) for c in node.body], default=depth)
         if isinstance(node, If):
@@ -200,6 +238,7 @@ def _replay_kernel(
     code: wp.array2d(dtype=wp.int32),
     code_mask: wp.array(dtype=wp.uint64),
     ev_pc: wp.array(dtype=wp.uint16),
+    ev_addr: wp.array(dtype=wp.uint64),
     lane_off: wp.array(dtype=wp.int64),
     n_lanes: int,
     wave_size: int,
@@ -242,6 +281,7 @@ def _replay_kernel(
         stack = _MaskStack()
         sp = int(0)
         loops = wp.int64(0)
+        clock = wp.int64(0)  # wave-loop iterations started (the iteration clock of Sync)
         ip = int(0)
         op = code[0, 0]
         while op != OP_HALT:
@@ -283,6 +323,145 @@ def _replay_kernel(
                             s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
                         at[s] = at[s] | low
                         m = m ^ low
+            elif op == OP_UEXEC:
+                ip = ip + 1
+                if exec_mask != wp.uint64(0):
+                    low = exec_mask & (wp.uint64(0) - exec_mask)
+                    i = wp.bit_count(low - wp.uint64(1))
+                    if (at[arg] & low) == wp.uint64(0):
+                        p = wp.int64(_NO_PC)
+                        if cur[i] < end[i]:
+                            p = wp.int64(ev_pc[cur[i]])
+                        err[0] = wp.where(p == wp.int64(_NO_PC), wp.int64(ERR_LANE_ENDED), wp.int64(ERR_WRONG_PC))
+                        err[1] = wp.int64(lane0 + i)
+                        err[2] = cur[i]
+                        err[3] = wp.int64(arg)
+                        err[4] = p
+                        err[5] = wp.int64(w)
+                        return
+                    n_act = wp.bit_count(exec_mask)
+                    out_wave[k] = wp.int32(w)
+                    out_pc[k] = wp.uint16(arg)
+                    out_mask[k] = exec_mask
+                    out_active[k] = wp.uint8(n_act)
+                    out_evstart[k] = pos
+                    k = k + 1
+                    c = cur[i]
+                    lane_event[pos] = c
+                    pos = pos + wp.int64(1)
+                    at[arg] = at[arg] & ~low
+                    c = c + wp.int64(1)
+                    cur[i] = c
+                    s = int(_AT_ENDED)
+                    if c < end[i]:
+                        s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
+                    at[s] = at[s] | low
+            elif op == OP_SYNC:
+                # lanes whose next event is the marker, stamped with this iteration's clock
+                pcm = code_mask[ip]
+                slot = wp.bit_count(pcm - wp.uint64(1))
+                cand = exec_mask & at[slot]
+                taking = wp.uint64(0)
+                m = cand
+                while m != wp.uint64(0):
+                    low = m & (wp.uint64(0) - m)
+                    i = wp.bit_count(low - wp.uint64(1))
+                    if wp.int64(ev_addr[cur[i]]) == clock - wp.int64(1):
+                        taking = taking | low
+                    m = m ^ low
+                stack[sp] = exec_mask
+                stack[sp + 1] = exec_mask & ~taking
+                sp = sp + 2
+                if taking != wp.uint64(0):
+                    exec_mask = taking
+                    ip = ip + 1
+                    at[slot] = at[slot] & ~taking
+                    out_wave[k] = wp.int32(w)
+                    out_pc[k] = wp.uint16(slot)
+                    out_mask[k] = taking
+                    out_active[k] = wp.uint8(wp.bit_count(taking))
+                    out_evstart[k] = pos
+                    k = k + 1
+                    m = taking
+                    while m != wp.uint64(0):
+                        low = m & (wp.uint64(0) - m)
+                        i = wp.bit_count(low - wp.uint64(1))
+                        c = cur[i]
+                        lane_event[pos] = c
+                        pos = pos + wp.int64(1)
+                        c = c + wp.int64(1)
+                        cur[i] = c
+                        s = int(_AT_ENDED)
+                        if c < end[i]:
+                            s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
+                        at[s] = at[s] | low
+                        m = m ^ low
+                else:
+                    ip = arg
+            elif op == OP_PREFIX:
+                pcm = code_mask[ip]
+                slot = wp.bit_count(pcm - wp.uint64(1))
+                taking = wp.uint64(0)
+                if exec_mask != wp.uint64(0):
+                    low = exec_mask & (wp.uint64(0) - exec_mask)
+                    i = wp.bit_count(low - wp.uint64(1))
+                    if (at[slot] & low) == wp.uint64(0):
+                        p = wp.int64(_NO_PC)
+                        if cur[i] < end[i]:
+                            p = wp.int64(ev_pc[cur[i]])
+                        err[0] = wp.where(p == wp.int64(_NO_PC), wp.int64(ERR_LANE_ENDED), wp.int64(ERR_WRONG_PC))
+                        err[1] = wp.int64(lane0 + i)
+                        err[2] = cur[i]
+                        err[3] = wp.int64(slot)
+                        err[4] = p
+                        err[5] = wp.int64(w)
+                        return
+                    c = cur[i]
+                    n_first = ev_addr[c]
+                    first = wp.uint64(0xFFFFFFFFFFFFFFFF)
+                    if n_first < wp.uint64(64):
+                        first = (wp.uint64(1) << n_first) - wp.uint64(1)
+                    taking = exec_mask & first
+                    out_wave[k] = wp.int32(w)
+                    out_pc[k] = wp.uint16(slot)
+                    out_mask[k] = exec_mask
+                    out_active[k] = wp.uint8(wp.bit_count(exec_mask))
+                    out_evstart[k] = pos
+                    k = k + 1
+                    lane_event[pos] = c
+                    pos = pos + wp.int64(1)
+                    at[slot] = at[slot] & ~low
+                    c = c + wp.int64(1)
+                    cur[i] = c
+                    s = int(_AT_ENDED)
+                    if c < end[i]:
+                        s = wp.min(int(ev_pc[c]), int(_AT_UNDECLARED))
+                    at[s] = at[s] | low
+                stack[sp] = exec_mask
+                stack[sp + 1] = exec_mask & ~taking
+                sp = sp + 2
+                if taking != wp.uint64(0):
+                    exec_mask = taking
+                    ip = ip + 1
+                else:
+                    ip = arg
+            elif op == OP_WLOOP_TEST:
+                entry = stack[sp - 1]
+                lead = entry & (wp.uint64(0) - entry)
+                taking = wp.uint64(0)
+                pcs = code_mask[ip]
+                while pcs != wp.uint64(0):
+                    low = pcs & (wp.uint64(0) - pcs)
+                    taking = taking | at[wp.bit_count(low - wp.uint64(1))]
+                    pcs = pcs ^ low
+                if lead != wp.uint64(0) and (taking & lead) != wp.uint64(0):
+                    exec_mask = entry
+                    loops = loops + wp.int64(1)
+                    clock = clock + wp.int64(1)
+                    ip = ip + 1
+                else:
+                    exec_mask = wp.uint64(0)
+                    ip = arg
             elif op == OP_IF or op == OP_LOOP_TEST:
                 # The lanes whose next pc is in the row's FIRST set.
                 taking = wp.uint64(0)
@@ -350,6 +529,7 @@ _DepthCounts = wp.types.vector(length=256, dtype=wp.int64)
 @wp.kernel(enable_backward=False)
 def _depth_kernel(
     evstart: wp.array(dtype=wp.int64),
+    active: wp.array(dtype=wp.uint8),
     lane_event: wp.array(dtype=wp.int64),
     depth: wp.array(dtype=wp.uint8),
     lane_count: wp.array(dtype=wp.int64),
@@ -369,9 +549,11 @@ def _depth_kernel(
     p = evstart[0]
     while k < wp.int64(n_k):
         end = evstart[k + wp.int64(1)]
+        # a uniform instruction's one event stands for all its active lanes
+        weight = wp.where(end - p == wp.int64(1), wp.int64(active[k]), wp.int64(1))
         while p < end:
             d = int(depth[lane_event[p]])
-            lanes[d] = lanes[d] + wp.int64(1)
+            lanes[d] = lanes[d] + weight
             instrs[d] = instrs[d] + wp.where(stamp[d] != k, wp.int64(1), wp.int64(0))
             stamp[d] = k
             p = p + wp.int64(1)
@@ -404,11 +586,11 @@ class ReplayResult:
         wave_winstr_start: (n_waves+1,) int64, wave w's instructions are
             ``wave_winstr_start[w]:wave_winstr_start[w+1]``.
         lane_event: (E,) int64, event indices (into the replayed Events arrays) of
-            each instruction's active lanes in ascending lane order; every event
-            appears exactly once. Since a wave's lanes are consecutive and each
-            instruction takes one event of each active lane, wave w's events are
-            ``lane_event[winstr_event_start[wave_winstr_start[w]]:...]``, a permutation of its
-            lanes' event range.
+            each instruction's active lanes in ascending lane order (a uniform
+            instruction has one, its leader's, standing for all its lanes); every
+            event appears exactly once. Wave w's events are
+            ``lane_event[winstr_event_start[wave_winstr_start[w]]:...]``, a
+            permutation of its lanes' event range.
         loop_iterations: (n_waves,) int64, loop bodies each wave ran (an iteration
             of any loop with at least one lane: a scalar branch back each).
     """
@@ -426,24 +608,49 @@ class ReplayResult:
     loop_iterations: np.ndarray
 
     @property
+    def n_trace_events(self) -> int:
+        """Events of the replayed trace."""
+        return len(self.lane_event)
+
+    @property
     def n_winstr(self) -> int:
         """Wave instructions issued (K)."""
         return len(self.winstr_pc)
 
     @property
     def n_events(self) -> int:
-        """Lane-events replayed (E)."""
-        return len(self.lane_event)
+        """Active lanes summed over the wave instructions (the trace's events unless some are uniform)."""
+        return int(self.winstr_active.sum(dtype=np.int64))
 
     def winstr_of_position(self) -> np.ndarray:
         """(E,) int64: the wave instruction of each ``lane_event`` position."""
-        return np.repeat(np.arange(self.n_winstr, dtype=np.int64), self.winstr_active.astype(np.int64))
+        return np.repeat(np.arange(self.n_winstr, dtype=np.int64), np.diff(self.winstr_event_start))
 
     def simd_efficiency(self) -> float:
         """Active lanes summed over issued wave instructions / (wave_size x issued); NaN if none issued."""
         if self.n_winstr == 0:
             return float("nan")
         return self.n_events / (self.wave_size * self.n_winstr)
+
+    def vector_simd_efficiency(self, program: Program) -> float:
+        """SIMD efficiency of the vector instructions only; NaN if none issued.
+
+        :meth:`simd_efficiency` counts every wave instruction, and a uniform one with
+        all of EXEC active. Wave-uniform scalar work (a uniform instruction that is a
+        SCALAR load, a barrier or a marker: ``s_load``, ``s_barrier``, a loop head)
+        runs on the scalar unit, not on the SIMD's lanes; this leaves it out, so that
+        cooperative kernels compare with single-ray ones on their vector work.
+        """
+        uniform = np.zeros(MAX_PCS, bool)
+        scalar_unit = np.zeros(MAX_PCS, bool)
+        for ins in program.instrs:
+            uniform[ins.pc] = ins.uniform
+            scalar_unit[ins.pc] = ins.uniform and (ins.space.name == "SCALAR" or ins.kind.name in ("BARRIER", "MARKER"))
+        keep = ~scalar_unit[self.winstr_pc]
+        n = int(np.count_nonzero(keep))
+        if n == 0:
+            return float("nan")
+        return float(self.winstr_active[keep].sum(dtype=np.int64)) / (self.wave_size * n)
 
     def instructions_by_pc(self) -> dict[int, int]:
         """Wave instructions issued per pc (pcs that issued none are left out)."""
@@ -472,7 +679,8 @@ class ReplayResult:
         instr = np.zeros(256, np.int64)
         if self.n_winstr:
             wp.launch(_depth_kernel, dim=1, device="cpu", inputs=[
-                _wp(self.winstr_event_start, wp.int64), _wp(self.lane_event, wp.int64), _wp(events.depth, wp.uint8),
+                _wp(self.winstr_event_start, wp.int64), _wp(self.winstr_active, wp.uint8),
+                _wp(self.lane_event, wp.int64), _wp(events.depth, wp.uint8),
                 _wp(lane_events, wp.int64), _wp(instr, wp.int64)])
         return lane_events, instr
 
@@ -497,9 +705,9 @@ class ReplayResult:
         return {int(d): float(lanes[d] / (self.wave_size * instr[d])) for d in np.flatnonzero(instr)}
 
     def _check_events(self, events: Events) -> None:
-        if len(events) != self.n_events or events.n_lanes != self.n_lanes:
+        if len(events) != self.n_trace_events or events.n_lanes != self.n_lanes:
             raise ValueError(f"these events ({len(events)} events, {events.n_lanes} lanes) are not the ones "
-                             f"replayed ({self.n_events} events, {self.n_lanes} lanes)")
+                             f"replayed ({self.n_trace_events} events, {self.n_lanes} lanes)")
 
     @staticmethod
     def concatenate(parts: list["ReplayResult"]) -> "ReplayResult":
@@ -524,7 +732,8 @@ class ReplayResult:
                                  f"({p.n_lanes} lanes); only the last part may")
         wave_base = np.cumsum([0] + [p.n_waves for p in parts])
         k_base = np.cumsum([0] + [p.n_winstr for p in parts])
-        e_base = np.cumsum([0] + [p.n_events for p in parts])
+        e_base = np.cumsum([0] + [p.n_trace_events for p in parts])
+
         return ReplayResult(
             n_waves=int(wave_base[-1]), wave_size=ws, n_lanes=sum(p.n_lanes for p in parts),
             winstr_wave=np.concatenate([p.winstr_wave + np.int32(b) for p, b in zip(parts, wave_base)]),
@@ -606,7 +815,7 @@ def _replay(program: Program, events: Events, wave_size: int, first_lane: int, f
     err = np.zeros(6, np.int64)
     wp.launch(_replay_kernel, dim=1, device="cpu", inputs=[
         _wp(bc.code, wp.int32).reshape(bc.code.shape), _wp(bc.mask, wp.uint64),
-        _wp(events.pc, wp.uint16), _wp(off, wp.int64), n_lanes, wave_size,
+        _wp(events.pc, wp.uint16), _wp(events.addr, wp.uint64), _wp(off, wp.int64), n_lanes, wave_size,
         _wp(out_wave, wp.int32), _wp(out_pc, wp.uint16), _wp(out_mask, wp.uint64), _wp(out_active, wp.uint8),
         _wp(evstart, wp.int64), _wp(lane_event, wp.int64), _wp(wave_winstr_start, wp.int64),
         _wp(wave_loops, wp.int64), _wp(err, wp.int64)])

@@ -9,6 +9,12 @@ from __future__ import annotations
 import numpy as np
 
 
+#: Readable axis labels of the headline metrics (keys of ``Run.row()``).
+METRIC_LABELS = {"mrays_per_s": "Mrays/s", "simd_efficiency": "SIMD efficiency", "lines_per_request":
+                 "cache lines per memory instruction", "l1_hit_rate": "L1 hit rate", "l2_hit_rate": "L2 hit rate",
+                 "bank_conflict_rate": "LDS bank-conflict cycles per LDS cycle", "waves_per_cu": "waves per CU"}
+
+
 def _axes(ax):
     if ax is not None:
         return ax
@@ -46,8 +52,8 @@ def metric_by_variant(comparison, metric: str = "mrays_per_s", ax=None):
         vals = [next((r[metric] for r in rows if r["rays"] == k and r["variant"] == v), np.nan) for k in kinds]
         ax.bar(x + i * width, vals, width, label=v)
     ax.set_xticks(x + width * (len(variants) - 1) / 2, kinds)
-    ax.set_ylabel(metric.replace("_", " "))
-    ax.set_title(f"{comparison.scene} on {comparison.gpu.name}")
+    ax.set_ylabel(METRIC_LABELS.get(metric, metric.replace("_", " ")))
+    ax.set_title(f"{comparison.scene} on {comparison.gpu.name}: {METRIC_LABELS.get(metric, metric)}")
     ax.legend()
     return ax
 
@@ -57,7 +63,7 @@ def metric_by_variant(comparison, metric: str = "mrays_per_s", ax=None):
 #: Per-pixel metric -> its colour-bar label. Per-ray counts come from the traversal; per-wave
 #: numbers from the simulation's ``per_wave`` statistics, given to every ray of the wave.
 PIXEL_METRICS = {
-    "nodes": "inner nodes fetched",
+    "nodes": "nodes fetched",
     "tris": "triangles tested",
     "simd_efficiency": "SIMD efficiency of the wave that traced the pixel",
     "l1_misses": "L1 misses of the pixel's wave, per ray of the wave",
@@ -198,7 +204,8 @@ def save_pixel_picture(path, scene, variants, *, kind: str = "primary", metric: 
         raise ValueError(f"unknown per-pixel metric {metric!r}; choose from {', '.join(PIXEL_METRICS)}")
     sc = load_scene(scene) if isinstance(scene, str) else scene
     w, h = resolution
-    cmp = compare(sc, variants=list(variants), kinds=(kind,), resolution=(w, h), order=order, seed=seed,
+    variants = [variants] if isinstance(variants, str) else list(variants)
+    cmp = compare(sc, variants=variants, kinds=(kind,), resolution=(w, h), order=order, seed=seed,
                   ao_samples=ao_samples, **compare_kwargs)
     # the same deterministic rays compare traced, for their pixels
     rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=reference_for(sc))
@@ -210,3 +217,54 @@ def save_pixel_picture(path, scene, variants, *, kind: str = "primary", metric: 
     with atomic_write(path, "wb") as f:
         f.write(buf.getvalue())
     return Path(path)
+
+
+def plot_leaf_thinning(comparison, kind: str = "bounce1", axes=None):
+    """Leaf thinning of every variant on one ray type: why ray streaming loses or wins.
+
+    Left: SIMD efficiency per BVH depth (active lanes of the wave instructions working
+    at each depth) for every variant. Right: the mean ray-list length per node visit
+    against depth for the variants that keep ray lists (``TraversalResult.stats
+    ["ray_list_length_by_depth"]``, the cooperative ones); a list shorter than the
+    workgroup leaves lanes idle.
+
+    Args:
+        comparison: a :class:`simt_raycast.experiment.Comparison` holding runs of ``kind``.
+        kind: the ray type to draw.
+        axes: two Axes to draw on, or None for a new figure.
+
+    Returns:
+        The two Axes.
+
+    Raises:
+        ValueError: the comparison has no run of ``kind``.
+    """
+    runs = [r for r in comparison.runs if r.kind == kind]
+    if not runs:
+        raise ValueError(f"the comparison has no {kind!r} runs (has {sorted({r.kind for r in comparison.runs})})")
+    if axes is None:
+        import matplotlib.pyplot as plt
+
+        axes = plt.figure(figsize=(12, 4)).subplots(1, 2)
+    left, right = axes
+    for r in runs:
+        by_depth = r.sim.simd_efficiency_by_depth()
+        d = np.array(sorted(by_depth))
+        left.plot(d, [by_depth[k] for k in d], marker="o", ms=2, label=r.variant)
+        lengths = r.stats.get("ray_list_length_by_depth")
+        if lengths:
+            dl = np.array(sorted(int(k) for k in lengths))
+            right.plot(dl, [lengths[k] if k in lengths else lengths[str(k)] for k in dl], marker="o", ms=2,
+                       label=r.variant)
+    left.set_xlabel("BVH depth")
+    left.set_ylabel("SIMD efficiency")
+    left.set_ylim(0, 1)
+    left.set_title(f"{comparison.scene} {kind}: active lanes by depth")
+    left.legend(fontsize=7)
+    right.set_xlabel("BVH depth")
+    right.set_ylabel("rays in the node's list (mean)")
+    right.set_yscale("log")
+    right.set_title(f"{comparison.scene} {kind}: ray-list length by depth")
+    if right.lines:
+        right.legend(fontsize=7)
+    return left, right

@@ -550,7 +550,7 @@ def _run_stackless(v: Variant, accel: Accel, rays: RaySet, *, traced, keep_event
 
 #: Keys of ``TraversalResult.stats`` that describe the run's configuration: equal in every
 #: slice of a run, so :func:`merge_stats` keeps them instead of adding them.
-STAT_CONSTANTS = frozenset({"treelet_nodes", "treelets", "node_bytes"})
+STAT_CONSTANTS = frozenset({"treelet_nodes", "treelets", "node_bytes", "plan"})
 
 
 def _treelet_stats(outs: dict, treelet_nodes: int, n_treelets: int) -> dict:
@@ -577,8 +577,9 @@ def merge_stats(a: dict, b: dict) -> dict:
     """The counts of two consecutive slices of a run joined; :func:`finish_stats` derives the ratios.
 
     Integers and lists of integers (histograms, e.g. ray-list length by depth)
-    add, element-wise for lists; keys of :data:`STAT_CONSTANTS` are kept; floats
-    are derived quantities, dropped here and recomputed by :func:`finish_stats`.
+    add, element-wise for lists; keys starting ``max_`` take the larger; keys of
+    :data:`STAT_CONSTANTS` are kept; floats are derived quantities, dropped here
+    and recomputed by :func:`finish_stats`.
     """
     out = {k: v for k, v in a.items() if not isinstance(v, float)}
     for k, v in b.items():
@@ -589,7 +590,7 @@ def merge_stats(a: dict, b: dict) -> dict:
         elif isinstance(v, dict) and isinstance(out[k], dict):
             out[k] = merge_stats(out[k], v)
         elif isinstance(v, int) and isinstance(out[k], int) and not isinstance(v, bool):
-            out[k] = out[k] + v
+            out[k] = max(out[k], v) if k.startswith("max_") else out[k] + v
         elif isinstance(v, list) and isinstance(out[k], list):
             m = max(len(v), len(out[k]))
             out[k] = [(out[k][i] if i < len(out[k]) else 0) + (v[i] if i < len(v) else 0) for i in range(m)]
@@ -602,6 +603,10 @@ def finish_stats(stats: dict) -> dict:
     n = max(int(stats.get("rays", 0)), 1)
     if "treelets_entered" in stats:
         out["treelets_entered_per_ray"] = stats["treelets_entered"] / n
+    if "ray_list_entries_by_depth" in stats:
+        visits = stats["node_visits_by_depth"]
+        out["ray_list_length_by_depth"] = {k: e / visits[k] for k, e in stats["ray_list_entries_by_depth"].items()
+                                           if visits.get(k)}
     if "stack_lds_nodes_fetched" in stats:
         nodes, ref, nb = stats["nodes_fetched"], stats["stack_lds_nodes_fetched"], stats["node_bytes"]
         out.update(nodes_per_ray=nodes / n, node_bytes_per_ray=nodes * nb / n, tris_per_ray=stats["tris_tested"] / n,
@@ -828,3 +833,4 @@ def _finish(result: _EventStore, side, placed: dict, n: int, lane0: int = 0) -> 
         np.subtract(result.lane[:total], np.uint32(lane0), out=result.lane[:total])
     return Events(lane=result.lane[:total], pc=result.pc[:total], addr=result.addr[:total],
                   depth=result.depth[:total], n_lanes=n)
+from . import cooperative  # noqa: E402,F401  (registers the cooperative variants after the single-ray ones)

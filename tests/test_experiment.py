@@ -67,7 +67,12 @@ from simt_raycast.experiment import compare
 w, h = int(sys.argv[1]), int(sys.argv[2])
 compare("bumpy", variants=["stack-lds"], kinds=("primary", "bounce1"), resolution=(w, h), chunk_lanes=16384,
         keep_per_ray=False)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+# VmHWM is this program's own peak; ru_maxrss can carry the parent's across a vfork + exec
+try:
+    hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
+    print(int(hwm.split()[1]) * 1024)
+except OSError:
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
 """
 
 
@@ -82,6 +87,7 @@ def test_peak_memory_is_bounded_by_the_slice_not_the_rays():
     # 4x the rays, both many slices: a run holding its whole trace grew by about
     # 1,000 B a ray here (measured: 268 -> 416 MiB); a streamed one grows by its
     # per-ray state and generation temporaries only (226 -> 256 MiB, ~200 B a ray)
+    _peak(64, 64)  # a warm-up that fills Warp's kernel cache: compiling in a measured run would add to its peak
     small, large = _peak(256, 192), _peak(512, 384)
     extra_rays = 512 * 384 - 256 * 192
     assert large - small < 400 * extra_rays, (small >> 20, large >> 20)
