@@ -34,7 +34,7 @@ from .eventsim import (C_DRAM_READ_LINES, C_DRAM_WRITE_LINES, C_L1_EVICT, C_L1_F
                        C_SC_READ_MISSES, C_SC_READS, C_SC_WRITE_MISSES, C_SC_WRITES, EventSimulator)
 from .memory import CuTotals, MemorySystem, MemoryTotals
 from .program import MAX_PCS, Program, Space
-from .replay import replay
+from .replay import DEFAULT_WAVE_SIZE, replay
 from .timing import Calibration, EventTiming, TimingEstimate, estimate, event_timing, load_calibration
 from .trace import Events, Trace
 
@@ -207,6 +207,10 @@ class Simulator:
             raise ValueError(f"unknown timing model {timing!r}; choose from {', '.join(TIMING_MODELS)}")
         if gpu.wave_size > 64:
             raise ValueError(f"wave size {gpu.wave_size} exceeds the replay's 64-lane masks")
+        if gpu.wave_size != DEFAULT_WAVE_SIZE and any(i.uniform for i in program.instrs):
+            raise ValueError(f"{program.name} records its wave-uniform work once per {DEFAULT_WAVE_SIZE}-lane wave, "
+                             f"so its trace replays only with {DEFAULT_WAVE_SIZE}-lane waves, not the "
+                             f"{gpu.wave_size} of {gpu.name}")
         if program.sgprs_per_wave > gpu.pipeline.sgprs_per_simd:
             raise ValueError(f"{program.name} uses {program.sgprs_per_wave} SGPRs, more than a SIMD of {gpu.name} "
                              f"has ({gpu.pipeline.sgprs_per_simd})")

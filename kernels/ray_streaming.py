@@ -197,7 +197,7 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
     body = Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
                *bar_(BAR_INIT), WaveLoop(Seq(*visit)))
     lds_per_wave = -(-lds_bytes // waves_per_workgroup)
-    return Program(name, instrs, body, vgprs_per_lane=res.vgprs_per_lane, lds_bytes_per_wave=lds_per_wave,
+    return Program(name, instrs, body, vgprs_per_lane=res.vgprs_per_lane, sgprs_per_wave=res.sgprs_per_wave, lds_bytes_per_wave=lds_per_wave,
                    waves_per_workgroup=waves_per_workgroup)
 
 

@@ -155,7 +155,7 @@ def program(placement: str, stack_entries: int, name: str | None = None, *, entr
         traversal = Loop(Seq(Op(TREELET), If(Seq(Op(TREELET_ENTER), resume, Loop(node_body)))))
     body = Seq(Op(LOAD_RAY), traversal, Op(STORE_HIT))
     lds = stack_entries * entry_bytes * 64 if placement == "lds" else 0
-    return Program(name, tuple(instrs), body, vgprs_per_lane=res.vgprs_per_lane,
+    return Program(name, tuple(instrs), body, vgprs_per_lane=res.vgprs_per_lane, sgprs_per_wave=res.sgprs_per_wave,
                    lds_bytes_per_wave=lds, waves_per_workgroup=1)
 
 

@@ -78,7 +78,7 @@ def program(name: str | None = None, *, treelets: bool = False) -> Program:
         walk = Loop(Seq(Op(TREELET), If(Seq(Op(TREELET_ENTER), walk))))
     return Program(name, tuple(instrs),
                    Seq(Op(LOAD_RAY), walk, Op(STORE_HIT)),
-                   vgprs_per_lane=res.vgprs_per_lane,
+                   vgprs_per_lane=res.vgprs_per_lane, sgprs_per_wave=res.sgprs_per_wave,
                    lds_bytes_per_wave=0, waves_per_workgroup=1)
 
 

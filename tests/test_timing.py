@@ -380,3 +380,17 @@ def test_l2_byte_masks_accumulate_over_partial_writes():
             tiny())
     assert r.memory.l2_write_allocations == 1 and r.memory.l2_partial_fills == 0
     assert r.memory.dram_read_bytes == 0 and r.memory.l2.read_misses == 0
+
+
+def test_a_trace_with_wave_uniform_work_needs_its_wave_size():
+    import dataclasses
+
+    from cachemodel.hardware import FURY_X
+    from cachemodel.program import Instr, Kind, Op, Program, Seq, Space, WaveLoop
+    from cachemodel.simulate import Simulator
+
+    prog = Program("uniform-fetch", (Instr(0, "FETCH", Kind.LOAD, Space.SCALAR, 64, uniform=True),),
+                   Seq(WaveLoop(Op(0))))
+    Simulator(prog, FURY_X)  # 64-lane waves: fine
+    with pytest.raises(ValueError, match="replays only with 64-lane waves, not the 32"):
+        Simulator(prog, dataclasses.replace(FURY_X, wave_size=32, valu_cycles=2))
