@@ -65,7 +65,7 @@ import warp as wp
 from cachemodel.program import Instr, Kind, Loop, If, Op, Program, Seq, Space
 
 from . import resources
-from .emitter import TraceBuffers, emit
+from .emitter import TraceBuffers, emit_fast
 from .intersect import precompute, ray_box, ray_triangle_at
 
 # Bytes of the records the kernel reads and writes in the simulated address space.
@@ -243,7 +243,7 @@ def _make_kernel(traced: bool, treelets: bool):
         tmin = rays.tmin[tid]
         best_t = rays.tmax[tid]
         if wp.static(traced):
-            emit(tb, lane, LOAD_RAY, ap.ray_base + wp.uint64(lane) * wp.uint64(RAY_BYTES), 0)
+            emit_fast(tb, lane, LOAD_RAY, ap.ray_base + wp.uint64(lane) * wp.uint64(RAY_BYTES), 0)
         pre = precompute(org, dirn)
         best = int(-1)
         status = int(STATUS_OK)
@@ -269,14 +269,14 @@ def _make_kernel(traced: bool, treelets: bool):
                 if not have and n_def == 0:
                     break
                 if wp.static(traced):
-                    emit(tb, lane, TREELET, ap.treelet_base + wp.uint64(k * TREELET_ENTRY_BYTES), 0)
+                    emit_fast(tb, lane, TREELET, ap.treelet_base + wp.uint64(k * TREELET_ENTRY_BYTES), 0)
                 tl_end = ap.treelet_end[k]
                 k += 1
                 if not have and min_def >= tl_end:
                     continue  # parked until the wave reaches the treelet of its next node
                 n_entered += 1
                 if wp.static(traced):
-                    emit(tb, lane, TREELET_ENTER, wp.uint64(0), 0)
+                    emit_fast(tb, lane, TREELET_ENTER, wp.uint64(0), 0)
                 # take up the deferred entries of this treelet, keep the others packed
                 kept = int(0)
                 min_def = int(_NO_REF)
@@ -286,11 +286,11 @@ def _make_kernel(traced: bool, treelets: bool):
                     d_e = int(0)
                     if wp.static(traced):
                         d_e = bvh.depth[e]
-                        emit(tb, lane, RESUME_LOAD, stack_addr(ap, lane, slot), d_e)
+                        emit_fast(tb, lane, RESUME_LOAD, stack_addr(ap, lane, slot), d_e)
                     if e < tl_end:
                         if have:
                             if wp.static(traced):
-                                emit(tb, lane, RESUME_PUSH, stack_addr(ap, lane, sp), d_e)
+                                emit_fast(tb, lane, RESUME_PUSH, stack_addr(ap, lane, sp), d_e)
                             stack[sp] = e
                             sp += 1
                             max_sp = wp.max(max_sp, sp + n_def)
@@ -301,7 +301,7 @@ def _make_kernel(traced: bool, treelets: bool):
                     else:
                         if kept != i:
                             if wp.static(traced):
-                                emit(tb, lane, DEFER_KEEP, stack_addr(ap, lane, cap - 1 - kept), d_e)
+                                emit_fast(tb, lane, DEFER_KEEP, stack_addr(ap, lane, cap - 1 - kept), d_e)
                             stack[cap - 1 - kept] = e
                         kept += 1
                         min_def = wp.min(min_def, e)
@@ -309,7 +309,7 @@ def _make_kernel(traced: bool, treelets: bool):
             while True:
                 n_nodes += 1
                 if wp.static(traced):
-                    emit(tb, lane, FETCH_NODE, ap.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                    emit_fast(tb, lane, FETCH_NODE, ap.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
                 nd = bvh.nodes[node]
                 r0 = nd.link[0]
                 r1 = nd.link[1]
@@ -328,7 +328,7 @@ def _make_kernel(traced: bool, treelets: bool):
                         ti = wp.where(kk < n0, f0 + kk, f1 + kk)
                         n_tris += 1
                         if wp.static(traced):
-                            emit(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
+                            emit_fast(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
                         t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best_t)
                         if t >= 0.0:
                             best_t = t
@@ -351,7 +351,7 @@ def _make_kernel(traced: bool, treelets: bool):
                             finished = True
                             break
                         if wp.static(traced):
-                            emit(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
+                            emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
                         stack[cap - 1 - n_def] = r0
                         n_def += 1
                         min_def = wp.min(min_def, r0)
@@ -363,7 +363,7 @@ def _make_kernel(traced: bool, treelets: bool):
                             finished = True
                             break
                         if wp.static(traced):
-                            emit(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
+                            emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
                         stack[cap - 1 - n_def] = r1
                         n_def += 1
                         min_def = wp.min(min_def, r1)
@@ -376,7 +376,7 @@ def _make_kernel(traced: bool, treelets: bool):
                         break
                     swap = t1 < t0
                     if wp.static(traced):
-                        emit(tb, lane, PUSH, stack_addr(ap, lane, sp), depth + 1)
+                        emit_fast(tb, lane, PUSH, stack_addr(ap, lane, sp), depth + 1)
                     stack[sp] = wp.where(swap, r0, r1)
                     sp += 1
                     max_sp = wp.max(max_sp, sp + n_def)
@@ -392,14 +392,14 @@ def _make_kernel(traced: bool, treelets: bool):
                     node = stack[sp]
                     if wp.static(traced):
                         depth = bvh.depth[node]
-                        emit(tb, lane, POP, stack_addr(ap, lane, sp), depth)
+                        emit_fast(tb, lane, POP, stack_addr(ap, lane, sp), depth)
             if wp.static(not treelets):
                 break
             if finished:
                 break
             have = False
         if wp.static(traced):
-            emit(tb, lane, STORE_HIT, ap.hit_base + wp.uint64(lane) * wp.uint64(HIT_BYTES), 0)
+            emit_fast(tb, lane, STORE_HIT, ap.hit_base + wp.uint64(lane) * wp.uint64(HIT_BYTES), 0)
         if status != STATUS_OK or best < 0:
             out.tri[tid] = -1
             out.t[tid] = wp.inf

@@ -41,7 +41,7 @@ import warp as wp
 from cachemodel.program import Instr, Kind, If, Loop, Op, Program, Seq, Space
 
 from . import resources
-from .emitter import TraceBuffers, emit
+from .emitter import TraceBuffers, emit_fast
 from .intersect import precompute, ray_box, ray_triangle_at
 from .stack_traversal import (HIT_BYTES, RAY_BYTES, STATUS_OK, TRI_BYTES, LaneOut, Rays)
 
@@ -123,7 +123,7 @@ def _make_kernel(traced: bool, treelets: bool):
         tmin = rays.tmin[tid]
         best_t = rays.tmax[tid]
         if wp.static(traced):
-            emit(tb, lane, LOAD_RAY, ap.ray_base + wp.uint64(lane) * wp.uint64(RAY_BYTES), 0)
+            emit_fast(tb, lane, LOAD_RAY, ap.ray_base + wp.uint64(lane) * wp.uint64(RAY_BYTES), 0)
         pre = precompute(org, dirn)
         best = int(-1)
         n_nodes = int(0)
@@ -133,37 +133,42 @@ def _make_kernel(traced: bool, treelets: bool):
         node = int(0)
         k = int(0)
         end = m
+        # BVH depth of ``node`` for the trace: a first child lies one level below its parent;
+        # only a skip link needs the depth table (the traced kernel only)
+        depth = int(0)
+        if wp.static(traced):
+            depth = sk.depth[0]
         while True:
             if wp.static(treelets):
                 if node >= m:
                     break
                 if wp.static(traced):
-                    emit(tb, lane, TREELET, wp.uint64(0), 0)
+                    emit_fast(tb, lane, TREELET, wp.uint64(0), 0)
                 end = wp.min((k + 1) * ap.treelet_nodes, m)
                 k += 1
                 if node >= end:
                     continue  # parked until the wave reaches the treelet of its next record
                 n_entered += 1
                 if wp.static(traced):
-                    emit(tb, lane, TREELET_ENTER, wp.uint64(0), 0)
+                    emit_fast(tb, lane, TREELET_ENTER, wp.uint64(0), 0)
             while node < end:
                 n_nodes += 1
-                depth = int(0)
                 if wp.static(traced):
-                    depth = sk.depth[node]
-                    emit(tb, lane, FETCH_NODE, ap.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                    emit_fast(tb, lane, FETCH_NODE, ap.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
                 nd = sk.nodes[node]
                 nxt = nd.skip
+                down = False
                 if ray_box(pre, nd.lo, nd.hi, tmin, best_t) >= 0.0:
                     if nd.leaf < 0:
                         nxt = node + 1
+                        down = True
                     else:
                         first = nd.leaf >> LEAF_COUNT_BITS
                         cnt = nd.leaf & ((1 << LEAF_COUNT_BITS) - 1)
                         for ti in range(first, first + cnt):
                             n_tris += 1
                             if wp.static(traced):
-                                emit(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth)
+                                emit_fast(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth)
                             t = ray_triangle_at(pre, sk.tri_xyz, ti, tmin, best_t)
                             if t >= 0.0:
                                 best_t = t
@@ -172,11 +177,16 @@ def _make_kernel(traced: bool, treelets: bool):
                                     break
                         if any_hit != 0 and best >= 0:
                             nxt = m  # an any-hit ray leaves at its first hit
+                if wp.static(traced):
+                    if down:
+                        depth += 1
+                    elif nxt < m:
+                        depth = sk.depth[nxt]
                 node = nxt
             if wp.static(not treelets):
                 break
         if wp.static(traced):
-            emit(tb, lane, STORE_HIT, ap.hit_base + wp.uint64(lane) * wp.uint64(HIT_BYTES), 0)
+            emit_fast(tb, lane, STORE_HIT, ap.hit_base + wp.uint64(lane) * wp.uint64(HIT_BYTES), 0)
         if best < 0:
             out.tri[tid] = -1
             out.t[tid] = wp.inf
