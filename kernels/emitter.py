@@ -32,6 +32,7 @@ event store, see :func:`is_contiguous`):
   it should not evict the BVH from the caches the traversal reads it from.
 """
 
+import numpy as np
 import warp as wp
 
 
@@ -100,3 +101,104 @@ _EMIT_FAST = """
 def emit_fast(tb: TraceBuffers, lane: int, pc: int, addr: wp.uint64, depth: int):
     """:func:`emit` on contiguous buffers (see :func:`is_contiguous`), in a third of its instructions."""
     ...
+
+
+_CHECK_BLOCK = 1 << 16  # events each thread of the check kernel reads
+
+
+@wp.func_native("""
+    const uint32_t* p = lane.data;
+    int wrong = 0;
+    uint32_t prev = i0 > 0 ? p[i0 - 1] : lo;
+    for (int i = i0; i < i1; ++i) {
+        uint32_t x = p[i];
+        wrong += (x < prev) | (x >= hi);
+        prev = x;
+    }
+    return wrong;
+""")
+def _count_out_of_order(lane: wp.array(dtype=wp.uint32), i0: int, i1: int, lo: wp.uint32, hi: wp.uint32) -> int:
+    ...
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _check_lanes(lane: wp.array(dtype=wp.uint32), n: int, lo: wp.uint32, hi: wp.uint32,
+                 bad: wp.array(dtype=wp.int32)):
+    i0 = wp.tid() * _CHECK_BLOCK
+    wrong = _count_out_of_order(lane, i0, wp.min(i0 + _CHECK_BLOCK, n), lo, hi)
+    if wrong > 0:
+        wp.atomic_add(bad, 0, wrong)
+
+
+def lanes_in_order(lane: wp.array, n: int, lo: int, hi: int) -> bool:
+    """Whether the first ``n`` entries of ``lane`` are sorted and within ``lo <= lane < hi``.
+
+    The check of the trace contract's order (events sorted by lane) on what a
+    launch recorded, in native code: a few tenths of a nanosecond an event,
+    where the same check in numpy costs ten times as much (it is run on every
+    traced chunk).
+    """
+    if n <= 0:
+        return True
+    bad = wp.zeros(1, dtype=wp.int32, device=lane.device)
+    wp.launch(_check_lanes, dim=-(-n // _CHECK_BLOCK), inputs=[lane, int(n), wp.uint32(lo), wp.uint32(hi), bad],
+              device=lane.device)
+    return int(bad.numpy()[0]) == 0
+
+
+# Copies of event memory (the launcher assembling a trace from two threads' stores): every byte
+# is read once and written once, much later read again, so the stores bypass the caches
+# (non-temporal, 16 bytes at a time): about 1.6x numpy's copy on the 2-core VM (11.5 against
+# 7.1 GB/s, one thread, 160 MB).
+@wp.func_native("""
+    const unsigned char* s = src.data + so;
+    unsigned char* d = dst.data + dof;
+    long long k = 0;
+#if !defined(__CUDA_ARCH__) && !defined(__CUDACC_RTC__) && defined(__clang__)
+    while (k < n && (((unsigned long long)(d + k)) & 15)) { d[k] = s[k]; ++k; }
+    typedef long long v2 __attribute__((vector_size(16)));
+    for (; k + 64 <= n; k += 64) {
+        v2 a, b, c, e;
+        __builtin_memcpy(&a, s + k, 16);
+        __builtin_memcpy(&b, s + k + 16, 16);
+        __builtin_memcpy(&c, s + k + 32, 16);
+        __builtin_memcpy(&e, s + k + 48, 16);
+        __builtin_nontemporal_store(a, (v2*)(d + k));
+        __builtin_nontemporal_store(b, (v2*)(d + k + 16));
+        __builtin_nontemporal_store(c, (v2*)(d + k + 32));
+        __builtin_nontemporal_store(e, (v2*)(d + k + 48));
+    }
+#endif
+    for (; k < n; ++k) d[k] = s[k];
+""")
+def _copy_span(dst: wp.array(dtype=wp.uint8), dof: wp.int64, src: wp.array(dtype=wp.uint8), so: wp.int64,
+               n: wp.int64):
+    ...
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _copy_spans(dst: wp.array(dtype=wp.uint8), src: wp.array(dtype=wp.uint8), spans: wp.array(dtype=wp.int64, ndim=2)):
+    j = wp.tid()
+    _copy_span(dst, spans[j, 0], src, spans[j, 1], spans[j, 2])
+
+
+def copy_spans(dst, src, spans) -> None:
+    """Copy byte spans between two uint8 arrays: ``dst[d:d + n] = src[s:s + n]`` for each ``(d, s, n)``.
+
+    Args:
+        dst, src: 1-d uint8 numpy arrays on the host (or Warp arrays of ``uint8``).
+        spans: ``(d, s, n)`` triples, the spans disjoint in ``dst``.
+
+    Raises:
+        ValueError: a span lies outside either array.
+    """
+    spans = np.asarray(spans, dtype=np.int64).reshape(-1, 3)
+    if not len(spans):
+        return
+    d, s, n = spans[:, 0], spans[:, 1], spans[:, 2]
+    if (n < 0).any() or (d < 0).any() or (s < 0).any() or (d + n > len(dst)).any() or (s + n > len(src)).any():
+        raise ValueError("copy_spans: a span lies outside its array")
+    wd = dst if isinstance(dst, wp.array) else wp.array(dst, dtype=wp.uint8, copy=False, device="cpu")
+    ws = src if isinstance(src, wp.array) else wp.array(src, dtype=wp.uint8, copy=False, device="cpu")
+    wp.launch(_copy_spans, dim=len(spans), inputs=[wd, ws, wp.array(spans, dtype=wp.int64, device=wd.device)],
+              device=wd.device)

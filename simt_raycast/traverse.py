@@ -15,6 +15,7 @@ events overflow the room it has is rerun with more.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
@@ -319,7 +320,9 @@ class _EventStore:
         blk = _block(capacity * _EVENT_BYTES)
         capacity = blk.nbytes // _EVENT_BYTES
         self.capacity = capacity
+        self.block = blk
         # widest fields first so that every field is aligned to its size
+        self.field_offsets = {"addr": 0, "lane": 8 * capacity, "pc": 12 * capacity, "depth": 14 * capacity}
         self.addr = blk[:8 * capacity].view(np.uint64)
         self.lane = blk[8 * capacity:12 * capacity].view(np.uint32)
         self.pc = blk[12 * capacity:14 * capacity].view(np.uint16)
@@ -686,14 +689,20 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
         want = (hi - lo) * events_per_ray_hint
         while True:
             store.reserve(want)
-            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo,
-                                                   store.buffers(), lo_], device=dev)
+            tb = store.buffers()
+            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo, tb, lo_],
+                      device=dev)
             used = store.written()
             if store.used + used <= store.capacity:
                 break
             want = int(used * 1.25) + 1024  # the chunk did not fit: grow and rerun it
         n_events[ci] = used
         if keep:
+            # the trace contract's order, checked here on each chunk (in native code, on both
+            # threads) so that the result can skip the slower whole-trace check of Events
+            if not emitter.lanes_in_order(tb.lane, used, lane0 + lo, lane0 + hi):
+                raise RuntimeError(f"the traced kernel recorded the events of lanes {lane0 + lo}..{lane0 + hi - 1} "
+                                   "out of lane order (does this Warp run a CPU launch's threads concurrently?)")
             if slot == 1:
                 placed[ci] = (store.used, used)
             store.used += used
@@ -772,22 +781,55 @@ def _finish(result: _EventStore, side, placed: dict, n: int, lane0: int = 0) -> 
         off, cnt = placed[ci]
         jobs.append((pos, off, cnt))
         pos += cnt
-    # one thread per half of the bytes (numpy copies release the GIL)
-    fields = ("addr", "lane", "pc", "depth")
-
-    def copy(names):
+    # Byte spans of each field, copied with non-temporal stores (kernels.emitter.copy_spans):
+    # one thread the addresses (8 of the 15 bytes), the other the rest (a launch releases the GIL).
+    def spans(names):
+        out = []
         for name in names:
-            dst, src = getattr(result, name), getattr(side, name)
-            for p, off, cnt in jobs:
-                dst[p:p + cnt] = src[off:off + cnt]
+            size = EVENT_FIELDS[name]().itemsize
+            d0, s0 = result.field_offsets[name], side.field_offsets[name]
+            out += [(d0 + p * size, s0 + off * size, cnt * size) for p, off, cnt in jobs]
+        return out
 
     if jobs:
-        helper = threading.Thread(target=copy, args=(fields[:1],))
+        errors = []
+
+        def copy_addr():
+            try:
+                emitter.copy_spans(result.block, side.block, spans(("addr",)))
+            except BaseException as exc:  # re-raised in the calling thread below
+                errors.append(exc)
+
+        helper = threading.Thread(target=copy_addr)
         helper.start()
-        copy(fields[1:])
+        emitter.copy_spans(result.block, side.block, spans(("lane", "pc", "depth")))
         helper.join()
+        if errors:
+            raise errors[0]
     result.used = total
     if lane0:
         np.subtract(result.lane[:total], np.uint32(lane0), out=result.lane[:total])
-    return Events(lane=result.lane[:total], pc=result.pc[:total], addr=result.addr[:total],
-                  depth=result.depth[:total], n_lanes=n)
+    return _checked_events(lane=result.lane[:total], pc=result.pc[:total], addr=result.addr[:total],
+                           depth=result.depth[:total], n_lanes=n)
+
+
+def _checked_events(**values) -> Events:
+    """:class:`Events` of arrays the launcher has already checked, without repeating the checks.
+
+    Events' own checks read the whole trace on one core (the order check alone
+    costs about as much as recording the events); every chunk's lanes were
+    checked as it was recorded (see :func:`_launch_chunks`) and the dtypes and
+    lengths are the event store's.
+    """
+    ev = object.__new__(Events)
+    for f in dataclasses.fields(Events):
+        if f.name in values:
+            value = values[f.name]
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
+        else:
+            raise TypeError(f"Events field {f.name} has no value")
+        object.__setattr__(ev, f.name, value)
+    return ev
