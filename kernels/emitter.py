@@ -20,11 +20,11 @@ event store, see :func:`is_contiguous`):
 * :func:`emit`, in Warp's kernel language: each of its four stores goes through
   Warp's general array indexing (an index times the array's stride, and the
   wrap of a negative index), and the four arrays' pointers, strides and shapes
-  are live across the whole traversal loop, so in the generated C++ an event
-  costs about 40 x86 instructions, a third of them reloads of spilled
-  registers.
+  are live across the whole traversal loop, so in the generated C++ (clang -O3)
+  an event of the stackless kernel's node loop costs about 45 x86
+  instructions, a third of them reloads of spilled registers.
 * :func:`emit_fast`, the same steps as a native snippet on the arrays' data
-  pointers: about 12 instructions an event. The traversal kernels record
+  pointers: about 20 instructions an event there. The traversal kernels record
   through it; their traced / plain speed ratio depends mostly on it, since a
   stackless node visit costs only some 25 instructions of work. On the CPU the
   two wide fields (``addr``, ``lane``, 12 of the 15 bytes) are written with
