@@ -3,7 +3,7 @@
 Usage::
 
     python bench/bench_traversal.py [--resolution 1024x768] [--scene sponza] [--repeats 3]
-                                    [--variants stack-lds,stackless,...]
+                                    [--variants stack-lds,stackless,...] [--threads 2] [--kinds primary,bounce1]
 
 For primary and bounce1 rays of the scene's camera and every single-ray
 variant (default: all six, side by side), prints a markdown table: rays,
@@ -11,7 +11,8 @@ variant, Warp uninstrumented Mrays/s (two launching threads), Warp
 instrumented Mrays/s and events/s (the events kept, as a caller gets them),
 embreex Mrays/s (its own thread pool over all cores) and the two ratios the
 traversal aims for: uninstrumented >= 0.6 x Embree and instrumented >= 0.7 x
-uninstrumented.
+uninstrumented. ``--threads 1`` measures Warp on one launching thread (less
+disturbed by other processes on a shared machine; embreex keeps its pool).
 Each figure is the best of ``--repeats`` runs, since other processes may
 share the cores. Targets are reported, not asserted: the script exits 0.
 
@@ -68,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolution", type=_resolution, default=(1024, 768), help="image size WxH")
     ap.add_argument("--scene", default="sponza", help="catalogued scene name")
     ap.add_argument("--repeats", type=int, default=3, help="runs per figure; the fastest is reported")
+    ap.add_argument("--threads", type=int, choices=(1, 2), default=2, help="Warp launching threads")
+    ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated ray kinds")
     ap.add_argument("--variants", default="single-ray",
                     help="comma-separated traversal variants, or 'single-ray' for every single-ray variant")
     args = ap.parse_args(argv)
@@ -98,8 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{scene.name}: {scene.triangles.shape[0]:,} triangles, BVH built in {time.perf_counter() - t0:.2f} s")
     w, h = args.resolution
 
+    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
     rows = []
-    for kind in KINDS:
+    for kind in kinds:
         rays = make_rays(scene, kind, w, h, reference=embree)
         n = len(rays)
         t_embree = _best(lambda: embree.intersect(rays), args.repeats)
@@ -107,13 +111,15 @@ def main(argv: list[str] | None = None) -> int:
         for variant in variants:
             t0 = time.perf_counter()
             # (no stats-only side runs: stack_comparison=False)
-            first = run(variant, accel, rays, allow_overflow=True, stack_comparison=False)  # compiles or loads kernels
+            first = run(variant, accel, rays, allow_overflow=True, stack_comparison=False,
+                        threads=args.threads)  # compiles or loads kernels
             cold = time.perf_counter() - t0
             n_events = first.n_events
             del first
-            t_plain = _best(lambda: run(variant, accel, rays, traced=False, allow_overflow=True), args.repeats)
-            t_traced = _best(lambda: run(variant, accel, rays, allow_overflow=True, stack_comparison=False),
-                             args.repeats)
+            t_plain = _best(lambda: run(variant, accel, rays, traced=False, allow_overflow=True,
+                                        threads=args.threads), args.repeats)
+            t_traced = _best(lambda: run(variant, accel, rays, allow_overflow=True, stack_comparison=False,
+                                         threads=args.threads), args.repeats)
             release_buffers()  # the next variant's events may need blocks of another size
             plain, traced = n / t_plain / 1e6, n / t_traced / 1e6
             rows.append((kind, variant, n, plain, traced, n_events / n, n_events / t_traced / 1e6, emb, plain / emb,
@@ -122,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"load), {n_events / n:.1f} events per ray", flush=True)
 
     print()
-    print(f"| rays ({w}x{h}) | variant | n | Warp plain Mrays/s | Warp traced Mrays/s | events/ray | events M/s "
+    threads = f"{args.threads} Warp thread{'s' if args.threads > 1 else ''}"
+    print(f"| rays ({w}x{h}, {threads}) | variant | n | Warp plain Mrays/s | Warp traced Mrays/s | events/ray | events M/s "
           f"| embreex Mrays/s | plain / embree (>= {TARGET_PLAIN_VS_EMBREE}) "
           f"| traced / plain (>= {TARGET_TRACED_VS_PLAIN}) |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")

@@ -26,7 +26,7 @@ event store, see :func:`is_contiguous`):
 * :func:`emit_fast`, the same steps as a native snippet on the arrays' data
   pointers: about 20 instructions an event there. The traversal kernels record
   through it; their traced / plain speed ratio depends mostly on it, since a
-  stackless node visit costs only some 25 instructions of work. On the CPU the
+  stackless node visit costs only some 40 instructions of work. On the CPU the
   two wide fields (``addr``, ``lane``, 12 of the 15 bytes) are written with
   non-temporal stores: the trace is written once and read back much later, so
   it should not evict the BVH from the caches the traversal reads it from.
