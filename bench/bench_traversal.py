@@ -14,7 +14,8 @@ traversal aims for: uninstrumented >= 0.6 x Embree and instrumented >= 0.7 x
 uninstrumented. ``--threads 1`` measures Warp on one launching thread (less
 disturbed by other processes on a shared machine; embreex keeps its pool).
 Each figure is the best of ``--repeats`` runs, since other processes may
-share the cores. Targets are reported, not asserted: the script exits 0.
+share the cores; plain and traced runs alternate, so that both see the same
+load. Targets are reported, not asserted: the script exits 0.
 
 The first traced run of a process also pays for first writes to fresh event
 memory, which later runs reuse; it is reported on its own line. The scene
@@ -54,6 +55,15 @@ def _best(fn, repeats: int) -> float:
         best = min(best, time.perf_counter() - t0)
         del out  # lets the next traced run reuse this run's event memory
     return best
+
+
+def _best_pair(fa, fb, repeats: int) -> tuple[float, float]:
+    """Fastest of ``repeats`` calls of ``fa`` and of ``fb``, alternated so that both see the same load."""
+    ta = tb = float("inf")
+    for _ in range(repeats):
+        ta = min(ta, _best(fa, 1))
+        tb = min(tb, _best(fb, 1))
+    return ta, tb
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,10 +126,10 @@ def main(argv: list[str] | None = None) -> int:
             cold = time.perf_counter() - t0
             n_events = first.n_events
             del first
-            t_plain = _best(lambda: run(variant, accel, rays, traced=False, allow_overflow=True,
-                                        threads=args.threads), args.repeats)
-            t_traced = _best(lambda: run(variant, accel, rays, allow_overflow=True, stack_comparison=False,
-                                         threads=args.threads), args.repeats)
+            t_plain, t_traced = _best_pair(
+                lambda: run(variant, accel, rays, traced=False, allow_overflow=True, threads=args.threads),
+                lambda: run(variant, accel, rays, allow_overflow=True, stack_comparison=False, threads=args.threads),
+                args.repeats)
             release_buffers()  # the next variant's events may need blocks of another size
             plain, traced = n / t_plain / 1e6, n / t_traced / 1e6
             rows.append((kind, variant, n, plain, traced, n_events / n, n_events / t_traced / 1e6, emb, plain / emb,

@@ -202,3 +202,33 @@ def copy_spans(dst, src, spans) -> None:
     ws = src if isinstance(src, wp.array) else wp.array(src, dtype=wp.uint8, copy=False, device="cpu")
     wp.launch(_copy_spans, dim=len(spans), inputs=[wd, ws, wp.array(spans, dtype=wp.int64, device=wd.device)],
               device=wd.device)
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _probe_order(tb: TraceBuffers):
+    tid = wp.tid()
+    emit_fast(tb, tid, 0, wp.uint64(tid), 0)
+
+
+_SERIAL: dict = {}
+
+
+def launches_record_in_lane_order(dim: int, device: str = "cpu") -> bool:
+    """Whether a launch of ``dim`` threads on ``device`` records its events sorted by lane.
+
+    The trace contract's order rests on the CPU running a launch's threads one
+    after the other (see the module docstring); this probe launches ``dim``
+    threads that record one event each and checks the order they come out in
+    (the result is kept per device for the largest ``dim`` probed). On a
+    device that runs threads concurrently the answer is False, and the events
+    would need a stable sort by lane.
+    """
+    dim = max(int(dim), 1)
+    if _SERIAL.get(device, 0) >= dim:
+        return True
+    tb = make_buffers(dim, device)
+    wp.launch(_probe_order, dim=dim, inputs=[tb], device=device)
+    ok = int(tb.cursor.numpy()[0]) == dim and lanes_in_order(tb.lane, dim, 0, dim)
+    if ok:
+        _SERIAL[device] = dim
+    return ok

@@ -646,6 +646,11 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
     # kept, records straight into the result; worker 1 takes them from the back
     # into its own store, copied after worker 0's events at the end. The
     # result's events are thus in lane order with one copy of a part of them.
+    if keep and not emitter.launches_record_in_lane_order(chunk, dev):
+        # the events are kept in the order the kernel records them: that must be lane order
+        # (checked once per process and chunk size, so the result can skip Events' whole-trace check)
+        raise RuntimeError(f"a launch of {chunk} threads on {dev} does not record its events in lane order (does "
+                           "this Warp run a CPU launch's threads concurrently?); the traversal cannot keep its events")
     result = _EventStore(n * events_per_ray_hint) if keep else None
     side = None
     if keep and threads == 2:
@@ -698,11 +703,6 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
             want = int(used * 1.25) + 1024  # the chunk did not fit: grow and rerun it
         n_events[ci] = used
         if keep:
-            # the trace contract's order, checked here on each chunk (in native code, on both
-            # threads) so that the result can skip the slower whole-trace check of Events
-            if not emitter.lanes_in_order(tb.lane, used, lane0 + lo, lane0 + hi):
-                raise RuntimeError(f"the traced kernel recorded the events of lanes {lane0 + lo}..{lane0 + hi - 1} "
-                                   "out of lane order (does this Warp run a CPU launch's threads concurrently?)")
             if slot == 1:
                 placed[ci] = (store.used, used)
             store.used += used
@@ -817,9 +817,12 @@ def _checked_events(**values) -> Events:
     """:class:`Events` of arrays the launcher has already checked, without repeating the checks.
 
     Events' own checks read the whole trace on one core (the order check alone
-    costs about as much as recording the events); every chunk's lanes were
-    checked as it was recorded (see :func:`_launch_chunks`) and the dtypes and
-    lengths are the event store's.
+    costs 2 to 3 ns an event, more than recording it). The launcher's events are
+    in lane order by construction: chunks are placed in lane order and within a
+    launch the lanes record one after the other, which
+    :func:`kernels.emitter.launches_record_in_lane_order` has checked for the
+    chunk size (see :func:`_launch_chunks`); dtypes and lengths are the event
+    store's.
     """
     ev = object.__new__(Events)
     for f in dataclasses.fields(Events):

@@ -109,12 +109,18 @@ def test_launcher_events_equal_checked_events():
     np.testing.assert_array_equal(ev.lane_offsets(), again.lane_offsets())
 
 
-def test_launcher_refuses_events_out_of_lane_order(monkeypatch):
+def test_cpu_launches_record_in_lane_order():
+    assert emitter.launches_record_in_lane_order(20000, "cpu")
+    assert emitter.launches_record_in_lane_order(100, "cpu")  # answered from the larger probe
+
+
+def test_launcher_refuses_to_keep_events_a_launch_records_out_of_lane_order(monkeypatch):
     acc = build_accel(load_scene("bumpy"))
     rays = make_rays(acc.scene, "primary", 16, 8)
-    monkeypatch.setattr(traverse.emitter, "lanes_in_order", lambda *a: False)
-    with pytest.raises(RuntimeError, match="out of lane order"):
+    monkeypatch.setattr(traverse.emitter, "launches_record_in_lane_order", lambda *a: False)
+    with pytest.raises(RuntimeError, match="lane order"):
         run("stack-lds", acc, rays)
+    assert run("stack-lds", acc, rays, keep_events=False).events is None  # nothing kept, nothing to order
 
 
 @pytest.mark.parametrize("variant", ["stackless", "implicit", "stack-lds", "implicit-stack-lds"])
