@@ -17,6 +17,10 @@ first, never near-child-first) and each visited node costs one 32-byte fetch
 and one box test. Closest-hit rays shrink their interval as they find hits;
 any-hit rays leave at their first hit.
 
+The traced kernel records each node's BVH depth without a table lookup per
+node: a first child lies one level below its parent, so only a skip link reads
+the layout's depth table (at the record the link leads to).
+
 Treelet schedule (``implicit``, compiled in with ``wp.static``)
 ---------------------------------------------------------------
 
