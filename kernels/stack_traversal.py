@@ -248,6 +248,9 @@ def _make_kernel(traced: bool, treelets: bool):
         best = int(-1)
         status = int(STATUS_OK)
         stack = Stack()
+        # traced kernel only: the depth of each stack entry, so that a pop or a resume need not read
+        # the layout's depth table (an entry's node is one level below the node that pushed it)
+        dstack = Stack()
         sp = int(0)
         max_sp = int(0)
         n_nodes = int(0)
@@ -285,12 +288,13 @@ def _make_kernel(traced: bool, treelets: bool):
                     e = stack[slot]
                     d_e = int(0)
                     if wp.static(traced):
-                        d_e = bvh.depth[e]
+                        d_e = dstack[slot]
                         emit_fast(tb, lane, RESUME_LOAD, stack_addr(ap, lane, slot), d_e)
                     if e < tl_end:
                         if have:
                             if wp.static(traced):
                                 emit_fast(tb, lane, RESUME_PUSH, stack_addr(ap, lane, sp), d_e)
+                                dstack[sp] = d_e
                             stack[sp] = e
                             sp += 1
                             max_sp = wp.max(max_sp, sp + n_def)
@@ -302,6 +306,7 @@ def _make_kernel(traced: bool, treelets: bool):
                         if kept != i:
                             if wp.static(traced):
                                 emit_fast(tb, lane, DEFER_KEEP, stack_addr(ap, lane, cap - 1 - kept), d_e)
+                                dstack[cap - 1 - kept] = d_e
                             stack[cap - 1 - kept] = e
                         kept += 1
                         min_def = wp.min(min_def, e)
@@ -352,6 +357,7 @@ def _make_kernel(traced: bool, treelets: bool):
                             break
                         if wp.static(traced):
                             emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
+                            dstack[cap - 1 - n_def] = depth + 1
                         stack[cap - 1 - n_def] = r0
                         n_def += 1
                         min_def = wp.min(min_def, r0)
@@ -364,6 +370,7 @@ def _make_kernel(traced: bool, treelets: bool):
                             break
                         if wp.static(traced):
                             emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
+                            dstack[cap - 1 - n_def] = depth + 1
                         stack[cap - 1 - n_def] = r1
                         n_def += 1
                         min_def = wp.min(min_def, r1)
@@ -377,6 +384,7 @@ def _make_kernel(traced: bool, treelets: bool):
                     swap = t1 < t0
                     if wp.static(traced):
                         emit_fast(tb, lane, PUSH, stack_addr(ap, lane, sp), depth + 1)
+                        dstack[sp] = depth + 1
                     stack[sp] = wp.where(swap, r0, r1)
                     sp += 1
                     max_sp = wp.max(max_sp, sp + n_def)
@@ -391,7 +399,7 @@ def _make_kernel(traced: bool, treelets: bool):
                     sp -= 1
                     node = stack[sp]
                     if wp.static(traced):
-                        depth = bvh.depth[node]
+                        depth = dstack[sp]
                         emit_fast(tb, lane, POP, stack_addr(ap, lane, sp), depth)
             if wp.static(not treelets):
                 break
