@@ -139,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     threads = f"{args.threads} Warp thread{'s' if args.threads > 1 else ''}"
-    print(f"| rays ({w}x{h}, {threads}) | variant | n | Warp plain Mrays/s | Warp traced Mrays/s | events/ray | events M/s "
+    print(f"| rays ({w}x{h}, {threads}) | variant | n | Warp plain Mrays/s | Warp traced Mrays/s | events/ray "
+          f"| events M/s "
           f"| embreex Mrays/s | plain / embree (>= {TARGET_PLAIN_VS_EMBREE}) "
           f"| traced / plain (>= {TARGET_TRACED_VS_PLAIN}) |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")

@@ -99,7 +99,7 @@ _EMIT_FAST = """
 
 @wp.func_native(_EMIT_FAST)
 def emit_fast(tb: TraceBuffers, lane: int, pc: int, addr: wp.uint64, depth: int):
-    """:func:`emit` on contiguous buffers (see :func:`is_contiguous`), in a third of its instructions."""
+    """:func:`emit` on contiguous buffers (see :func:`is_contiguous`), in about half its instructions."""
     ...
 
 
@@ -133,10 +133,9 @@ def _check_lanes(lane: wp.array(dtype=wp.uint32), n: int, lo: wp.uint32, hi: wp.
 def lanes_in_order(lane: wp.array, n: int, lo: int, hi: int) -> bool:
     """Whether the first ``n`` entries of ``lane`` are sorted and within ``lo <= lane < hi``.
 
-    The check of the trace contract's order (events sorted by lane) on what a
-    launch recorded, in native code: a few tenths of a nanosecond an event,
-    where the same check in numpy costs ten times as much (it is run on every
-    traced chunk).
+    The check of the trace contract's order (events sorted by lane), in native
+    code: a few tenths of a nanosecond an event, where the same check in numpy
+    costs ten times as much.
     """
     if n <= 0:
         return True
@@ -177,7 +176,8 @@ def _copy_span(dst: wp.array(dtype=wp.uint8), dof: wp.int64, src: wp.array(dtype
 
 
 @wp.kernel(module="unique", enable_backward=False)
-def _copy_spans(dst: wp.array(dtype=wp.uint8), src: wp.array(dtype=wp.uint8), spans: wp.array(dtype=wp.int64, ndim=2)):
+def _copy_spans(dst: wp.array(dtype=wp.uint8), src: wp.array(dtype=wp.uint8),
+                spans: wp.array(dtype=wp.int64, ndim=2)):
     j = wp.tid()
     _copy_span(dst, spans[j, 0], src, spans[j, 1], spans[j, 2])
 

@@ -333,7 +333,8 @@ def _make_kernel(traced: bool, treelets: bool):
                         ti = wp.where(kk < n0, f0 + kk, f1 + kk)
                         n_tris += 1
                         if wp.static(traced):
-                            emit_fast(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
+                            emit_fast(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
+                                      depth + 1)
                         t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best_t)
                         if t >= 0.0:
                             best_t = t

@@ -172,7 +172,8 @@ def _make_kernel(traced: bool, treelets: bool):
                         for ti in range(first, first + cnt):
                             n_tris += 1
                             if wp.static(traced):
-                                emit_fast(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth)
+                                emit_fast(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
+                                          depth)
                             t = ray_triangle_at(pre, sk.tri_xyz, ti, tmin, best_t)
                             if t >= 0.0:
                                 best_t = t
