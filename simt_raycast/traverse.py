@@ -638,7 +638,8 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
               for k, a in outs.items()}
 
     chunk = max(WAVE, -(-chunk_rays // WAVE) * WAVE)
-    starts = list(range(0, n, chunk))
+    starts = _chunk_starts(n, chunk, threads)
+    ends = starts[1:] + [n]
     n_chunks = len(starts)
     threads = min(threads, n_chunks) if n_chunks else 1
     keep = traced and keep_events
@@ -673,8 +674,7 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
             return ci
 
     def launch(slot: int, ci: int):
-        lo = starts[ci]
-        hi = min(lo + chunk, n)
+        lo, hi = starts[ci], ends[ci]
         rs = st.Rays()
         rs.origin, rs.direction, rs.tmin, rs.tmax = r_o[lo:hi], r_d[lo:hi], r_tmin[lo:hi], r_tmax[lo:hi]
         lo_ = st.LaneOut()
@@ -713,7 +713,7 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
                 launch(slot, ci)
                 if progress is not None:
                     with lock:
-                        progress(min(starts[ci] + chunk, n) - starts[ci])
+                        progress(ends[ci] - starts[ci])
         except BaseException as exc:  # surfaced in the calling thread below
             errors.append(exc)
             with lock:
@@ -769,6 +769,24 @@ def _lane_range(lanes, n_rays: int) -> tuple[int, int]:
     if lo % WAVE:
         raise ValueError(f"lanes must start at a wavefront ({WAVE} lanes), got {lo}")
     return lo, hi
+
+
+def _chunk_starts(n: int, chunk: int, threads: int) -> list:
+    """First ray of each launch: ``chunk`` rays each, smaller where two workers meet.
+
+    Two workers take chunks from the two ends, so the chunks in the middle are
+    the last ones run: the middle eighth of them (at least two) cut into
+    quarters (whole waves) shortens the time one worker waits for the other's
+    last chunk, wherever near the middle they meet.
+    """
+    starts = list(range(0, n, chunk))
+    if threads < 2 or len(starts) < 4:
+        return starts
+    piece = max(WAVE, -(-(chunk // 4) // WAVE) * WAVE)
+    half = max(1, len(starts) // 16)
+    a, b = len(starts) // 2 - half, len(starts) // 2 + half
+    lo, hi = starts[a], (starts[b] if b < len(starts) else n)
+    return starts[:a] + list(range(lo, hi, piece)) + starts[b:]
 
 
 def _finish(result: _EventStore, side, placed: dict, n: int, lane0: int = 0) -> Events:

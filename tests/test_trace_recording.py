@@ -152,3 +152,12 @@ def test_every_event_carries_the_depth_of_its_node(variant):
             assert len(pops)
             assert (ev.pc[pops + 1] == fetch_node).all()
             np.testing.assert_array_equal(ev.depth[pops], ev.depth[pops + 1])
+
+
+def test_chunks_cover_the_rays_in_whole_waves_and_shrink_where_two_workers_meet():
+    n, chunk = 786432 + 70, 16384
+    starts = traverse._chunk_starts(n, chunk, 2)
+    sizes = np.diff(starts + [n])
+    assert starts[0] == 0 and (sizes > 0).all() and all(s % traverse.WAVE == 0 for s in starts)
+    assert sizes.max() == chunk and sizes[len(sizes) // 2] == chunk // 4
+    assert traverse._chunk_starts(n, chunk, 1) == list(range(0, n, chunk))
