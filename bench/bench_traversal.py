@@ -11,7 +11,9 @@ variant, Warp uninstrumented Mrays/s (two launching threads), Warp
 instrumented Mrays/s and events/s (the events kept, as a caller gets them),
 embreex Mrays/s (its own thread pool over all cores) and the two ratios the
 traversal aims for: uninstrumented >= 0.6 x Embree and instrumented >= 0.7 x
-uninstrumented. ``--threads 1`` measures Warp on one launching thread (less
+uninstrumented; the last column is that ratio in process CPU time (plain CPU
+seconds over traced), which other processes on a shared machine disturb less
+than wall time. ``--threads 1`` measures Warp on one launching thread (less
 disturbed by other processes on a shared machine; embreex keeps its pool).
 Each figure is the best of ``--repeats`` runs, since other processes may
 share the cores; plain and traced runs alternate, so that both see the same
@@ -57,13 +59,26 @@ def _best(fn, repeats: int) -> float:
     return best
 
 
-def _best_pair(fa, fb, repeats: int) -> tuple[float, float]:
-    """Fastest of ``repeats`` calls of ``fa`` and of ``fb``, alternated so that both see the same load."""
-    ta = tb = float("inf")
+def _cpu(fn) -> float:
+    """Process CPU seconds (all threads) of one call of ``fn``."""
+    gc.collect()
+    c0 = time.process_time()
+    out = fn()
+    c = time.process_time() - c0
+    del out
+    return c
+
+
+def _best_pair(fa, fb, repeats: int) -> tuple[float, float, float, float]:
+    """Fastest wall and CPU times of ``repeats`` calls of ``fa`` and of ``fb``, alternated so that both see
+    the same load: ``(wall a, wall b, cpu a, cpu b)``."""
+    ta = tb = ca = cb = float("inf")
     for _ in range(repeats):
         ta = min(ta, _best(fa, 1))
         tb = min(tb, _best(fb, 1))
-    return ta, tb
+        ca = min(ca, _cpu(fa))
+        cb = min(cb, _cpu(fb))
+    return ta, tb, ca, cb
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,14 +141,14 @@ def main(argv: list[str] | None = None) -> int:
             cold = time.perf_counter() - t0
             n_events = first.n_events
             del first
-            t_plain, t_traced = _best_pair(
+            t_plain, t_traced, c_plain, c_traced = _best_pair(
                 lambda: run(variant, accel, rays, traced=False, allow_overflow=True, threads=args.threads),
                 lambda: run(variant, accel, rays, allow_overflow=True, stack_comparison=False, threads=args.threads),
                 args.repeats)
             release_buffers()  # the next variant's events may need blocks of another size
             plain, traced = n / t_plain / 1e6, n / t_traced / 1e6
             rows.append((kind, variant, n, plain, traced, n_events / n, n_events / t_traced / 1e6, emb, plain / emb,
-                         traced / plain))
+                         traced / plain, c_plain / c_traced))
             print(f"{kind} {variant}: first traced run {n / cold / 1e6:.2f} Mrays/s (fresh event memory, kernel "
                   f"load), {n_events / n:.1f} events per ray", flush=True)
 
@@ -142,13 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| rays ({w}x{h}, {threads}) | variant | n | Warp plain Mrays/s | Warp traced Mrays/s | events/ray "
           f"| events M/s "
           f"| embreex Mrays/s | plain / embree (>= {TARGET_PLAIN_VS_EMBREE}) "
-          f"| traced / plain (>= {TARGET_TRACED_VS_PLAIN}) |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for kind, variant, n, plain, traced, epr, evs, emb, r1, r2 in rows:
+          f"| traced / plain (>= {TARGET_TRACED_VS_PLAIN}) | same, CPU time |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for kind, variant, n, plain, traced, epr, evs, emb, r1, r2, r3 in rows:
         ok1 = "met" if r1 >= TARGET_PLAIN_VS_EMBREE else "missed"
         ok2 = "met" if r2 >= TARGET_TRACED_VS_PLAIN else "missed"
         print(f"| {kind} | {variant} | {n:,} | {plain:.2f} | {traced:.2f} | {epr:.1f} | {evs:.0f} | {emb:.2f} "
-              f"| {r1:.2f} ({ok1}) | {r2:.2f} ({ok2}) |")
+              f"| {r1:.2f} ({ok1}) | {r2:.2f} ({ok2}) | {r3:.2f} |")
     return 0
 
 
