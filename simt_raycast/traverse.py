@@ -15,6 +15,7 @@ events overflow the room it has is rerun with more.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
@@ -319,7 +320,9 @@ class _EventStore:
         blk = _block(capacity * _EVENT_BYTES)
         capacity = blk.nbytes // _EVENT_BYTES
         self.capacity = capacity
+        self.block = blk
         # widest fields first so that every field is aligned to its size
+        self.field_offsets = {"addr": 0, "lane": 8 * capacity, "pc": 12 * capacity, "depth": 14 * capacity}
         self.addr = blk[:8 * capacity].view(np.uint64)
         self.lane = blk[8 * capacity:12 * capacity].view(np.uint32)
         self.pc = blk[12 * capacity:14 * capacity].view(np.uint16)
@@ -677,7 +680,8 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
               for k, a in outs.items()}
 
     chunk = max(WAVE, -(-chunk_rays // WAVE) * WAVE)
-    starts = list(range(0, n, chunk))
+    starts = _chunk_starts(n, chunk, threads)
+    ends = starts[1:] + [n]
     n_chunks = len(starts)
     threads = min(threads, n_chunks) if n_chunks else 1
     keep = traced and keep_events
@@ -685,6 +689,11 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
     # kept, records straight into the result; worker 1 takes them from the back
     # into its own store, copied after worker 0's events at the end. The
     # result's events are thus in lane order with one copy of a part of them.
+    if keep and not emitter.launches_record_in_lane_order(chunk, dev):
+        # the events are kept in the order the kernel records them: that must be lane order
+        # (checked once per process and chunk size, so the result can skip Events' whole-trace check)
+        raise RuntimeError(f"a launch of {chunk} threads on {dev} does not record its events in lane order (does "
+                           "this Warp run a CPU launch's threads concurrently?); the traversal cannot keep its events")
     result = _EventStore(n * events_per_ray_hint) if keep else None
     side = None
     if keep and threads == 2:
@@ -707,8 +716,7 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
             return ci
 
     def launch(slot: int, ci: int):
-        lo = starts[ci]
-        hi = min(lo + chunk, n)
+        lo, hi = starts[ci], ends[ci]
         rs = st.Rays()
         rs.origin, rs.direction, rs.tmin, rs.tmax = r_o[lo:hi], r_d[lo:hi], r_tmin[lo:hi], r_tmax[lo:hi]
         lo_ = st.LaneOut()
@@ -728,8 +736,9 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
         want = (hi - lo) * events_per_ray_hint
         while True:
             store.reserve(want)
-            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo,
-                                                   store.buffers(), lo_], device=dev)
+            tb = store.buffers()
+            wp.launch(kernel, dim=hi - lo, inputs=[rs, bvh_arrays, ap, int(rays.any_hit), lane0 + lo, tb, lo_],
+                      device=dev)
             used = store.written()
             if store.used + used <= store.capacity:
                 break
@@ -746,7 +755,7 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
                 launch(slot, ci)
                 if progress is not None:
                     with lock:
-                        progress(min(starts[ci] + chunk, n) - starts[ci])
+                        progress(ends[ci] - starts[ci])
         except BaseException as exc:  # surfaced in the calling thread below
             errors.append(exc)
             with lock:
@@ -804,6 +813,24 @@ def _lane_range(lanes, n_rays: int) -> tuple[int, int]:
     return lo, hi
 
 
+def _chunk_starts(n: int, chunk: int, threads: int) -> list:
+    """First ray of each launch: ``chunk`` rays each, smaller where two workers meet.
+
+    Two workers take chunks from the two ends, so the chunks in the middle are
+    the last ones run: the middle eighth of them (at least two) cut into
+    quarters (whole waves) shortens the time one worker waits for the other's
+    last chunk, wherever near the middle they meet.
+    """
+    starts = list(range(0, n, chunk))
+    if threads < 2 or len(starts) < 4:
+        return starts
+    piece = max(WAVE, -(-(chunk // 4) // WAVE) * WAVE)
+    half = max(1, len(starts) // 16)
+    a, b = len(starts) // 2 - half, len(starts) // 2 + half
+    lo, hi = starts[a], (starts[b] if b < len(starts) else n)
+    return starts[:a] + list(range(lo, hi, piece)) + starts[b:]
+
+
 def _finish(result: _EventStore, side, placed: dict, n: int, lane0: int = 0) -> Events:
     """Append worker 1's chunks, in lane order, after worker 0's events; wrap the result as Events."""
     total = result.used + sum(cnt for _, cnt in placed.values())
@@ -814,23 +841,61 @@ def _finish(result: _EventStore, side, placed: dict, n: int, lane0: int = 0) -> 
         off, cnt = placed[ci]
         jobs.append((pos, off, cnt))
         pos += cnt
-    # one thread per half of the bytes (numpy copies release the GIL)
-    fields = ("addr", "lane", "pc", "depth")
-
-    def copy(names):
+    # Byte spans of each field, copied with non-temporal stores (kernels.emitter.copy_spans):
+    # one thread the addresses (8 of the 15 bytes), the other the rest (a launch releases the GIL).
+    def spans(names):
+        out = []
         for name in names:
-            dst, src = getattr(result, name), getattr(side, name)
-            for p, off, cnt in jobs:
-                dst[p:p + cnt] = src[off:off + cnt]
+            size = EVENT_FIELDS[name]().itemsize
+            d0, s0 = result.field_offsets[name], side.field_offsets[name]
+            out += [(d0 + p * size, s0 + off * size, cnt * size) for p, off, cnt in jobs]
+        return out
 
     if jobs:
-        helper = threading.Thread(target=copy, args=(fields[:1],))
+        errors = []
+
+        def copy_addr():
+            try:
+                emitter.copy_spans(result.block, side.block, spans(("addr",)))
+            except BaseException as exc:  # re-raised in the calling thread below
+                errors.append(exc)
+
+        helper = threading.Thread(target=copy_addr)
         helper.start()
-        copy(fields[1:])
+        emitter.copy_spans(result.block, side.block, spans(("lane", "pc", "depth")))
         helper.join()
+        if errors:
+            raise errors[0]
     result.used = total
     if lane0:
         np.subtract(result.lane[:total], np.uint32(lane0), out=result.lane[:total])
-    return Events(lane=result.lane[:total], pc=result.pc[:total], addr=result.addr[:total],
-                  depth=result.depth[:total], n_lanes=n)
+    return _checked_events(lane=result.lane[:total], pc=result.pc[:total], addr=result.addr[:total],
+                           depth=result.depth[:total], n_lanes=n)
+
+
+def _checked_events(**values) -> Events:
+    """:class:`Events` of arrays the launcher has already checked, without repeating the checks.
+
+    Events' own checks read the whole trace on one core (the order check alone
+    costs 2 to 3 ns an event, more than recording it). The launcher's events are
+    in lane order by construction: chunks are placed in lane order and within a
+    launch the lanes record one after the other, which
+    :func:`kernels.emitter.launches_record_in_lane_order` has checked for the
+    chunk size (see :func:`_launch_chunks`); dtypes and lengths are the event
+    store's.
+    """
+    ev = object.__new__(Events)
+    for f in dataclasses.fields(Events):
+        if f.name in values:
+            value = values[f.name]
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
+        else:
+            raise TypeError(f"Events field {f.name} has no value")
+        object.__setattr__(ev, f.name, value)
+    return ev
+
+
 from . import cooperative  # noqa: E402,F401  (registers the cooperative variants after the single-ray ones)
