@@ -1,15 +1,20 @@
 """Which conclusions survive the model's uncertainty: re-estimate runs with each uncertain constant varied.
 
 Every constant listed in :data:`cachemodel.hardware.UNCERTAIN` (the latencies
-and pipeline parameters the presets flag as estimates or assumptions), the
-fitted ``overhead_ops`` of the calibration and its assumed VALU share
-``overhead_simd_share`` (capped at 1) is set, one at a time, to
-``factor`` times its value (0.5x and 2x by default), and every run is
-simulated again. The report gives, per run, the range of Mrays/s over all
-variations, and, for a set of runs, whether their order by Mrays/s changes
-and under which variation; a pairwise table says which comparisons (``a`` is
-faster than ``b``) hold under every variation. Rates within ``tie_tolerance``
-(2%) of each other are ties: no order, so no change when they swap.
+and pipeline parameters the presets flag as estimates or assumptions) is set,
+one at a time, to ``factor`` times its value (0.5x and 2x by default), and
+every run is simulated again. The calibration's fitted ``time_scale`` scales
+every run alike and so cannot change an order; what can is *where* the gap
+between model and measurement lies. Its other hypothesis, that the gap is
+per-instruction overhead (``alternative_overhead_ops``, fitted to the same
+measurement), is varied like a constant: ``calibration.overhead_ops`` at
+``factor`` times that overhead (with ``time_scale = 1``), and its assumed VALU
+share ``calibration.overhead_simd_share`` (capped at 1). The report gives, per
+run, the range of Mrays/s over all variations, and, for a set of runs, whether
+their order by Mrays/s changes and under which variation; a pairwise table
+says which comparisons (``a`` is faster than ``b``) hold under every
+variation. Rates within ``tie_tolerance`` (2%) of each other are ties: no
+order, so no change when they swap.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from dataclasses import dataclass
 from .hardware import FURY_X, UNCERTAIN, GpuConfig
 from .timing import Calibration, load_calibration
 
-#: The calibration's fitted constant, varied like the hardware constants.
+#: The calibration's other hypothesis: the gap as per-instruction overhead, varied like a constant.
 CALIBRATION_CONSTANT = "calibration.overhead_ops"
 #: The calibration's assumed VALU share of the overhead (capped at 1 when doubled).
 SHARE_CONSTANT = "calibration.overhead_simd_share"
@@ -125,13 +130,21 @@ class Sensitivity:
         return "\n".join(lines)
 
 
+def overhead_base(calibration: Calibration) -> float:
+    """The per-instruction overhead the overhead hypothesis starts from (0: none fitted)."""
+    return calibration.overhead_ops if calibration.overhead_ops > 0 else calibration.alternative_overhead_ops
+
+
 def vary(gpu: GpuConfig, calibration: Calibration, constant: str, factor: float):
     """``(gpu, calibration)`` with one constant scaled by ``factor`` (integers rounded, kept valid)."""
-    if constant == CALIBRATION_CONSTANT:
-        return gpu, dataclasses.replace(calibration, overhead_ops=calibration.overhead_ops * factor)
-    if constant == SHARE_CONSTANT:
-        return gpu, dataclasses.replace(calibration,
-                                        overhead_simd_share=min(1.0, calibration.overhead_simd_share * factor))
+    if constant in (CALIBRATION_CONSTANT, SHARE_CONSTANT):
+        # the overhead hypothesis: the calibration's own overhead model if it has one, else its alternative
+        own = calibration.overhead_ops > 0
+        base = dataclasses.replace(calibration, overhead_ops=overhead_base(calibration),
+                                   time_scale=calibration.time_scale if own else 1.0)
+        if constant == CALIBRATION_CONSTANT:
+            return gpu, dataclasses.replace(base, overhead_ops=base.overhead_ops * factor)
+        return gpu, dataclasses.replace(base, overhead_simd_share=min(1.0, base.overhead_simd_share * factor))
     value = gpu.get(constant)
     if isinstance(value, bool) or not isinstance(value, int):
         raise ValueError(f"{constant} is not a numeric constant")
@@ -180,10 +193,12 @@ def sensitivity(runs, gpu: GpuConfig = FURY_X, calibration: Calibration | None =
         if not f > 0:
             raise ValueError(f"sensitivity: factors must be positive, got {f}")
     cal = calibration if calibration is not None else load_calibration()
-    constants = tuple(constants) if constants is not None else UNCERTAIN + (CALIBRATION_CONSTANT, SHARE_CONSTANT)
+    if constants is None:
+        constants = UNCERTAIN + ((CALIBRATION_CONSTANT, SHARE_CONSTANT) if overhead_base(cal) > 0 else ())
+    constants = tuple(constants)
     values = {}
     for c in constants:
-        values[c] = (cal.overhead_ops if c == CALIBRATION_CONSTANT else
+        values[c] = (overhead_base(cal) if c == CALIBRATION_CONSTANT else
                      cal.overhead_simd_share if c == SHARE_CONSTANT else gpu.get(c))
 
     def rates(g, k, what):

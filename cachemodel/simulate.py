@@ -324,7 +324,8 @@ class Simulator:
             if len(rec["gid"]) != n_waves:
                 raise RuntimeError(f"event simulation ended {len(rec['gid'])} of {n_waves} waves")
             totals = self._event_totals()
-            timing = event_timing(self.gpu, ev, self._n_lanes, self.occupancy, rec)
+            timing = event_timing(self.gpu, ev, self._n_lanes, self.occupancy, rec,
+                                  time_scale=self.calibration.time_scale)
             per_wave["l1_requests"] = rec["l1req"].astype(np.int64)
             per_wave["l1_misses"] = rec["l1miss"].astype(np.int64)
             per_wave["cycles"] = (rec["end"] - rec["start"]).astype(np.float64)

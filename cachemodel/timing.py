@@ -33,13 +33,24 @@ time, with no fitted constant (``k = 1``, the latency of every load fully
 exposed only along the longest chain). The default timing is the event
 simulation of :mod:`cachemodel.eventsim`; :class:`EventTiming` is its report.
 
-The event model's one fitted constant is ``overhead_ops``: VALU operations
-every wave instruction issues on top of the ones the program declares (the
-loop control, EXEC-mask and ``s_waitcnt`` instructions the trace does not
-record). It is fitted once, to the one measurement the project models
-(:func:`fit_overhead`), and stored with that provenance in
+The event model's one fitted constant is ``time_scale``: the measured
+kernel's frame time over the simulated one. It multiplies every run's time
+alike, so it maps the model's cycles to the measurement's seconds without
+reordering any two runs: the ranking of kernels comes from the mechanisms
+simulated, never from the fit. It is fitted once, to the one measurement the
+project models (:func:`fit_time_scale`), and stored with that provenance in
 ``calibration.toml``; everything else is cited or flagged as an assumption in
 :mod:`cachemodel.hardware`.
+
+Where the gap between model and measurement lies is not known. The other
+hypothesis the calibration records is that it is instruction overhead the
+trace does not see (loop control, EXEC-mask and ``s_waitcnt`` instructions):
+``alternative_overhead_ops`` is the per-wave-instruction overhead that would
+close the same gap with ``time_scale = 1`` (:func:`fit_overhead`). It is not
+used for the estimate; the sensitivity run (:mod:`cachemodel.sensitivity`)
+re-estimates every run under it, so a conclusion that depends on where the
+gap lies shows as not robust. ``overhead_ops`` applies an overhead directly,
+for a user who wants that model (0 by default).
 """
 
 from __future__ import annotations
@@ -63,13 +74,19 @@ class Calibration:
     """The event model's fitted constant and where it came from.
 
     Attributes:
+        time_scale: THE FITTED CONSTANT: measured frame time over simulated
+            frame time (> 0; 1 = uncalibrated); scales every run alike.
         overhead_ops: VALU operations every wave instruction issues beyond its
-            declared ones (>= 0; see the module docstring).
+            declared ones, applied in the simulation (>= 0; 0 unless a user
+            chooses the overhead model, see the module docstring).
         measured_mrays_per_s: the measurement it was fitted to (0: uncalibrated).
         source: what was measured, on what, and where it is reported.
         fitted_on: the simulated run it was fitted with (scene, hash, variant).
         resolution: primary-ray resolution of the fit, ``"WxH"``.
         order: dispatch order of the fit's primary rays (scanline, tile8, morton).
+        alternative_overhead_ops: the other hypothesis, fitted to the same
+            measurement: the ``overhead_ops`` that closes the gap with
+            ``time_scale = 1``; used only by the sensitivity run (0: not fitted).
         overhead_simd_share: ASSUMPTION, not fitted: the share of the overhead
             operations that are VALU instructions, which keep the SIMD from
             other waves; the rest (SALU, branches, ``s_waitcnt``) take only the
@@ -79,18 +96,24 @@ class Calibration:
             all vector; the sensitivity run varies it.
     """
 
+    time_scale: float = 1.0
     overhead_ops: float = 0.0
     measured_mrays_per_s: float = 0.0
     source: str = "uncalibrated"
     fitted_on: str = ""
     resolution: str = ""
     order: str = ""
+    alternative_overhead_ops: float = 0.0
     overhead_simd_share: float = 0.5
 
     def __post_init__(self):
-        if isinstance(self.overhead_ops, bool) or not isinstance(self.overhead_ops, (int, float)) \
-                or not np.isfinite(self.overhead_ops) or self.overhead_ops < 0:
-            raise ValueError(f"Calibration.overhead_ops must be a finite number >= 0, got {self.overhead_ops!r}")
+        for name in ("overhead_ops", "alternative_overhead_ops"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"Calibration.{name} must be a finite number >= 0, got {v!r}")
+        ts = self.time_scale
+        if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not np.isfinite(ts) or ts <= 0:
+            raise ValueError(f"Calibration.time_scale must be a finite number > 0, got {ts!r}")
         sh = self.overhead_simd_share
         if isinstance(sh, bool) or not isinstance(sh, (int, float)) or not 0 <= sh <= 1:
             raise ValueError(f"Calibration.overhead_simd_share must be a number in 0..1, got {sh!r}")
@@ -266,7 +289,9 @@ class EventTiming:
         empty_slot_fraction: fraction of wave-slot cycles with no wave resident.
         waves_over_time: achieved waves per CU in :data:`TIME_BINS` equal bins of the frame.
         mean_load_latency: cycles from a vector load's issue to its data, on average.
-        overhead_ops: the calibration constant used.
+        overhead_ops: the per-instruction overhead simulated (0 unless chosen).
+        time_scale: the fitted constant: ``frame_seconds`` is ``frame_cycles``
+            (simulated) times it, at the GPU clock.
     """
 
     frame_cycles: float
@@ -282,6 +307,7 @@ class EventTiming:
     waves_over_time: np.ndarray
     mean_load_latency: float
     overhead_ops: float
+    time_scale: float = 1.0
 
     def to_dict(self) -> dict:
         return {"model": "event", "frame_cycles": float(self.frame_cycles), "frame_ms": self.frame_seconds * 1e3,
@@ -293,7 +319,8 @@ class EventTiming:
                 "dispatch_tail_cycles": float(self.dispatch_tail_cycles),
                 "empty_slot_fraction": float(self.empty_slot_fraction),
                 "waves_per_cu_over_time": [float(x) for x in self.waves_over_time],
-                "mean_load_latency": float(self.mean_load_latency), "overhead_ops": self.overhead_ops}
+                "mean_load_latency": float(self.mean_load_latency), "overhead_ops": self.overhead_ops,
+                "time_scale": self.time_scale}
 
     def report_lines(self, clock_hz: float) -> list:
         """The timing part of a text report."""
@@ -309,9 +336,10 @@ class EventTiming:
         out.append(f"dispatch tail    {self.dispatch_tail_cycles:,.0f} cycles; empty wave slots "
                    f"{self.empty_slot_fraction:.1%}; mean vector-load latency {self.mean_load_latency:,.0f} cycles")
         out.append("waves per CU     " + " ".join(f"{x:.1f}" for x in self.waves_over_time))
-        out.append(f"frame            {self.frame_cycles:,.0f} cycles = {self.frame_seconds * 1e3:.3f} ms at "
-                   f"{clock_hz / 1e6:.0f} MHz: {self.mrays_per_s:.1f} Mrays/s, bound: {self.bound} "
-                   f"(overhead_ops {self.overhead_ops:.3g}, fitted)")
+        out.append(f"frame            {self.frame_cycles:,.0f} simulated cycles x time scale {self.time_scale:.4g} "
+                   f"(fitted) = {self.frame_seconds * 1e3:.3f} ms at {clock_hz / 1e6:.0f} MHz: "
+                   f"{self.mrays_per_s:.1f} Mrays/s, bound: {self.bound}"
+                   + (f" (overhead_ops {self.overhead_ops:.3g})" if self.overhead_ops else ""))
         return out
 
 
@@ -324,12 +352,13 @@ _LATENCY_NAMES = {"issue": "wave issue", "simd_contention": "SIMD contention", "
 TIME_BINS = 16
 
 
-def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict) -> EventTiming:
+def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict,
+                 time_scale: float = 1.0) -> EventTiming:
     """Build the :class:`EventTiming` of a finished :class:`~cachemodel.eventsim.EventSimulator`."""
     from .eventsim import CAUSES, F_END, F_LOAD_LAT, C_LOADS, C_DRAM_READ_LINES, C_DRAM_WRITE_LINES, VM_PARTS
 
     frame = float(sim.fac[F_END])
-    seconds = frame / gpu.clock_hz
+    seconds = frame * time_scale / gpu.clock_hz
     mrays = n_rays / seconds / 1e6 if seconds > 0 else float("inf")
     cus = gpu.cus
     busy = sim.busy.reshape(cus, 5)
@@ -370,7 +399,31 @@ def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict
         dispatch_tail_cycles=float(frame - sim.cu_last.mean()) if frame > 0 else 0.0,
         empty_slot_fraction=float(1 - resid / slots) if slots > 0 else 0.0,
         waves_over_time=waves_t, mean_load_latency=float(sim.fac[F_LOAD_LAT] / loads) if loads else 0.0,
-        overhead_ops=float(sim.cff[2]))
+        overhead_ops=float(sim.cff[2]), time_scale=float(time_scale))
+
+
+def fit_time_scale(program, events, gpu: GpuConfig, measured_mrays_per_s: float, **simulate_kw) -> tuple:
+    """The ``time_scale`` at which the event model predicts ``measured_mrays_per_s`` for this run.
+
+    Time scales linearly, so the fit is exact: the uncalibrated rate over the measured one.
+
+    Args:
+        program, events: the run the measurement was taken of (its trace).
+        gpu: the hardware.
+        measured_mrays_per_s: the measured rate (finite, > 0).
+        **simulate_kw: passed to :func:`~cachemodel.simulate.simulate`.
+
+    Returns:
+        ``(time_scale, Mrays/s uncalibrated)``.
+
+    Raises:
+        ValueError: a bad measurement.
+    """
+    from .simulate import simulate
+
+    measured = check_measurement(measured_mrays_per_s)
+    r0 = simulate(program, events, gpu, calibration=Calibration(), **simulate_kw).timing.mrays_per_s
+    return r0 / measured, r0
 
 
 def fit_overhead(program, events, gpu: GpuConfig, measured_mrays_per_s: float, *, rel_tol: float = 1e-4,

@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("calibrate", formatter_class=fmt,
-                       help="fit the timing model's latency scale to the Fury X measurement")
+                       help="fit the timing model's time scale to the Fury X measurement")
     p.add_argument("--scene", default="sponza", help="scene of the measurement")
     p.add_argument("--resolution", type=_resolution, default="512x384",
                    help="primary ray resolution WxH of the fit (recorded in the calibration file)")
@@ -537,7 +537,7 @@ def cmd_run(args) -> int:
 
 def cmd_calibrate(args) -> int:
     from cachemodel.atomicio import atomic_write
-    from cachemodel.timing import check_measurement, fit_overhead
+    from cachemodel.timing import check_measurement, fit_overhead, fit_time_scale
 
     from .catalogue import load_scene
     from .rays import make_rays
@@ -553,22 +553,27 @@ def cmd_calibrate(args) -> int:
     rays = make_rays(scene, "primary", w, h, order=args.order)
     with _progress(len(rays), "trace", args.no_progress) as bar:
         res = run(variant, accel, rays, progress=bar.update)
-    # the fit simulates the run repeatedly: its events stay in memory (a one-off command)
-    overhead, predicted, uncalibrated = fit_overhead(res.program, res.events, gpu, measured)
+    # the fits simulate the run repeatedly: its events stay in memory (a one-off command)
+    scale, uncalibrated = fit_time_scale(res.program, res.events, gpu, measured)
+    overhead, predicted, _ = fit_overhead(res.program, res.events, gpu, measured)
     fitted = (f"{scene.name} sha256 {scene.sha256[:16]}, {w}x{h} {args.order} primary rays, {variant} "
               f"({res.params['stack_entries']} entries, {res.params['lds_layout']}), {gpu.name}, event model, "
               f"simt-raycast {__import__('simt_raycast').__version__}")
-    text = (f"# Written by `simt-raycast calibrate`: the event timing model's one fitted constant\n"
-            f"# (operations every wave instruction issues beyond those its program declares).\n"
-            f"overhead_ops = {overhead!r}\nmeasured_mrays_per_s = {measured!r}\n"
+    text = (f"# Written by `simt-raycast calibrate`: the event timing model's one fitted constant,\n"
+            f"# measured frame time over simulated frame time (it scales every run alike).\n"
+            f"time_scale = {scale!r}\nmeasured_mrays_per_s = {measured!r}\n"
             f"source = {_toml_str(args.source)}\nfitted_on = {_toml_str(fitted)}\n"
             f"resolution = \"{w}x{h}\"\norder = \"{args.order}\"\n"
-            f"# ASSUMPTION, not fitted: the VALU share of the overhead (the rest only takes the wave's turns)\n"
+            f"# The other hypothesis, for the sensitivity run only: the gap as operations every wave\n"
+            f"# instruction issues beyond those its program declares (with time_scale 1).\n"
+            f"alternative_overhead_ops = {overhead!r}\n"
+            f"# ASSUMPTION, not fitted: the VALU share of that overhead (the rest only takes the wave's turns)\n"
             f"overhead_simd_share = 0.5\n")
     with atomic_write(out, "w") as f:
         f.write(text)
-    print(f"uncalibrated {uncalibrated:.1f} Mrays/s; overhead_ops {overhead:.4g} predicts {predicted:.2f} "
-          f"(measured {measured}) on {w}x{h} {args.order} primary rays")
+    print(f"uncalibrated {uncalibrated:.1f} Mrays/s; time_scale {scale:.4g} reproduces the measured {measured} "
+          f"on {w}x{h} {args.order} primary rays (the overhead hypothesis: {overhead:.4g} operations a wave "
+          f"instruction, {predicted:.2f} Mrays/s)")
     print(f"written      {out}")
     return 0
 

@@ -124,7 +124,7 @@ def test_calibrate_fits_the_measurement(tmp_path, capsys):
     assert main(["calibrate", "--scene", "bumpy", "--resolution", "32x32", "--order", "scanline", "--measured", "10",
                  "--out", str(out), "--no-progress"]) == 0
     cal = load_calibration(out)
-    assert cal.measured_mrays_per_s == 10 and "bumpy" in cal.fitted_on and cal.overhead_ops > 0
+    assert cal.measured_mrays_per_s == 10 and "bumpy" in cal.fitted_on and cal.time_scale > 0 and cal.alternative_overhead_ops >= 0
     assert cal.resolution == "32x32" and cal.order == "scanline"
     # the fitted constant reproduces the measurement on the same run
     scene = sr.load_scene("bumpy")

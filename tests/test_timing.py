@@ -303,6 +303,42 @@ def test_overhead_slows_every_instruction_and_the_fit_finds_it():
         fit_overhead(p, ev, tiny(), float("nan"))
 
 
+def test_the_fitted_time_scale_scales_every_run_alike_and_is_exact():
+    from cachemodel.timing import fit_time_scale
+
+    p = prog([LD, ALU], Seq(Op(0), Op(1)))
+    alu = Instr(0, "LD", Kind.LOAD, Space.GLOBAL, 4, valu_ops=200)
+    runs = [(p, events([[(0, LINE), (1, 0)]])), (prog([alu, ALU], Seq(Op(0), Op(1))), events([[(0, LINE), (1, 0)]]))]
+    raw = [simulate(q, ev, tiny(), calibration=CAL0).timing for q, ev in runs]
+    scaled = [simulate(q, ev, tiny(), calibration=Calibration(time_scale=4.0)).timing for q, ev in runs]
+    for r, s in zip(raw, scaled):
+        # the same simulated cycles, four times the seconds: no two runs can swap places
+        assert s.frame_cycles == r.frame_cycles and s.mrays_per_s == pytest.approx(r.mrays_per_s / 4)
+        assert s.time_scale == 4.0 and s.to_dict()["time_scale"] == 4.0
+    k, r0 = fit_time_scale(*runs[0], tiny(), raw[0].mrays_per_s / 3)
+    assert k == pytest.approx(3.0) and r0 == raw[0].mrays_per_s
+    with pytest.raises(ValueError, match="time_scale"):
+        Calibration(time_scale=0.0)
+    with pytest.raises(ValueError, match="measured rate"):
+        fit_time_scale(*runs[0], tiny(), -1.0)
+
+
+def test_sensitivity_varies_the_overhead_hypothesis_of_a_time_scale_calibration():
+    from cachemodel.sensitivity import CALIBRATION_CONSTANT, SHARE_CONSTANT, sensitivity, vary
+
+    p = prog([LD, ALU], Seq(Op(0), Op(1)))
+    ev = events([[(0, LINE), (1, 0)]])
+    cal = Calibration(time_scale=2.0, alternative_overhead_ops=2.5)
+    _, alt = vary(tiny(), cal, CALIBRATION_CONSTANT, 1.0)
+    assert alt.time_scale == 1.0 and alt.overhead_ops == 2.5  # the gap as overhead, not as a scale
+    assert simulate(p, ev, tiny(), calibration=alt).timing.frame_cycles == 468  # as in the overhead test above
+    s = sensitivity([("a", p, ev)], tiny(), cal, constants=None, factors=(1.0,))
+    assert (CALIBRATION_CONSTANT, 1.0) in s.varied and (SHARE_CONSTANT, 1.0) in s.varied
+    # no hypothesis fitted: nothing to vary but the hardware constants
+    s0 = sensitivity([("a", p, ev)], tiny(), Calibration(time_scale=2.0), factors=(1.0,))
+    assert all(c not in (CALIBRATION_CONSTANT, SHARE_CONSTANT) for c, _ in s0.varied)
+
+
 def test_sensitivity_ranges_and_order():
     from cachemodel.sensitivity import CALIBRATION_CONSTANT, sensitivity
 
