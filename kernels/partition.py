@@ -47,7 +47,7 @@ import warp as wp
 
 from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, WaveLoop
 
-from .emitter import TraceBuffers, emit
+from .lane_record import LaneRec, begin, flush, record
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
 from . import resources
 from .ray_streaming import LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW
@@ -241,262 +241,273 @@ def list_pc(p: PartParams, i: int, pc_lds: int):
 
 def _make_kernel(traced: bool):
     @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
-    def partition_traverse(rays: Rays, bvh: Bvh2Arrays, p: PartParams, tb: TraceBuffers, s: PartScratch,
-                           out: PartOut):
-        tid = wp.tid()
-        wg = p.wg_base + tid
-        r0 = tid * p.packet
-        nr = wp.min(p.packet, p.n_rays - r0)
-        nl = wp.min(p.group, nr)
-        lane0 = p.lane_base + tid * p.group
-        g0 = p.ray_base_index + r0  # dispatch slot of the packet's first ray
-        A = tid * p.list_cap
-        SB = tid * p.stack_cap
-        BB = tid * p.group
-        OUT = wp.where(p.inplace != 0, 0, p.packet)  # copy: the output list's first entry
-        for i in range(nr):
-            r = r0 + i
-            s.best_t[r] = rays.tmax[r]
-            s.best_tri[r] = -1
-            s.pre[r] = precompute(rays.origin[r], rays.direction[r])
-            out.nodes[r] = 0
-            out.tris[r] = 0
-            s.arena[A + i] = i
+    def partition_traverse(rays: Rays, bvh: Bvh2Arrays, p: PartParams, rb: LaneRec, s: PartScratch,
+                           out: PartOut, wg_per_thread: int):
+        # traced: one thread runs every workgroup of the launch in order, so that their
+        # lane-ordered events fill the destination with a running cursor (kernels.lane_record)
+        t_first = wp.tid() * wg_per_thread
+        n_wg = (p.n_rays + p.packet - 1) // p.packet
+        cursor = wp.int64(0)
+        for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
+            wg = p.wg_base + tid
+            r0 = tid * p.packet
+            nr = wp.min(p.packet, p.n_rays - r0)
+            nl = wp.min(p.group, nr)
+            lane0 = p.lane_base + tid * p.group
             if wp.static(traced):
-                jl = i % p.group
-                emit(tb, lane0 + jl, INIT_HIT, p.hit_base + wp.uint64(g0 + i) * wp.uint64(HIT_BYTES), 0)
-                emit(tb, lane0 + jl, list_pc(p, i, LIST_INIT_L), list_addr(p, wg, i), 0)
-        if wp.static(traced):
-            emit(tb, lane0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
-            if p.barriers != 0:
-                for j in range(nl):
-                    emit(tb, lane0 + j, BAR_INIT, wp.uint64(0), 0)
-        # the root record's two children, child 0 on top
-        s.st_rec[SB] = 1
-        s.st_size[SB] = nr
-        s.st_rec[SB + 1] = 0
-        s.st_size[SB + 1] = nr
-        sp = int(2)
-        max_sp = int(2)
-        clock = int(0)  # wave-loop iterations started: the stamp of SYNC events
-        nw = (nl + 63) // 64
-        status = int(STATUS_OK)
-        while sp > 0:
-            sp -= 1
-            rc = s.st_rec[SB + sp]
-            size = s.st_size[SB + sp]
-            rec = rc // 2
-            k = rc % 2
-            depth = bvh.depth[rec]
-            clock += 1
-            if wp.static(traced):
-                for w in range(nw):
-                    emit(tb, lane0 + w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    emit(tb, lane0 + w * 64, FETCH_NODE, p.node_base + wp.uint64(rec) * wp.uint64(NODE_BYTES), depth)
-            wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
-            wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(size))
-            nd = bvh.nodes[rec]
-            lo = wp.where(k == 0, nd.lo0, nd.lo1)
-            hi_b = wp.where(k == 0, nd.hi0, nd.hi1)
-            ref = nd.link[k]
-            cnt_tri = nd.link[2 + k]
-            kept = int(0)
-            if ref < 0:
-                # leaf child: box-test the size rays, intersect the triangles of those that meet it
-                nst = (size + p.group - 1) // p.group
-                for stv in range(nst):
-                    if p.strided != 0:
-                        clock += 1
-                        if wp.static(traced):
-                            for w in range(nw):
-                                emit(tb, lane0 + w * 64, LSTRIDE, wp.uint64(0), depth)
-                    m = wp.min(p.group, size - stv * p.group)
-                    if wp.static(traced):
-                        for w in range(nw):  # lanes 0 .. m-1 have an entry
-                            emit(tb, lane0 + w * 64, LPREFIX, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
-                    for j in range(m):
-                        e = stv * p.group + j
-                        rid = s.arena[A + e]
-                        r = r0 + rid
-                        if wp.static(traced):
-                            emit(tb, lane0 + j, list_pc(p, e, LEAF_LREAD_L), list_addr(p, wg, e), depth)
-                            emit(tb, lane0 + j, LEAF_RAY_READ,
-                                 p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES), depth)
-                        if p.any_hit != 0 and s.best_tri[r] >= 0:
-                            continue
-                        out.nodes[r] = out.nodes[r] + 1
-                        pre = s.pre[r]
-                        tmin = rays.tmin[r]
-                        best = s.best_t[r]
-                        if ray_box(pre, lo, hi_b, tmin, best) >= 0.0 and cnt_tri > 0:
-                            found = int(-1)
-                            f = -1 - ref
-                            for kk in range(cnt_tri):
-                                ti = f + kk
-                                out.tris[r] = out.tris[r] + 1
-                                if wp.static(traced):
-                                    emit(tb, lane0 + j, FETCH_TRI,
-                                         p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
-                                t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
-                                if t >= 0.0:
-                                    best = t
-                                    found = ti
-                                    if p.any_hit != 0:
-                                        break
-                            if found >= 0:
-                                s.best_t[r] = best
-                                s.best_tri[r] = found
-                                if wp.static(traced):
-                                    emit(tb, lane0 + j, HIT_WRITE,
-                                         p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
-                                    emit(tb, lane0 + j, TMAX_WRITE,
-                                         p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28),
-                                         depth + 1)
-            else:
+                begin(rb, lane0, cursor)
+            g0 = p.ray_base_index + r0  # dispatch slot of the packet's first ray
+            A = tid * p.list_cap
+            SB = tid * p.stack_cap
+            BB = tid * p.group
+            OUT = wp.where(p.inplace != 0, 0, p.packet)  # copy: the output list's first entry
+            for i in range(nr):
+                r = r0 + i
+                s.best_t[r] = rays.tmax[r]
+                s.best_tri[r] = -1
+                s.pre[r] = precompute(rays.origin[r], rays.direction[r])
+                out.nodes[r] = 0
+                out.tris[r] = 0
+                s.arena[A + i] = i
                 if wp.static(traced):
-                    if p.strided == 0:
-                        # the leaf pass's guard, issued with no lane: the uniform branch past it
-                        for w in range(nw):
-                            emit(tb, lane0 + w * 64, LPREFIX, wp.uint64(0), depth)
-                nk = int(0)
-                hi = size
-                nrej = int(0)
-                pos = int(0)
-                while (p.inplace != 0 and nk < hi) or (p.inplace == 0 and pos < size):
-                    start = wp.where(p.inplace != 0, nk, pos)
-                    m = wp.min(p.group, wp.where(p.inplace != 0, hi - nk, size - pos))
-                    a = int(0)
-                    clock += 1
-                    if wp.static(traced):
-                        for w in range(nw):
-                            emit(tb, lane0 + w * 64, BLOCK, wp.uint64(0), depth)
-                            emit(tb, lane0 + w * 64, BPREFIX, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
-                    for j in range(m):
-                        e = start + j
-                        rid = s.arena[A + e]
-                        r = r0 + rid
-                        s.b_rid[BB + j] = rid
-                        keep = int(0)
-                        if wp.static(traced):
-                            emit(tb, lane0 + j, list_pc(p, e, LREAD_L), list_addr(p, wg, e), depth)
-                            emit(tb, lane0 + j, RAY_READ, p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES),
-                                 depth)
-                        if not (p.any_hit != 0 and s.best_tri[r] >= 0):
-                            out.nodes[r] = out.nodes[r] + 1
-                            if ray_box(s.pre[r], lo, hi_b, rays.tmin[r], s.best_t[r]) >= 0.0:
-                                keep = 1
-                        s.b_keep[BB + j] = keep
-                        a += keep
-                    rj = m - a
-                    if wp.static(traced):
-                        jw = int(0)
-                        while jw < nl:
-                            emit(tb, lane0 + jw, CNT_ATOMIC, wp.uint64(p.count_off), depth)
-                            jw += 64
-                        for w in range(nw):
-                            if p.barriers != 0:
-                                emit(tb, lane0 + w * 64, BAR_1, wp.uint64(0), depth)
-                            emit(tb, lane0 + w * 64, CNT_READ, wp.uint64(p.count_off), depth)
-                    if p.inplace != 0:
-                        u = hi - nk - m
-                        sv = wp.min(rj, u)
-                        for j in range(sv):
-                            e = hi - sv + j
-                            s.b_save[BB + j] = s.arena[A + e]
-                            if wp.static(traced):
-                                emit(tb, lane0 + j, list_pc(p, e, SAVE_READ_L), list_addr(p, wg, e), depth)
-                        if wp.static(traced):
-                            if p.barriers != 0:
-                                for w in range(nw):
-                                    emit(tb, lane0 + w * 64, BAR_2, wp.uint64(0), depth)
-                        ka = int(0)
-                        for j in range(m):
-                            e = int(0)
-                            if s.b_keep[BB + j] != 0:
-                                e = nk + ka
-                                ka += 1
-                            else:
-                                e = hi - rj + (j - ka)
-                            s.arena[A + e] = s.b_rid[BB + j]
-                            if wp.static(traced):
-                                emit(tb, lane0 + j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
-                        for j in range(sv):
-                            e = nk + a + j
-                            s.arena[A + e] = s.b_save[BB + j]
-                            if wp.static(traced):
-                                emit(tb, lane0 + j, list_pc(p, e, SAVE_WRITE_L), list_addr(p, wg, e), depth)
-                        nk += a
-                        hi -= rj
-                    else:
-                        if wp.static(traced):
-                            if p.barriers != 0:
-                                for w in range(nw):
-                                    emit(tb, lane0 + w * 64, BAR_2, wp.uint64(0), depth)
-                        ka = int(0)
-                        for j in range(m):
-                            e = int(0)
-                            if s.b_keep[BB + j] != 0:
-                                e = OUT + nk + ka
-                                ka += 1
-                            else:
-                                e = OUT + size - nrej - rj + (j - ka)
-                            s.arena[A + e] = s.b_rid[BB + j]
-                            if wp.static(traced):
-                                emit(tb, lane0 + j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
-                        nk += a
-                        nrej += rj
-                        pos += m
-                    if wp.static(traced):
-                        emit(tb, lane0, CNT_RESET, wp.uint64(p.count_off), depth)
-                        if p.barriers != 0:
-                            for w in range(nw):
-                                emit(tb, lane0 + w * 64, BAR_3, wp.uint64(0), depth)
-                kept = nk
-                if p.inplace == 0:
+                    jl = i % p.group
+                    record(rb, jl, INIT_HIT, p.hit_base + wp.uint64(g0 + i) * wp.uint64(HIT_BYTES), 0)
+                    record(rb, jl, list_pc(p, i, LIST_INIT_L), list_addr(p, wg, i), 0)
+            if wp.static(traced):
+                record(rb, 0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
+                if p.barriers != 0:
+                    for j in range(nl):
+                        record(rb, j, BAR_INIT, wp.uint64(0), 0)
+            # the root record's two children, child 0 on top
+            s.st_rec[SB] = 1
+            s.st_size[SB] = nr
+            s.st_rec[SB + 1] = 0
+            s.st_size[SB + 1] = nr
+            sp = int(2)
+            max_sp = int(2)
+            clock = int(0)  # wave-loop iterations started: the stamp of SYNC events
+            nw = (nl + 63) // 64
+            status = int(STATUS_OK)
+            while sp > 0:
+                sp -= 1
+                rc = s.st_rec[SB + sp]
+                size = s.st_size[SB + sp]
+                rec = rc // 2
+                k = rc % 2
+                depth = bvh.depth[rec]
+                clock += 1
+                if wp.static(traced):
+                    for w in range(nw):
+                        record(rb, w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                        record(rb, w * 64, FETCH_NODE, p.node_base + wp.uint64(rec) * wp.uint64(NODE_BYTES), depth)
+                wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
+                wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(size))
+                nd = bvh.nodes[rec]
+                lo = wp.where(k == 0, nd.lo0, nd.lo1)
+                hi_b = wp.where(k == 0, nd.hi0, nd.hi1)
+                ref = nd.link[k]
+                cnt_tri = nd.link[2 + k]
+                kept = int(0)
+                if ref < 0:
+                    # leaf child: box-test the size rays, intersect the triangles of those that meet it
                     nst = (size + p.group - 1) // p.group
                     for stv in range(nst):
                         if p.strided != 0:
                             clock += 1
                             if wp.static(traced):
                                 for w in range(nw):
-                                    emit(tb, lane0 + w * 64, CSTRIDE, wp.uint64(0), depth)
+                                    record(rb, w * 64, LSTRIDE, wp.uint64(0), depth)
                         m = wp.min(p.group, size - stv * p.group)
+                        if wp.static(traced):
+                            for w in range(nw):  # lanes 0 .. m-1 have an entry
+                                record(rb, w * 64, LPREFIX, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
                         for j in range(m):
                             e = stv * p.group + j
-                            s.arena[A + e] = s.arena[A + OUT + e]
+                            rid = s.arena[A + e]
+                            r = r0 + rid
                             if wp.static(traced):
-                                emit(tb, lane0 + j, list_pc(p, OUT + e, CB_READ_L), list_addr(p, wg, OUT + e), depth)
-                                emit(tb, lane0 + j, list_pc(p, e, CB_WRITE_L), list_addr(p, wg, e), depth)
-            if kept > 0:
-                if sp + 2 > p.stack_cap:
-                    status = STATUS_OVERFLOW
+                                record(rb, j, list_pc(p, e, LEAF_LREAD_L), list_addr(p, wg, e), depth)
+                                record(rb, j, LEAF_RAY_READ,
+                                       p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES), depth)
+                            if p.any_hit != 0 and s.best_tri[r] >= 0:
+                                continue
+                            out.nodes[r] = out.nodes[r] + 1
+                            pre = s.pre[r]
+                            tmin = rays.tmin[r]
+                            best = s.best_t[r]
+                            if ray_box(pre, lo, hi_b, tmin, best) >= 0.0 and cnt_tri > 0:
+                                found = int(-1)
+                                f = -1 - ref
+                                for kk in range(cnt_tri):
+                                    ti = f + kk
+                                    out.tris[r] = out.tris[r] + 1
+                                    if wp.static(traced):
+                                        record(rb, j, FETCH_TRI,
+                                               p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
+                                    t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
+                                    if t >= 0.0:
+                                        best = t
+                                        found = ti
+                                        if p.any_hit != 0:
+                                            break
+                                if found >= 0:
+                                    s.best_t[r] = best
+                                    s.best_tri[r] = found
+                                    if wp.static(traced):
+                                        record(rb, j, HIT_WRITE,
+                                               p.hit_base + wp.uint64(g0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
+                                        record(rb, j, TMAX_WRITE,
+                                               p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28),
+                                               depth + 1)
                 else:
                     if wp.static(traced):
-                        emit(tb, lane0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    s.st_rec[SB + sp] = ref * 2 + 1
-                    s.st_size[SB + sp] = kept
-                    s.st_rec[SB + sp + 1] = ref * 2
-                    s.st_size[SB + sp + 1] = kept
-                    sp += 2
-                    max_sp = wp.max(max_sp, sp)
+                        if p.strided == 0:
+                            # the leaf pass's guard, issued with no lane: the uniform branch past it
+                            for w in range(nw):
+                                record(rb, w * 64, LPREFIX, wp.uint64(0), depth)
+                    nk = int(0)
+                    hi = size
+                    nrej = int(0)
+                    pos = int(0)
+                    while (p.inplace != 0 and nk < hi) or (p.inplace == 0 and pos < size):
+                        start = wp.where(p.inplace != 0, nk, pos)
+                        m = wp.min(p.group, wp.where(p.inplace != 0, hi - nk, size - pos))
+                        a = int(0)
+                        clock += 1
+                        if wp.static(traced):
+                            for w in range(nw):
+                                record(rb, w * 64, BLOCK, wp.uint64(0), depth)
+                                record(rb, w * 64, BPREFIX, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                        for j in range(m):
+                            e = start + j
+                            rid = s.arena[A + e]
+                            r = r0 + rid
+                            s.b_rid[BB + j] = rid
+                            keep = int(0)
+                            if wp.static(traced):
+                                record(rb, j, list_pc(p, e, LREAD_L), list_addr(p, wg, e), depth)
+                                record(rb, j, RAY_READ, p.ray_base + wp.uint64(g0 + rid) * wp.uint64(RAY_BYTES),
+                                       depth)
+                            if not (p.any_hit != 0 and s.best_tri[r] >= 0):
+                                out.nodes[r] = out.nodes[r] + 1
+                                if ray_box(s.pre[r], lo, hi_b, rays.tmin[r], s.best_t[r]) >= 0.0:
+                                    keep = 1
+                            s.b_keep[BB + j] = keep
+                            a += keep
+                        rj = m - a
+                        if wp.static(traced):
+                            jw = int(0)
+                            while jw < nl:
+                                record(rb, jw, CNT_ATOMIC, wp.uint64(p.count_off), depth)
+                                jw += 64
+                            for w in range(nw):
+                                if p.barriers != 0:
+                                    record(rb, w * 64, BAR_1, wp.uint64(0), depth)
+                                record(rb, w * 64, CNT_READ, wp.uint64(p.count_off), depth)
+                        if p.inplace != 0:
+                            u = hi - nk - m
+                            sv = wp.min(rj, u)
+                            for j in range(sv):
+                                e = hi - sv + j
+                                s.b_save[BB + j] = s.arena[A + e]
+                                if wp.static(traced):
+                                    record(rb, j, list_pc(p, e, SAVE_READ_L), list_addr(p, wg, e), depth)
+                            if wp.static(traced):
+                                if p.barriers != 0:
+                                    for w in range(nw):
+                                        record(rb, w * 64, BAR_2, wp.uint64(0), depth)
+                            ka = int(0)
+                            for j in range(m):
+                                e = int(0)
+                                if s.b_keep[BB + j] != 0:
+                                    e = nk + ka
+                                    ka += 1
+                                else:
+                                    e = hi - rj + (j - ka)
+                                s.arena[A + e] = s.b_rid[BB + j]
+                                if wp.static(traced):
+                                    record(rb, j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
+                            for j in range(sv):
+                                e = nk + a + j
+                                s.arena[A + e] = s.b_save[BB + j]
+                                if wp.static(traced):
+                                    record(rb, j, list_pc(p, e, SAVE_WRITE_L), list_addr(p, wg, e), depth)
+                            nk += a
+                            hi -= rj
+                        else:
+                            if wp.static(traced):
+                                if p.barriers != 0:
+                                    for w in range(nw):
+                                        record(rb, w * 64, BAR_2, wp.uint64(0), depth)
+                            ka = int(0)
+                            for j in range(m):
+                                e = int(0)
+                                if s.b_keep[BB + j] != 0:
+                                    e = OUT + nk + ka
+                                    ka += 1
+                                else:
+                                    e = OUT + size - nrej - rj + (j - ka)
+                                s.arena[A + e] = s.b_rid[BB + j]
+                                if wp.static(traced):
+                                    record(rb, j, list_pc(p, e, PWRITE_L), list_addr(p, wg, e), depth)
+                            nk += a
+                            nrej += rj
+                            pos += m
+                        if wp.static(traced):
+                            record(rb, 0, CNT_RESET, wp.uint64(p.count_off), depth)
+                            if p.barriers != 0:
+                                for w in range(nw):
+                                    record(rb, w * 64, BAR_3, wp.uint64(0), depth)
+                    kept = nk
+                    if p.inplace == 0:
+                        nst = (size + p.group - 1) // p.group
+                        for stv in range(nst):
+                            if p.strided != 0:
+                                clock += 1
+                                if wp.static(traced):
+                                    for w in range(nw):
+                                        record(rb, w * 64, CSTRIDE, wp.uint64(0), depth)
+                            m = wp.min(p.group, size - stv * p.group)
+                            for j in range(m):
+                                e = stv * p.group + j
+                                s.arena[A + e] = s.arena[A + OUT + e]
+                                if wp.static(traced):
+                                    record(rb, j, list_pc(p, OUT + e, CB_READ_L), list_addr(p, wg, OUT + e), depth)
+                                    record(rb, j, list_pc(p, e, CB_WRITE_L), list_addr(p, wg, e), depth)
+                if kept > 0:
+                    if sp + 2 > p.stack_cap:
+                        status = STATUS_OVERFLOW
+                    else:
+                        if wp.static(traced):
+                            record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                        s.st_rec[SB + sp] = ref * 2 + 1
+                        s.st_size[SB + sp] = kept
+                        s.st_rec[SB + sp + 1] = ref * 2
+                        s.st_size[SB + sp + 1] = kept
+                        sp += 2
+                        max_sp = wp.max(max_sp, sp)
+                if wp.static(traced):
+                    if p.barriers != 0:
+                        for w in range(nw):
+                            record(rb, w * 64, BAR_ITEM, wp.uint64(0), depth)
+                if status != STATUS_OK:
+                    break
+            out.wg_arena[tid] = wp.where(p.inplace != 0, nr, 2 * nr)
+            for i in range(nr):
+                r = r0 + i
+                out.status[r] = status
+                out.max_sp[r] = max_sp
+                bt = s.best_tri[r]
+                if status != STATUS_OK or bt < 0:
+                    out.tri[r] = -1
+                    out.t[r] = wp.inf
+                else:
+                    out.tri[r] = bvh.tri_ids[bt]
+                    out.t[r] = s.best_t[r]
             if wp.static(traced):
-                if p.barriers != 0:
-                    for w in range(nw):
-                        emit(tb, lane0 + w * 64, BAR_ITEM, wp.uint64(0), depth)
-            if status != STATUS_OK:
-                break
-        out.wg_arena[tid] = wp.where(p.inplace != 0, nr, 2 * nr)
-        for i in range(nr):
-            r = r0 + i
-            out.status[r] = status
-            out.max_sp[r] = max_sp
-            bt = s.best_tri[r]
-            if status != STATUS_OK or bt < 0:
-                out.tri[r] = -1
-                out.t[r] = wp.inf
-            else:
-                out.tri[r] = bvh.tri_ids[bt]
-                out.t[r] = s.best_t[r]
+                cursor = flush(rb, nl, lane0, cursor)
+        if wp.static(traced):
+            rb.total[0] = cursor
 
     return partition_traverse
 

@@ -79,7 +79,7 @@ import warp as wp
 
 from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, Sync, WaveLoop
 
-from .emitter import TraceBuffers, emit
+from .lane_record import LaneRec, begin, flush, record
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
 from . import resources
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
@@ -303,289 +303,301 @@ def prefers_child1(nd_lo0: wp.vec3, nd_hi0: wp.vec3, nd_lo1: wp.vec3, nd_hi1: wp
 
 def _make_kernel(traced: bool):
     @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
-    def stream_traverse(rays: Rays, bvh: Bvh2Arrays, p: StreamParams, tb: TraceBuffers, s: StreamScratch,
-                        out: StreamOut):
-        tid = wp.tid()
-        wg = p.wg_base + tid
-        r0 = tid * p.group  # first ray of the packet (launch-local)
-        nl = wp.min(p.group, p.n_rays - r0)  # lanes (= rays) of this workgroup
-        lane0 = p.lane_base + r0
-        A = tid * p.list_cap
-        SB = tid * p.stack_cap
-        PB = tid * 2 * MAX_GROUP
-        child = p.family == FAMILY_CHILD
-        for j in range(nl):
-            r = r0 + j
-            s.best_t[r] = rays.tmax[r]
-            s.best_tri[r] = -1
-            s.pre[r] = precompute(rays.origin[r], rays.direction[r])
-            out.nodes[r] = 0
-            out.tris[r] = 0
-            s.arena[A + j] = j
+    def stream_traverse(rays: Rays, bvh: Bvh2Arrays, p: StreamParams, rb: LaneRec, s: StreamScratch,
+                        out: StreamOut, wg_per_thread: int):
+        # traced: one thread runs every workgroup of the launch in order, so that their
+        # lane-ordered events fill the destination with a running cursor (kernels.lane_record)
+        t_first = wp.tid() * wg_per_thread
+        n_wg = (p.n_rays + p.group - 1) // p.group
+        cursor = wp.int64(0)
+        for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
+            wg = p.wg_base + tid
+            r0 = tid * p.group  # first ray of the packet (launch-local)
+            nl = wp.min(p.group, p.n_rays - r0)  # lanes (= rays) of this workgroup
+            lane0 = p.lane_base + r0
             if wp.static(traced):
-                emit(tb, lane0 + j, INIT_HIT, p.hit_base + wp.uint64(lane0 + j) * wp.uint64(HIT_BYTES), 0)
-                emit(tb, lane0 + j, list_pc(p, j, LIST_INIT_L), list_addr(p, wg, j), 0)
-        if wp.static(traced):
-            emit(tb, lane0, RESET_INIT, wp.uint64(p.count_off), 0)
-            emit(tb, lane0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
-            if p.barriers != 0:
-                for j in range(nl):
-                    emit(tb, lane0 + j, BAR_INIT, wp.uint64(0), 0)
-        s.st_node[SB] = 0
-        s.st_off[SB] = 0
-        s.st_cnt[SB] = nl
-        s.st_free[SB] = nl
-        sp = int(1)
-        max_sp = int(1)
-        max_arena = nl
-        visit = int(0)
-        clock = int(0)  # wave-loop iterations started: the stamp of SYNC events
-        nw = (nl + 63) // 64
-        status = int(STATUS_OK)
-        while sp > 0:
-            sp -= 1
-            node = s.st_node[SB + sp]
-            off = s.st_off[SB + sp]
-            cnt = s.st_cnt[SB + sp]
-            free = s.st_free[SB + sp]
-            depth = bvh.depth[node]
-            par = visit % 2
-            visit += 1
-            clock += 1
-            cbase = p.count_off + par * COUNTER_BYTES
-            if wp.static(traced):
-                for w in range(nw):
-                    emit(tb, lane0 + w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    emit(tb, lane0 + w * 64, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
-            wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
-            wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
-            nd = bvh.nodes[node]
-            ref0 = nd.link[0]
-            ref1 = nd.link[1]
-            base0 = free
-            base1 = free + cnt
-            fits = True
-            if p.inplace == 0 and free + 2 * cnt > p.list_cap:
-                fits = False
-            n0 = int(0)
-            n1 = int(0)
-            votes = int(0)
-            npairs = wp.where(child, 2 * cnt, cnt)
-            nstride = (npairs + nl - 1) // nl
-            if not fits:
-                nstride = 0
+                begin(rb, lane0, cursor)
+            A = tid * p.list_cap
+            SB = tid * p.stack_cap
+            PB = tid * 2 * MAX_GROUP
+            child = p.family == FAMILY_CHILD
+            for j in range(nl):
+                r = r0 + j
+                s.best_t[r] = rays.tmax[r]
+                s.best_tri[r] = -1
+                s.pre[r] = precompute(rays.origin[r], rays.direction[r])
+                out.nodes[r] = 0
+                out.tris[r] = 0
+                s.arena[A + j] = j
                 if wp.static(traced):
-                    if not child:
-                        # the guard of the lanes' work, issued with no lane: the packet overflowed
-                        for w in range(nw):
-                            emit(tb, lane0 + w * 64, PREFIX_A, wp.uint64(0), depth)
-            for st in range(nstride):
-                if child:
-                    clock += 1
-                    if wp.static(traced):
-                        for w in range(nw):
-                            emit(tb, lane0 + w * 64, STRIDE_A, wp.uint64(0), depth)
-                m = wp.min(nl, npairs - st * nl)
-                if wp.static(traced):
-                    for w in range(nw):  # lanes 0 .. m-1 have an entry
-                        emit(tb, lane0 + w * 64, PREFIX_A, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
-                # every lane's entry and ray record are read before any lane of the stride tests
-                for j in range(m):
-                    q = st * nl + j
-                    e = wp.where(child, q // 2, q)
-                    ai = off + e
-                    rid = s.arena[A + ai]
-                    r = r0 + rid
-                    s.p_rid[PB + q] = rid
-                    s.p_t[PB + q] = s.best_t[r]
-                    s.p_tri[PB + q] = s.best_tri[r]
-                    s.p_pos0[PB + q] = -1
-                    s.p_pos1[PB + q] = -1
-                    if wp.static(traced):
-                        emit(tb, lane0 + j, list_pc(p, ai, LREAD_L), list_addr(p, wg, ai), depth)
-                        emit(tb, lane0 + j, RAY_READ, p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES),
-                             depth)
-                for j in range(m):
-                    q = st * nl + j
-                    rid = s.p_rid[PB + q]
-                    r = r0 + rid
-                    best = s.p_t[PB + q]
-                    if p.any_hit != 0 and s.p_tri[PB + q] >= 0:
-                        continue  # the ray is done: it leaves every list
-                    k = wp.where(child, q % 2, -1)  # the lane's child, -1: both
-                    out.nodes[r] = out.nodes[r] + wp.where(k == 1, 0, 1)
-                    pre = s.pre[r]
-                    tmin = rays.tmin[r]
-                    e0 = float(-1.0)
-                    e1 = float(-1.0)
-                    if k != 1:
-                        e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
-                    if k != 0:
-                        e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
-                    hit0 = e0 >= 0.0 and (ref0 >= 0 or nd.link[2] > 0)
-                    hit1 = e1 >= 0.0 and (ref1 >= 0 or nd.link[3] > 0)
-                    n_leaf0 = wp.where(hit0 and ref0 < 0, nd.link[2], 0)
-                    n_leaf1 = wp.where(hit1 and ref1 < 0, nd.link[3], 0)
-                    found = int(-1)
-                    if n_leaf0 + n_leaf1 > 0:
-                        f0 = -1 - ref0
-                        f1 = -1 - ref1 - n_leaf0
-                        for kk in range(n_leaf0 + n_leaf1):
-                            ti = wp.where(kk < n_leaf0, f0 + kk, f1 + kk)
-                            out.tris[r] = out.tris[r] + 1
-                            if wp.static(traced):
-                                emit(tb, lane0 + j, FETCH_TRI, p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
-                                     depth + 1)
-                            t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
-                            if t >= 0.0:
-                                best = t
-                                found = ti
-                                if p.any_hit != 0:
-                                    break
-                    if found >= 0:
-                        if wp.static(traced):
-                            emit(tb, lane0 + j, HIT_UPDATE,
-                                 p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
-                            emit(tb, lane0 + j, TMAX_UPDATE,
-                                 p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28), depth + 1)
-                        # per ray: the lane owns the record; per child: an atomic minimum of
-                        # (distance, triangle), the order of the packed 64-bit value
-                        cur_t = s.best_t[r]
-                        if best < cur_t or (best == cur_t and found < s.best_tri[r]):
-                            s.best_t[r] = best
-                            s.best_tri[r] = found
-                    if p.any_hit != 0 and found >= 0:
-                        continue
-                    in0 = hit0 and ref0 >= 0 and e0 <= best
-                    in1 = hit1 and ref1 >= 0 and e1 <= best
-                    if k != 1 and prefers_child1(nd.lo0, nd.hi0, nd.lo1, nd.hi1, rays.direction[r]):
-                        votes += 1
-                        if wp.static(traced):
-                            emit(tb, lane0 + j, VOTE, wp.uint64(cbase + 8), depth)
-                    if in0:
-                        s.p_pos0[PB + q] = n0
-                        if wp.static(traced):
-                            emit(tb, lane0 + j, ATOM0, wp.uint64(cbase), depth)
-                        if p.inplace == 0:
-                            s.arena[A + base0 + n0] = rid
-                            if wp.static(traced):
-                                emit(tb, lane0 + j, list_pc(p, base0 + n0, W0_L), list_addr(p, wg, base0 + n0),
-                                     depth)
-                        n0 += 1
-                    if in1:
-                        s.p_pos1[PB + q] = n1
-                        if wp.static(traced):
-                            emit(tb, lane0 + j, ATOM1, wp.uint64(cbase + 4), depth)
-                        if p.inplace == 0:
-                            s.arena[A + base1 + n1] = rid
-                            if wp.static(traced):
-                                emit(tb, lane0 + j, list_pc(p, base1 + n1, W1_L), list_addr(p, wg, base1 + n1),
-                                     depth)
-                        n1 += 1
+                    record(rb, j, INIT_HIT, p.hit_base + wp.uint64(lane0 + j) * wp.uint64(HIT_BYTES), 0)
+                    record(rb, j, list_pc(p, j, LIST_INIT_L), list_addr(p, wg, j), 0)
             if wp.static(traced):
-                for w in range(nw):
-                    if p.barriers != 0:
-                        emit(tb, lane0 + w * 64, BAR_A, wp.uint64(0), depth)
-                    emit(tb, lane0 + w * 64, COUNT_READ, wp.uint64(cbase), depth)
-            near = wp.where(2 * votes > cnt, 1, 0)
-            n_near = wp.where(near == 1, n1, n0)
-            n_far = wp.where(near == 1, n0, n1)
-            near_off = int(0)
-            far_off = int(0)
-            near_free = int(0)
-            far_free = int(0)
-            if p.inplace != 0:
-                far_off = off
-                near_off = off + n_far
-                far_free = off + n_far
-                near_free = off + n_far + n_near
-                if off + n0 + n1 > p.list_cap:
-                    fits = False
-                else:
-                    max_arena = wp.max(max_arena, off + n0 + n1)
-                    b0 = wp.where(near == 0, near_off, far_off)
-                    b1 = wp.where(near == 1, near_off, far_off)
-                    nst = wp.where(fits, nstride, 0)
-                    for st in range(nst):
-                        if child:
-                            clock += 1
-                            if wp.static(traced):
-                                for w in range(nw):
-                                    emit(tb, lane0 + w * 64, STRIDE_B, wp.uint64(0), depth)
-                        m = wp.min(nl, npairs - st * nl)
-                        for j in range(m):
-                            q = st * nl + j
-                            rid = s.p_rid[PB + q]
-                            ps0 = s.p_pos0[PB + q]
-                            ps1 = s.p_pos1[PB + q]
-                            if wp.static(traced):
-                                if child and (ps0 >= 0 or ps1 >= 0):
-                                    emit(tb, lane0 + j, SYNC_B, wp.uint64(clock - 1), depth)
-                            if ps0 >= 0:
-                                s.arena[A + b0 + ps0] = rid
-                                if wp.static(traced):
-                                    emit(tb, lane0 + j, list_pc(p, b0 + ps0, W0_L), list_addr(p, wg, b0 + ps0), depth)
-                            if ps1 >= 0:
-                                s.arena[A + b1 + ps1] = rid
-                                if wp.static(traced):
-                                    emit(tb, lane0 + j, list_pc(p, b1 + ps1, W1_L), list_addr(p, wg, b1 + ps1), depth)
-                if wp.static(traced):
-                    if p.barriers != 0:
-                        for w in range(nw):
-                            emit(tb, lane0 + w * 64, BAR_W, wp.uint64(0), depth)
-            else:
-                near_off = wp.where(near == 1, base1, base0)
-                far_off = wp.where(near == 1, base0, base1)
-                near_free = base1 + n1
-                far_free = base1 + n1
-                if fits:
-                    max_arena = wp.max(max_arena, base1 + n1)
-            pushes = wp.where(n_far > 0, 1, 0) + wp.where(n_near > 0, 1, 0)
-            if sp + pushes > p.stack_cap:
-                fits = False
-            if not fits:
-                status = STATUS_OVERFLOW
-                pushes = 0
-            if wp.static(traced):
-                emit(tb, lane0, RESET, wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
-            if pushes > 0:
-                ref_near = wp.where(near == 1, ref1, ref0)
-                ref_far = wp.where(near == 1, ref0, ref1)
-                if n_far > 0:
-                    if wp.static(traced):
-                        emit(tb, lane0, PUSH_FAR, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    s.st_node[SB + sp] = ref_far
-                    s.st_off[SB + sp] = far_off
-                    s.st_cnt[SB + sp] = n_far
-                    s.st_free[SB + sp] = far_free
-                    sp += 1
-                if n_near > 0:
-                    if wp.static(traced):
-                        emit(tb, lane0, PUSH_NEAR, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    s.st_node[SB + sp] = ref_near
-                    s.st_off[SB + sp] = near_off
-                    s.st_cnt[SB + sp] = n_near
-                    s.st_free[SB + sp] = near_free
-                    sp += 1
-                max_sp = wp.max(max_sp, sp)
-            if wp.static(traced):
+                record(rb, 0, RESET_INIT, wp.uint64(p.count_off), 0)
+                record(rb, 0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
                 if p.barriers != 0:
+                    for j in range(nl):
+                        record(rb, j, BAR_INIT, wp.uint64(0), 0)
+            s.st_node[SB] = 0
+            s.st_off[SB] = 0
+            s.st_cnt[SB] = nl
+            s.st_free[SB] = nl
+            sp = int(1)
+            max_sp = int(1)
+            max_arena = nl
+            visit = int(0)
+            clock = int(0)  # wave-loop iterations started: the stamp of SYNC events
+            nw = (nl + 63) // 64
+            status = int(STATUS_OK)
+            while sp > 0:
+                sp -= 1
+                node = s.st_node[SB + sp]
+                off = s.st_off[SB + sp]
+                cnt = s.st_cnt[SB + sp]
+                free = s.st_free[SB + sp]
+                depth = bvh.depth[node]
+                par = visit % 2
+                visit += 1
+                clock += 1
+                cbase = p.count_off + par * COUNTER_BYTES
+                if wp.static(traced):
                     for w in range(nw):
-                        emit(tb, lane0 + w * 64, BAR_B, wp.uint64(0), depth)
-            if status != STATUS_OK:
-                break
-        out.wg_arena[tid] = max_arena
-        for j in range(nl):
-            r = r0 + j
-            out.status[r] = status
-            out.max_sp[r] = max_sp
-            bt = s.best_tri[r]
-            if status != STATUS_OK or bt < 0:
-                out.tri[r] = -1
-                out.t[r] = wp.inf
-            else:
-                out.tri[r] = bvh.tri_ids[bt]
-                out.t[r] = s.best_t[r]
+                        record(rb, w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                        record(rb, w * 64, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
+                wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
+                nd = bvh.nodes[node]
+                ref0 = nd.link[0]
+                ref1 = nd.link[1]
+                base0 = free
+                base1 = free + cnt
+                fits = True
+                if p.inplace == 0 and free + 2 * cnt > p.list_cap:
+                    fits = False
+                n0 = int(0)
+                n1 = int(0)
+                votes = int(0)
+                npairs = wp.where(child, 2 * cnt, cnt)
+                nstride = (npairs + nl - 1) // nl
+                if not fits:
+                    nstride = 0
+                    if wp.static(traced):
+                        if not child:
+                            # the guard of the lanes' work, issued with no lane: the packet overflowed
+                            for w in range(nw):
+                                record(rb, w * 64, PREFIX_A, wp.uint64(0), depth)
+                for st in range(nstride):
+                    if child:
+                        clock += 1
+                        if wp.static(traced):
+                            for w in range(nw):
+                                record(rb, w * 64, STRIDE_A, wp.uint64(0), depth)
+                    m = wp.min(nl, npairs - st * nl)
+                    if wp.static(traced):
+                        for w in range(nw):  # lanes 0 .. m-1 have an entry
+                            record(rb, w * 64, PREFIX_A, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                    # every lane's entry and ray record are read before any lane of the stride tests
+                    for j in range(m):
+                        q = st * nl + j
+                        e = wp.where(child, q // 2, q)
+                        ai = off + e
+                        rid = s.arena[A + ai]
+                        r = r0 + rid
+                        s.p_rid[PB + q] = rid
+                        s.p_t[PB + q] = s.best_t[r]
+                        s.p_tri[PB + q] = s.best_tri[r]
+                        s.p_pos0[PB + q] = -1
+                        s.p_pos1[PB + q] = -1
+                        if wp.static(traced):
+                            record(rb, j, list_pc(p, ai, LREAD_L), list_addr(p, wg, ai), depth)
+                            record(rb, j, RAY_READ, p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES),
+                                   depth)
+                    for j in range(m):
+                        q = st * nl + j
+                        rid = s.p_rid[PB + q]
+                        r = r0 + rid
+                        best = s.p_t[PB + q]
+                        if p.any_hit != 0 and s.p_tri[PB + q] >= 0:
+                            continue  # the ray is done: it leaves every list
+                        k = wp.where(child, q % 2, -1)  # the lane's child, -1: both
+                        out.nodes[r] = out.nodes[r] + wp.where(k == 1, 0, 1)
+                        pre = s.pre[r]
+                        tmin = rays.tmin[r]
+                        e0 = float(-1.0)
+                        e1 = float(-1.0)
+                        if k != 1:
+                            e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
+                        if k != 0:
+                            e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
+                        hit0 = e0 >= 0.0 and (ref0 >= 0 or nd.link[2] > 0)
+                        hit1 = e1 >= 0.0 and (ref1 >= 0 or nd.link[3] > 0)
+                        n_leaf0 = wp.where(hit0 and ref0 < 0, nd.link[2], 0)
+                        n_leaf1 = wp.where(hit1 and ref1 < 0, nd.link[3], 0)
+                        found = int(-1)
+                        if n_leaf0 + n_leaf1 > 0:
+                            f0 = -1 - ref0
+                            f1 = -1 - ref1 - n_leaf0
+                            for kk in range(n_leaf0 + n_leaf1):
+                                ti = wp.where(kk < n_leaf0, f0 + kk, f1 + kk)
+                                out.tris[r] = out.tris[r] + 1
+                                if wp.static(traced):
+                                    record(rb, j, FETCH_TRI, p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
+                                           depth + 1)
+                                t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
+                                if t >= 0.0:
+                                    best = t
+                                    found = ti
+                                    if p.any_hit != 0:
+                                        break
+                        if found >= 0:
+                            if wp.static(traced):
+                                record(rb, j, HIT_UPDATE,
+                                       p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
+                                record(rb, j, TMAX_UPDATE,
+                                       p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28),
+                                       depth + 1)
+                            # per ray: the lane owns the record; per child: an atomic minimum of
+                            # (distance, triangle), the order of the packed 64-bit value
+                            cur_t = s.best_t[r]
+                            if best < cur_t or (best == cur_t and found < s.best_tri[r]):
+                                s.best_t[r] = best
+                                s.best_tri[r] = found
+                        if p.any_hit != 0 and found >= 0:
+                            continue
+                        in0 = hit0 and ref0 >= 0 and e0 <= best
+                        in1 = hit1 and ref1 >= 0 and e1 <= best
+                        if k != 1 and prefers_child1(nd.lo0, nd.hi0, nd.lo1, nd.hi1, rays.direction[r]):
+                            votes += 1
+                            if wp.static(traced):
+                                record(rb, j, VOTE, wp.uint64(cbase + 8), depth)
+                        if in0:
+                            s.p_pos0[PB + q] = n0
+                            if wp.static(traced):
+                                record(rb, j, ATOM0, wp.uint64(cbase), depth)
+                            if p.inplace == 0:
+                                s.arena[A + base0 + n0] = rid
+                                if wp.static(traced):
+                                    record(rb, j, list_pc(p, base0 + n0, W0_L), list_addr(p, wg, base0 + n0),
+                                           depth)
+                            n0 += 1
+                        if in1:
+                            s.p_pos1[PB + q] = n1
+                            if wp.static(traced):
+                                record(rb, j, ATOM1, wp.uint64(cbase + 4), depth)
+                            if p.inplace == 0:
+                                s.arena[A + base1 + n1] = rid
+                                if wp.static(traced):
+                                    record(rb, j, list_pc(p, base1 + n1, W1_L), list_addr(p, wg, base1 + n1),
+                                           depth)
+                            n1 += 1
+                if wp.static(traced):
+                    for w in range(nw):
+                        if p.barriers != 0:
+                            record(rb, w * 64, BAR_A, wp.uint64(0), depth)
+                        record(rb, w * 64, COUNT_READ, wp.uint64(cbase), depth)
+                near = wp.where(2 * votes > cnt, 1, 0)
+                n_near = wp.where(near == 1, n1, n0)
+                n_far = wp.where(near == 1, n0, n1)
+                near_off = int(0)
+                far_off = int(0)
+                near_free = int(0)
+                far_free = int(0)
+                if p.inplace != 0:
+                    far_off = off
+                    near_off = off + n_far
+                    far_free = off + n_far
+                    near_free = off + n_far + n_near
+                    if off + n0 + n1 > p.list_cap:
+                        fits = False
+                    else:
+                        max_arena = wp.max(max_arena, off + n0 + n1)
+                        b0 = wp.where(near == 0, near_off, far_off)
+                        b1 = wp.where(near == 1, near_off, far_off)
+                        nst = wp.where(fits, nstride, 0)
+                        for st in range(nst):
+                            if child:
+                                clock += 1
+                                if wp.static(traced):
+                                    for w in range(nw):
+                                        record(rb, w * 64, STRIDE_B, wp.uint64(0), depth)
+                            m = wp.min(nl, npairs - st * nl)
+                            for j in range(m):
+                                q = st * nl + j
+                                rid = s.p_rid[PB + q]
+                                ps0 = s.p_pos0[PB + q]
+                                ps1 = s.p_pos1[PB + q]
+                                if wp.static(traced):
+                                    if child and (ps0 >= 0 or ps1 >= 0):
+                                        record(rb, j, SYNC_B, wp.uint64(clock - 1), depth)
+                                if ps0 >= 0:
+                                    s.arena[A + b0 + ps0] = rid
+                                    if wp.static(traced):
+                                        record(rb, j, list_pc(p, b0 + ps0, W0_L), list_addr(p, wg, b0 + ps0), depth)
+                                if ps1 >= 0:
+                                    s.arena[A + b1 + ps1] = rid
+                                    if wp.static(traced):
+                                        record(rb, j, list_pc(p, b1 + ps1, W1_L), list_addr(p, wg, b1 + ps1), depth)
+                    if wp.static(traced):
+                        if p.barriers != 0:
+                            for w in range(nw):
+                                record(rb, w * 64, BAR_W, wp.uint64(0), depth)
+                else:
+                    near_off = wp.where(near == 1, base1, base0)
+                    far_off = wp.where(near == 1, base0, base1)
+                    near_free = base1 + n1
+                    far_free = base1 + n1
+                    if fits:
+                        max_arena = wp.max(max_arena, base1 + n1)
+                pushes = wp.where(n_far > 0, 1, 0) + wp.where(n_near > 0, 1, 0)
+                if sp + pushes > p.stack_cap:
+                    fits = False
+                if not fits:
+                    status = STATUS_OVERFLOW
+                    pushes = 0
+                if wp.static(traced):
+                    record(rb, 0, RESET, wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
+                if pushes > 0:
+                    ref_near = wp.where(near == 1, ref1, ref0)
+                    ref_far = wp.where(near == 1, ref0, ref1)
+                    if n_far > 0:
+                        if wp.static(traced):
+                            record(rb, 0, PUSH_FAR, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                        s.st_node[SB + sp] = ref_far
+                        s.st_off[SB + sp] = far_off
+                        s.st_cnt[SB + sp] = n_far
+                        s.st_free[SB + sp] = far_free
+                        sp += 1
+                    if n_near > 0:
+                        if wp.static(traced):
+                            record(rb, 0, PUSH_NEAR, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                        s.st_node[SB + sp] = ref_near
+                        s.st_off[SB + sp] = near_off
+                        s.st_cnt[SB + sp] = n_near
+                        s.st_free[SB + sp] = near_free
+                        sp += 1
+                    max_sp = wp.max(max_sp, sp)
+                if wp.static(traced):
+                    if p.barriers != 0:
+                        for w in range(nw):
+                            record(rb, w * 64, BAR_B, wp.uint64(0), depth)
+                if status != STATUS_OK:
+                    break
+            out.wg_arena[tid] = max_arena
+            for j in range(nl):
+                r = r0 + j
+                out.status[r] = status
+                out.max_sp[r] = max_sp
+                bt = s.best_tri[r]
+                if status != STATUS_OK or bt < 0:
+                    out.tri[r] = -1
+                    out.t[r] = wp.inf
+                else:
+                    out.tri[r] = bvh.tri_ids[bt]
+                    out.t[r] = s.best_t[r]
+            if wp.static(traced):
+                cursor = flush(rb, nl, lane0, cursor)
+        if wp.static(traced):
+            rb.total[0] = cursor
 
     return stream_traverse
 

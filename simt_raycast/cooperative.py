@@ -45,20 +45,22 @@ import numpy as np
 import warp as wp
 
 import kernels
+from kernels import lane_record
 from kernels import partition as kp
 from kernels import ray_streaming as ks
 from kernels import stack_traversal as st
 
 from .addressmap import AddressMap
 from .rays import Hits, RaySet
-from .traverse import (WAVE, Accel, StackOverflowError, TraversalResult, Variant, _empty_buffers, _EventStore,
-                       _finish, finish_stats, register_variant)
+from .traverse import (WAVE, Accel, StackOverflowError, TraversalResult, Variant, _EventStore, _finish,
+                       finish_stats, register_variant)
 
 WORKGROUP_SIZES = (64, 128, 256)
 #: Default LDS per workgroup for stacks and lists: 16 KB, what a 64-entry LDS stack takes per
 #: wave in ``stack-lds`` (the measurements' kernels needed 10 to 15 KB per wave for 20 levels).
 DEFAULT_LDS_BUDGET = 16384
 
+_EMPTY_REC = lane_record.empty()
 _FAMILY = {"stream-ray": ks.FAMILY_RAY, "stream-child": ks.FAMILY_CHILD}
 
 
@@ -166,7 +168,7 @@ def address_map_for(accel: Accel, n_rays: int, plan: MemoryPlan) -> AddressMap:
 class _Worker:
     """One launching thread's scratch memory, sized for a chunk and reused across its chunks."""
 
-    def __init__(self, partition: bool, plan: MemoryPlan, chunk: int):
+    def __init__(self, partition: bool, plan: MemoryPlan, chunk: int, events_per_ray: int):
         dev = kernels.DEVICE
         n_wg = -(-chunk // plan.packet)
         i32 = lambda n: wp.empty(max(n, 1), dtype=wp.int32, device=dev)  # noqa: E731
@@ -188,9 +190,13 @@ class _Worker:
         self.scratch = s
         self.depth_visits = np.zeros(256, np.int64)
         self.depth_entries = np.zeros(256, np.int64)
-        self.staging = None
         self.sorted = None
-        self.count = wp.empty(chunk * 4 + 1, dtype=wp.int64, device=dev)
+        self.events_per_ray = float(events_per_ray)
+        # wave leaders (lane 0 of each wave) record the wave-uniform instructions: several
+        # times the events of the other lanes
+        caps = np.full(plan.group, 4 * events_per_ray, np.int64)
+        caps[::WAVE] = 32 * events_per_ray
+        self.buckets = lane_record.LaneBuckets(plan.group, caps, dev)
 
 
 #: Rays per launch at most (see run_cooperative).
@@ -298,8 +304,8 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
     mod = kp if partition else ks
     kernel = mod.KERNEL_TRACED if traced else mod.KERNEL_PLAIN
 
-    # a launch records into a staging store before the lane sort: a cooperative ray has hundreds
-    # of events, so chunks are kept small enough for that store to stay small
+    # without kept events a launch records into a scratch store of its own: a cooperative ray
+    # has hundreds of events, so chunks are kept small enough for that store to stay small
     chunk = max(P, -(-min(chunk_rays, MAX_CHUNK_RAYS) // P) * P)
     starts = list(range(0, n, chunk))
     n_chunks = len(starts)
@@ -316,7 +322,7 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
     span = [0, n_chunks - 1]
     lock = threading.Lock()
     errors: list = []
-    workers = [_Worker(partition, plan, chunk) for _ in range(threads)]
+    workers = [_Worker(partition, plan, chunk, events_per_ray_hint) for _ in range(threads)]
 
     def take(slot: int):
         with lock:
@@ -342,42 +348,36 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
         pc = params(lo, hi)
         dim = -(-(hi - lo) // P)
         if not traced:
-            wp.launch(kernel, dim=dim, inputs=[rs, bvh_arrays, pc, _empty_buffers(), wk.scratch, o], device=dev)
+            wp.launch(kernel, dim=dim, inputs=[rs, bvh_arrays, pc, _EMPTY_REC, wk.scratch, o, 1], device=dev)
             wk.depth_visits += visits
             wk.depth_entries += entries
             return
-        stage = wk.staging
-        if stage is None:
-            stage = wk.staging = _EventStore((hi - lo) * events_per_ray_hint)
-        stage.used = 0
-        want = (hi - lo) * events_per_ray_hint
+        # the kernel writes each workgroup's events, lane by lane, straight to their place in
+        # the destination (kernels.lane_record); no staging, no sort
+        if keep:
+            dest = result if slot == 0 else side
+        else:
+            dest = wk.sorted  # events not kept: recorded into a reused scratch store
+            if dest is None:
+                dest = wk.sorted = _EventStore((hi - lo) * per_ray)
+            dest.used = 0
+        dest.reserve(int((hi - lo) * wk.events_per_ray * 1.1) + 1024)
+        buckets = wk.buckets
         while True:
-            stage.reserve(want)
-            wp.launch(kernel, dim=dim, inputs=[rs, bvh_arrays, pc, stage.buffers(), wk.scratch, o], device=dev)
-            used = stage.written()
-            if used <= stage.capacity:
+            at = dest.used
+            rb = buckets.struct(dest._wp["lane"][at:], dest._wp["pc"][at:], dest._wp["addr"][at:],
+                                dest._wp["depth"][at:])
+            wp.launch(kernel, dim=1, inputs=[rs, bvh_arrays, pc, rb, wk.scratch, o, dim], device=dev)
+            used, held = buckets.result()
+            if held and used <= dest.capacity - at:
                 break
-            want = int(used * 1.25) + 1024  # the chunk did not fit: grow and rerun it
+            dest.reserve(int(used * 1.1) + 1024)  # the chunk did not fit: grow and rerun it
             visits[:] = 0  # the rerun counts again
             entries[:] = 0
         wk.depth_visits += visits
         wk.depth_entries += entries
         n_events[ci] = used
-        # the lane sort is part of recording: without kept events it sorts into a scratch store
-        if keep:
-            dest = result if slot == 0 else side
-        else:
-            dest = wk.sorted
-            if dest is None:
-                dest = wk.sorted = _EventStore(used)
-            dest.used = 0
-        dest.reserve(used)
-        first = pc.lane_base
-        n_l = lanes_of(hi) - lanes_of(lo)
-        wp.launch(ks.lane_sort, dim=1, device=dev, inputs=[
-            stage._wp["lane"], stage._wp["pc"], stage._wp["addr"], stage._wp["depth"], used, first, n_l,
-            wk.count, dest._wp["lane"][dest.used:], dest._wp["pc"][dest.used:], dest._wp["addr"][dest.used:],
-            dest._wp["depth"][dest.used:]])
+        wk.events_per_ray = max(wk.events_per_ray, used / (hi - lo))
         if keep and slot == 1:
             placed[ci] = (dest.used, used)
         dest.used += used
