@@ -5,9 +5,10 @@
 Each variant is traced on both cores (two launching threads) with recording on
 and the events not kept (``keep_events=False``: a 1024x768 trace of a
 cooperative variant holds hundreds of millions of events); for the cooperative
-variants recording includes their lane sort. Prints, per ray type, the best of
-``--repeat`` runs after a warm-up: traced Mrays/s, its ratio to stack-lds
-(target 0.25), events per ray and the per-workgroup memory.
+variants recording includes writing the events in lane order
+(:mod:`kernels.lane_record`). Prints, per ray type, the best of ``--repeat``
+runs after a warm-up: traced Mrays/s, its ratio to stack-lds (target 0.25),
+events per ray and the per-workgroup memory.
 """
 
 from __future__ import annotations

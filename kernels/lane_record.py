@@ -21,7 +21,7 @@ silently cut short. Lanes that record the wave-uniform instructions (the first
 lane of each wave) have several times the others' events, hence per-lane
 capacities.
 
-A bucket entry is two 64-bit words: the address, then ``pc | depth << 16``.
+A bucket entry is two 64-bit words (:data:`vec2ul`): the address, then ``pc | depth << 16``.
 """
 
 from __future__ import annotations
@@ -36,11 +36,15 @@ BUCKET_PAD_EVENTS = 8
 MAX_DESTINATION = 2**31 - 1
 
 
+#: A bucket entry: the address, then ``pc | depth << 16`` (one 16-byte access a side).
+vec2ul = wp.types.vector(length=2, dtype=wp.uint64)
+
+
 @wp.struct
 class LaneRec:
     """Buckets of one workgroup's lanes, the destination and the launch's counters."""
 
-    ev: wp.array(dtype=wp.uint64)  # buckets, 2 words an event
+    ev: wp.array(dtype=vec2ul)  # buckets
     start: wp.array(dtype=wp.int32)  # per lane slot: first event of its bucket (slot 0: destination index)
     pos: wp.array(dtype=wp.int32)  # per lane slot: next event to write (start when empty)
     end: wp.array(dtype=wp.int32)  # per lane slot: start + cap (slot 0: the destination's size)
@@ -75,8 +79,7 @@ def record(rb: LaneRec, j: int, pc: int, addr: wp.uint64, depth: int):
             rb.dst_depth[o] = wp.uint8(wp.min(depth, 255))
             rb.dst_lane[o] = rb.lane0[0]
         else:
-            rb.ev[2 * o] = addr
-            rb.ev[2 * o + 1] = wp.uint64(pc) | (wp.uint64(wp.min(depth, 255)) << wp.uint64(16))
+            rb.ev[o] = vec2ul(addr, wp.uint64(pc) | (wp.uint64(wp.min(depth, 255)) << wp.uint64(16)))
 
 
 @wp.func
@@ -102,10 +105,10 @@ def flush(rb: LaneRec, n_lanes: int, lane0: int, cursor: wp.int64):
             lane = wp.uint32(lane0 + j)
             w = b
             while w < e:
-                meta = rb.ev[2 * w + 1]
-                rb.dst_addr[o] = rb.ev[2 * w]
-                rb.dst_pc[o] = wp.uint16(meta & wp.uint64(0xFFFF))
-                rb.dst_depth[o] = wp.uint8(meta >> wp.uint64(16))
+                v = rb.ev[w]
+                rb.dst_addr[o] = v[0]
+                rb.dst_pc[o] = wp.uint16(v[1] & wp.uint64(0xFFFF))
+                rb.dst_depth[o] = wp.uint8(v[1] >> wp.uint64(16))
                 rb.dst_lane[o] = lane
                 o += 1
                 w += 1
@@ -136,9 +139,9 @@ class LaneBuckets:
     def _layout(self):
         size = self.caps + BUCKET_PAD_EVENTS
         start = np.concatenate([[0], np.cumsum(size)[:-1]])
-        if 2 * (start[-1] + size[-1]) > MAX_DESTINATION:
-            raise ValueError(f"lane buckets of {int(self.caps.max())} events a lane exceed 2^31 words")
-        self.ev = wp.empty(int(2 * (start[-1] + size[-1])), dtype=wp.uint64, device=self.device)
+        if start[-1] + size[-1] > MAX_DESTINATION:
+            raise ValueError(f"lane buckets of {int(self.caps.max())} events a lane exceed 2^31 entries")
+        self.ev = wp.empty(int(start[-1] + size[-1]), dtype=vec2ul, device=self.device)
         self.start = wp.array(start.astype(np.int32), dtype=wp.int32, device=self.device)
         self.pos = wp.array(start.astype(np.int32), dtype=wp.int32, device=self.device)
         self.end = wp.array((start + self.caps).astype(np.int32), dtype=wp.int32, device=self.device)
@@ -173,7 +176,7 @@ def empty() -> LaneRec:
     dev = "cpu"
     rb = LaneRec()
     i32 = lambda: wp.zeros(1, dtype=wp.int32, device=dev)  # noqa: E731
-    rb.ev = wp.zeros(1, dtype=wp.uint64, device=dev)
+    rb.ev = wp.zeros(1, dtype=vec2ul, device=dev)
     rb.start, rb.pos, rb.end, rb.need = i32(), i32(), i32(), i32()
     rb.total = wp.zeros(1, dtype=wp.int64, device=dev)
     rb.lane0 = wp.zeros(1, dtype=wp.uint32, device=dev)

@@ -31,8 +31,9 @@ its ray record in global memory (RAY_READ reads it with the ray; a closer hit
 stores the hit record and the new tmax); any hit treats a ray with a hit as
 rejected everywhere.
 
-Events are recorded per lane in hardware order by one Warp thread per
-workgroup, then sorted by lane (:func:`kernels.ray_streaming.lane_sort`).
+Events are recorded per lane in hardware order into per-lane buckets
+(:mod:`kernels.lane_record`), copied out lane by lane when the workgroup ends,
+one Warp thread running all the launch's workgroups in order when traced.
 Wave-uniform work (POP, FETCH_NODE, the BLOCK and stride heads, CNT_READ,
 barriers) is recorded once per wave by its first lane; items, blocks and
 strides are wave loops, and a lane's reads in one start with a SYNC marker

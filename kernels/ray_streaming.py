@@ -16,8 +16,12 @@ one per lane, consecutive in dispatch order) and performs its lanes' work lane
 by lane in explicit loops, recording each lane's events under that lane's id in
 the order the hardware issues them: every value a wave instruction reads is
 read for all its lanes before any lane's later instruction writes (the stride's
-hit records are read, then tested). Events come out grouped by instruction;
-:func:`lane_sort` orders them by lane (stable), each lane's in program order.
+hit records are read, then tested). Each event goes to its lane's bucket
+(:mod:`kernels.lane_record`), and when the workgroup ends the buckets are copied
+out lane by lane: the trace is grouped by lane, each lane's in program order,
+with no sort. In the traced kernel one Warp thread runs all the launch's
+workgroups in order (``wg_per_thread`` = the launch's workgroups), so they fill
+the destination in dispatch order; the plain kernel runs a workgroup a thread.
 
 Per node visit (the program of :func:`program` says the same as a grammar;
 ``u`` marks a wave-uniform instruction, recorded once per wave by its first lane)::
@@ -605,35 +609,3 @@ def _make_kernel(traced: bool):
 #: The kernel with and without recording, compiled from the one source above.
 KERNEL_TRACED = _make_kernel(True)
 KERNEL_PLAIN = _make_kernel(False)
-
-
-@wp.kernel(module="unique", enable_backward=False)
-def lane_sort(src_lane: wp.array(dtype=wp.uint32), src_pc: wp.array(dtype=wp.uint16),
-              src_addr: wp.array(dtype=wp.uint64), src_depth: wp.array(dtype=wp.uint8), n: int,
-              first_lane: int, n_lanes: int, count: wp.array(dtype=wp.int64),
-              dst_lane: wp.array(dtype=wp.uint32), dst_pc: wp.array(dtype=wp.uint16),
-              dst_addr: wp.array(dtype=wp.uint64), dst_depth: wp.array(dtype=wp.uint8)):
-    """Stable counting sort of ``n`` events of lanes ``first_lane .. first_lane + n_lanes - 1`` by lane.
-
-    One thread: count per lane, exclusive prefix, scatter in source order (so each
-    lane keeps its program order). ``count`` has ``n_lanes + 1`` entries.
-    """
-    for i in range(n_lanes + 1):
-        count[i] = wp.int64(0)
-    i = int(0)
-    while i < n:
-        li = int(src_lane[i]) - first_lane
-        count[li + 1] = count[li + 1] + wp.int64(1)
-        i += 1
-    for l in range(n_lanes):
-        count[l + 1] = count[l + 1] + count[l]
-    i = int(0)
-    while i < n:
-        li = int(src_lane[i]) - first_lane
-        o = count[li]
-        count[li] = o + wp.int64(1)
-        dst_lane[o] = src_lane[i]
-        dst_pc[o] = src_pc[i]
-        dst_addr[o] = src_addr[i]
-        dst_depth[o] = src_depth[i]
-        i += 1

@@ -17,10 +17,12 @@ partition-copy         bvh2_partitioning_copy                            kernels
 A workgroup of ``workgroup_size`` lanes (64, 128 or 256: one to four waves)
 takes a packet of as many consecutive rays in dispatch order, one ray slot per
 lane, so the trace's lanes are the rays' slots as for every other variant.
-The kernel records each lane's events in hardware issue order; the runner
-sorts each launch's events by lane (a native stable counting sort) into the
-result. Rays are cut into chunks of whole packets and two Python threads
-launch them, as :func:`simt_raycast.traverse.run` does.
+The kernel records each lane's events in hardware issue order into that
+lane's bucket and copies the buckets out lane by lane when the workgroup ends
+(:mod:`kernels.lane_record`), straight into the result: no staging, no sort.
+Rays are cut into chunks of whole packets and two Python threads launch them,
+each with its own buckets and scratch, as :func:`simt_raycast.traverse.run`
+does; a chunk whose buckets or destination were too small is rerun with more.
 
 Memory. A workgroup's node stack, counters and list arena are sized for the
 worst case of the tree's depth (``kernels.ray_streaming.capacity``,
@@ -190,7 +192,7 @@ class _Worker:
         self.scratch = s
         self.depth_visits = np.zeros(256, np.int64)
         self.depth_entries = np.zeros(256, np.int64)
-        self.sorted = None
+        self.scratch_events = None  # where a chunk records when the events are not kept
         self.events_per_ray = float(events_per_ray)
         # wave leaders (lane 0 of each wave) record the wave-uniform instructions: several
         # times the events of the other lanes
@@ -357,9 +359,9 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
         if keep:
             dest = result if slot == 0 else side
         else:
-            dest = wk.sorted  # events not kept: recorded into a reused scratch store
+            dest = wk.scratch_events  # events not kept: recorded into a reused scratch store
             if dest is None:
-                dest = wk.sorted = _EventStore((hi - lo) * per_ray)
+                dest = wk.scratch_events = _EventStore((hi - lo) * per_ray)
             dest.used = 0
         dest.reserve(int((hi - lo) * wk.events_per_ray * 1.1) + 1024)
         buckets = wk.buckets

@@ -2,12 +2,15 @@
 
 import numpy as np
 import pytest
+import warp as wp
 
 from cachemodel.replay import replay
 from cachemodel.simulate import simulate
+from kernels import lane_record
 from kernels import partition as kp
 from kernels import ray_streaming as ks
 from simt_raycast.catalogue import load_scene, scene_dir
+from simt_raycast import cooperative as coop
 from simt_raycast.cooperative import ListOverflowError, memory_plan
 from simt_raycast.rays import make_rays
 from simt_raycast.reference import compare_hits, reference_for
@@ -275,3 +278,64 @@ def test_workgroups_of_four_waves():
         assert res.program.waves_per_workgroup == 4
         assert compare_hits(res.hits, ref.intersect(rays), rays, sc.triangles).n_unexplained == 0
         replay(res.program, res.events)
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _record_issue_order(wg_first: wp.array(dtype=wp.int32), slot: wp.array(dtype=wp.int32),
+                        pc: wp.array(dtype=wp.int32), addr: wp.array(dtype=wp.uint64),
+                        depth: wp.array(dtype=wp.int32), lanes: int, rb: lane_record.LaneRec):
+    cursor = wp.int64(0)
+    for g in range(wg_first.shape[0] - 1):
+        lane0 = 1000 + g * lanes
+        lane_record.begin(rb, lane0, cursor)
+        for i in range(wg_first[g], wg_first[g + 1]):
+            lane_record.record(rb, slot[i], pc[i], addr[i], depth[i])
+        cursor = lane_record.flush(rb, lanes, lane0, cursor)
+    rb.total[0] = cursor
+
+
+def test_lane_record_is_the_stable_lane_sort_of_the_issue_order():
+    """Buckets too small and a destination too short are reported, never clipped; once grown,
+    the record is each workgroup's issue-order events stably sorted by lane."""
+    rng = np.random.default_rng(3)
+    lanes, n_wg = 64, 5
+    sizes = rng.integers(200, 3000, n_wg)
+    first = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
+    n = int(first[-1])
+    # the wave's first lane records the uniform work: half the events
+    slot = np.where(rng.random(n) < 0.5, 0, rng.integers(0, lanes, n)).astype(np.int32)
+    pc = rng.integers(0, 40, n).astype(np.int32)
+    addr = rng.integers(0, 2**63, n, dtype=np.int64).astype(np.uint64)
+    depth = rng.integers(0, 300, n).astype(np.int32)  # stored clamped to 255
+    g_of = np.repeat(np.arange(n_wg), sizes)
+    order = np.lexsort((np.arange(n), slot, g_of))  # stable by lane within each workgroup
+    want_lane = (1000 + g_of * lanes + slot)[order]
+    buckets = lane_record.LaneBuckets(lanes, np.full(lanes, 8))
+    room = 100
+    inputs = [wp.array(a) for a in (first, slot, pc, addr, depth)]
+    for attempt in range(10):
+        dst = [wp.zeros(room, dtype=d) for d in (wp.uint32, wp.uint16, wp.uint64, wp.uint8)]
+        wp.launch(_record_issue_order, dim=1, inputs=[*inputs, lanes, buckets.struct(*dst)])
+        total, held = buckets.result()
+        assert total == n  # counted even when nothing fits
+        if held and total <= room:
+            break
+        room = max(room, total)
+    assert attempt >= 1 and room > 100 and (buckets.caps[1:] > 8).all()  # both had to grow
+    np.testing.assert_array_equal(dst[0].numpy(), want_lane)
+    np.testing.assert_array_equal(dst[1].numpy(), pc[order])
+    np.testing.assert_array_equal(dst[2].numpy(), addr[order])
+    np.testing.assert_array_equal(dst[3].numpy(), np.minimum(depth, 255)[order])
+
+
+def test_small_buckets_and_event_room_do_not_change_the_trace(monkeypatch):
+    acc = accel_of("bumpy")
+    rays = make_rays(acc.scene, "bounce1", 40, 30, seed=4)
+    for name in ("stream-child-inplace", "partition-copy"):
+        a = run(name, acc, rays, chunk_rays=512)
+        with monkeypatch.context() as m:
+            m.setattr(coop, "EVENTS_PER_RAY_ROOM", 1)
+            b = run(name, acc, rays, chunk_rays=512, events_per_ray_hint=1)  # grow and rerun
+        for f in ("lane", "pc", "addr", "depth"):
+            np.testing.assert_array_equal(getattr(a.events, f), getattr(b.events, f))
+        assert a.stats == b.stats and a.n_events == b.n_events
