@@ -59,7 +59,7 @@ def main(argv=None):
               f"{base.program.lds_bytes_per_wave} | - |", flush=True)
         for name in COOP:
             t, res = _best(name, accel, rays, args.repeat)
-            st = res.stats
+            st = res.stats["plan"]
             print(f"| {kind} | {name} | {n / t / 1e6:.3f} | {base_t / t:.2f} | {res.n_events / n:.0f} | "
                   f"{st['lds_bytes_per_workgroup']} | {st['global_list_bytes'] / 2**20:.1f} |", flush=True)
 

@@ -339,3 +339,16 @@ def test_small_buckets_and_event_room_do_not_change_the_trace(monkeypatch):
         for f in ("lane", "pc", "addr", "depth"):
             np.testing.assert_array_equal(getattr(a.events, f), getattr(b.events, f))
         assert a.stats == b.stats and a.n_events == b.n_events
+
+
+def test_benchmark_script_prints_every_variant(capsys):
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parent.parent / "bench" / "bench_cooperative.py"
+    spec = importlib.util.spec_from_file_location("bench_cooperative", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    bench.main(["--scene", "bumpy", "--resolution", "32x24", "--rays", "primary"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| primary |")]
+    assert [r.split("|")[2].strip() for r in rows] == ["stack-lds", *COOP]
