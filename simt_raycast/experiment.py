@@ -266,6 +266,25 @@ def _reference_hits(ref, rays, step: int) -> Hits:
     return Hits(tri=tri, t=t)
 
 
+#: A streamed run's slices hold at most about ``chunk_lanes`` x this many events: a
+#: single-ray variant records 30 to 110 events a ray, so its slices are ``chunk_lanes``
+#: rays; a cooperative one records several times that, so its slices get fewer rays
+#: and event memory stays bounded whatever the variant.
+SLICE_EVENTS_PER_LANE = 100
+#: Rays of a run's first slice, which measures its events per ray.
+FIRST_SLICE_LANES = 4096
+
+
+def slice_lanes(events_per_lane: float, budget_events: float, multiple: int, most: int) -> int:
+    """Lanes of the next slice: ``budget_events`` worth at ``events_per_lane``, a multiple of ``multiple``.
+
+    Between one ``multiple`` and ``most`` lanes. Results do not depend on the slices: a streamed
+    run gives exactly the numbers of a whole one, however it is cut.
+    """
+    lanes = int(budget_events / max(events_per_lane, 1.0)) // multiple * multiple
+    return min(max(lanes, multiple), most)
+
+
 def _stream_run(name, kind, accel, rays, ref_hits, *, gpu, calibration, chunk_lanes, keep_per_ray, progress,
                 **run_params) -> Run:
     """One variant over one ray set, a slice of whole dispatch rounds at a time."""
@@ -273,16 +292,20 @@ def _stream_run(name, kind, accel, rays, ref_hits, *, gpu, calibration, chunk_la
     head = run(name, accel, rays, lanes=(0, 0), **run_params)  # the program, before any work
     sim = Simulator(head.program, gpu, calibration=calibration)
     lpc = sim.lanes_per_chunk
-    step = max(1, chunk_lanes // lpc) * lpc
+    full = max(1, chunk_lanes // lpc) * lpc
+    step = min(full, max(1, FIRST_SLICE_LANES // lpc) * lpc)
+    budget = chunk_lanes * SLICE_EVENTS_PER_LANE
     tris = accel.scene.triangles
     checks, parts = [], []
     per_ray = {}
     n_events = 0
     seconds = 0.0
     stats: dict = {}
-    for lo in range(0, n, step):
+    lo = 0
+    while lo < n:
         hi = min(lo + step, n)
         tr = run(name, accel, rays, lanes=(lo, hi), **run_params)
+        step = slice_lanes(tr.n_events / max(hi - lo, 1), budget, lpc, full)
         sim.feed(tr.events)
         n_events += tr.n_events
         seconds += tr.seconds
@@ -298,6 +321,7 @@ def _stream_run(name, kind, accel, rays, ref_hits, *, gpu, calibration, chunk_la
         del tr  # its events go back to the traversal's buffer cache
         if progress is not None:
             progress(hi - lo)
+        lo = hi
     check = HitComparison.concatenate(checks) if checks else compare_hits(ref_hits, ref_hits, rays, tris)
     stats = finish_stats(stats)
     traversal = None

@@ -148,10 +148,18 @@ def dump_trace(path, variant: str, accel, rays: RaySet, *, compress: bool = Fals
     n_events, seconds, stats = 0, 0.0, {}
     from .traverse import finish_stats, merge_stats
 
+    from .experiment import SLICE_EVENTS_PER_LANE, slice_lanes
+
+    # a variant with many events a ray (the cooperative ones) gets slices of fewer rays, so
+    # that a slice's events stay bounded; a single-ray variant's slices are ``chunk_lanes``
+    multiple = WAVE * head.program.waves_per_workgroup
+    full, budget = step, step * SLICE_EVENTS_PER_LANE
     with TraceWriter(path, head.program, compress=compress) as w:
-        for lo in range(0, n, step):
+        lo = 0
+        while lo < n:
             hi = min(lo + step, n)
             tr = run(variant, accel, rays, lanes=(lo, hi), **run_params)
+            step = max(slice_lanes(tr.n_events / max(hi - lo, 1), budget, multiple, full), WAVE)
             w.append(tr.events)
             by_pc += np.bincount(tr.events.pc, minlength=65536)
             n_events += tr.n_events
@@ -166,6 +174,7 @@ def dump_trace(path, variant: str, accel, rays: RaySet, *, compress: bool = Fals
             del tr
             if progress is not None:
                 progress(hi - lo)
+            lo = hi
         hits = Hits(tri=per_ray["tri"], t=per_ray["t"])
         meta = trace_meta(head.variant, head.params, head.address_map, accel, rays)
         stats = finish_stats(stats)

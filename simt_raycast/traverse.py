@@ -593,7 +593,7 @@ def merge_stats(a: dict, b: dict) -> dict:
         elif isinstance(v, dict) and isinstance(out[k], dict):
             out[k] = merge_stats(out[k], v)
         elif isinstance(v, int) and isinstance(out[k], int) and not isinstance(v, bool):
-            out[k] = max(out[k], v) if k.startswith("max_") else out[k] + v
+            out[k] = max(out[k], v) if isinstance(k, str) and k.startswith("max_") else out[k] + v
         elif isinstance(v, list) and isinstance(out[k], list):
             m = max(len(v), len(out[k]))
             out[k] = [(out[k][i] if i < len(out[k]) else 0) + (v[i] if i < len(v) else 0) for i in range(m)]

@@ -352,3 +352,24 @@ def test_benchmark_script_prints_every_variant(capsys):
     bench.main(["--scene", "bumpy", "--resolution", "32x24", "--rays", "primary"])
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| primary |")]
     assert [r.split("|")[2].strip() for r in rows] == ["stack-lds", *COOP]
+
+
+def test_a_streamed_cooperative_run_equals_a_whole_one():
+    # many small slices: its statistics (histograms by depth, maxima, the plan) join exactly
+    from simt_raycast.experiment import compare
+
+    whole = compare("bumpy", variants=["partition-copy"], kinds=("bounce1",), resolution=(48, 32),
+                    keep_per_ray=False)
+    sliced = compare("bumpy", variants=["partition-copy"], kinds=("bounce1",), resolution=(48, 32),
+                     keep_per_ray=False, chunk_lanes=64)
+    a, b = whole.runs[0], sliced.runs[0]
+    assert a.stats == b.stats and a.stats["ray_list_length_by_depth"]
+    assert a.sim.to_dict() == b.sim.to_dict()
+
+
+def test_slices_of_a_variant_with_many_events_a_ray_get_fewer_rays():
+    from simt_raycast.experiment import slice_lanes
+
+    assert slice_lanes(80, 65536 * 100, 64, 65536) == 65536  # a single-ray variant: chunk_lanes rays
+    assert slice_lanes(650, 65536 * 100, 64, 65536) == 10048  # a partitioning one: a seventh
+    assert slice_lanes(1e9, 100, 64, 65536) == 64  # never below one workgroup
