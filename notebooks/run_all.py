@@ -4,7 +4,8 @@
     python notebooks/run_all.py treelets hardware
 
 Set SIMT_RAYCAST_NOTEBOOK_SCENE and SIMT_RAYCAST_NOTEBOOK_RES (e.g. ``bumpy`` and ``48x32``) to run them
-on another scene or resolution; by default they use Sponza at 256x192 when the shared scenes are found.
+on another scene or resolution; by default they use Sponza at 512x384 when the shared scenes are found (the variants notebook runs the
+cooperative variants on a quarter of that frame, see its text).
 """
 
 import sys

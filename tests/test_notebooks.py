@@ -14,10 +14,12 @@ NOTEBOOKS = sorted(HERE.glob("*.ipynb"))
 #: What each notebook must print: the words of its answer.
 EXPECT = {
     "variants": ("Mrays/s", "stack-lds", "singular_localStack", "bounding term", "fastest on total",
-                 "agrees with Embree"),
-    "stack_placement": ("waves/CU", "deepest stack", "16-bit", "bank-conflict", "fastest placement"),
+                 "agrees with Embree", "partition-copy", "bvh2_static_threadPerRay_inplace", "all twelve on bounce1",
+                 "sensitivity (Mrays/s)", "under the calibration's other hypothesis"),
+    "stack_placement": ("waves/CU", "deepest stack", "16-bit", "bank-conflict", "fastest placement",
+                        "traced on bumpy, 64 x 16-bit entries", "against 32-bit"),
     "coherence": ("SIMD eff", "depth", "pixel mean", "bounce1 against primary"),
-    "treelets": ("BVH nodes", "treelet", "stack-lds"),
+    "treelets": ("BVH nodes", "treelet", "stack-lds", "implicit-stack-lds bounce1: L1 hit", "fastest at"),
     "hardware": ("wave32", "128 CUs", "bounce1 ranking", "rerun: 8 cells reused, 0 computed"),
 }
 
