@@ -266,11 +266,12 @@ def _reference_hits(ref, rays, step: int) -> Hits:
     return Hits(tri=tri, t=t)
 
 
-#: A streamed run's slices hold at most about ``chunk_lanes`` x this many events: a
-#: single-ray variant records 30 to 110 events a ray, so its slices are ``chunk_lanes``
-#: rays; a cooperative one records several times that, so its slices get fewer rays
-#: and event memory stays bounded whatever the variant.
-SLICE_EVENTS_PER_LANE = 100
+#: A streamed run's slices hold at most about ``chunk_lanes`` x this many events (the
+#: replay, coalescer and event simulation of a slice take about 150 bytes an event): a
+#: single-ray variant records 30 to 110 events a ray, so its slices are up to
+#: ``chunk_lanes`` rays; a cooperative one records several times that, so its slices get
+#: fewer rays and event memory stays bounded whatever the variant.
+SLICE_EVENTS_PER_LANE = 60
 #: Rays of a run's first slice, which measures its events per ray.
 FIRST_SLICE_LANES = 4096
 

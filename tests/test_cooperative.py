@@ -370,6 +370,6 @@ def test_a_streamed_cooperative_run_equals_a_whole_one():
 def test_slices_of_a_variant_with_many_events_a_ray_get_fewer_rays():
     from simt_raycast.experiment import slice_lanes
 
-    assert slice_lanes(80, 65536 * 100, 64, 65536) == 65536  # a single-ray variant: chunk_lanes rays
-    assert slice_lanes(650, 65536 * 100, 64, 65536) == 10048  # a partitioning one: a seventh
+    assert slice_lanes(50, 65536 * 60, 64, 65536) == 65536  # a single-ray variant: chunk_lanes rays
+    assert slice_lanes(650, 65536 * 60, 64, 65536) == 6016  # a partitioning one: a tenth
     assert slice_lanes(1e9, 100, 64, 65536) == 64  # never below one workgroup
