@@ -181,6 +181,10 @@ class SimulationResult:
         return "\n".join(out)
 
 
+#: Events a :class:`Simulator` replays and simulates at once: a larger chunk is fed in pieces.
+FEED_EVENTS = 1 << 20
+
+
 class Simulator:
     """A simulation fed chunk by chunk: memory is bounded by the chunk, not by the trace.
 
@@ -254,7 +258,21 @@ class Simulator:
         return self._n_lanes
 
     def feed(self, ev: Events) -> None:
-        """Simulate the next chunk of lanes (renumbered from 0)."""
+        """Simulate the next chunk of lanes (renumbered from 0).
+
+        A chunk of more than :data:`FEED_EVENTS` events is simulated in pieces of
+        whole ``lanes_per_chunk`` multiples (the replay, coalescer and timing of a
+        piece take about 250 bytes an event), with the same result.
+        """
+        per_chunk = self.lanes_per_chunk
+        if len(ev) > FEED_EVENTS and ev.n_lanes > per_chunk:
+            lanes = max(1, int(FEED_EVENTS * ev.n_lanes / len(ev)) // per_chunk) * per_chunk
+            for a in range(0, ev.n_lanes, lanes):
+                self._feed(ev.lanes(a, min(a + lanes, ev.n_lanes)))
+            return
+        self._feed(ev)
+
+    def _feed(self, ev: Events) -> None:
         if self._closed:
             raise ValueError(f"a chunk of {self.lanes_per_chunk:,}-lane multiples must precede a partial one; "
                              "no chunk may follow a partial chunk")

@@ -430,3 +430,18 @@ def test_a_trace_with_wave_uniform_work_needs_its_wave_size():
     Simulator(prog, FURY_X)  # 64-lane waves: fine
     with pytest.raises(ValueError, match="replays only with 64-lane waves, not the 32"):
         Simulator(prog, dataclasses.replace(FURY_X, wave_size=32, valu_cycles=2))
+
+
+def test_a_chunk_larger_than_feed_events_is_simulated_in_pieces_with_the_same_result(monkeypatch):
+    import importlib
+
+    import simt_raycast as sr
+
+    simulate_module = importlib.import_module("cachemodel.simulate")  # the package exports a function of that name
+
+    scene = sr.load_scene("bumpy")
+    res = sr.run("stack-lds", sr.build_accel(scene), sr.make_rays(scene, "bounce1", 32, 32))
+    whole = simulate_module.simulate(res.program, res.events, chunk_lanes=1 << 20).to_dict()
+    monkeypatch.setattr(simulate_module, "FEED_EVENTS", 1000)
+    pieces = simulate_module.simulate(res.program, res.events, chunk_lanes=1 << 20).to_dict()
+    assert pieces == whole
