@@ -247,15 +247,19 @@ def plot_leaf_thinning(comparison, kind: str = "bounce1", axes=None):
 
         axes = plt.figure(figsize=(12, 4)).subplots(1, 2)
     left, right = axes
-    for r in runs:
+    import matplotlib
+
+    colours = matplotlib.colormaps["tab20"]  # twelve variants need more than the default ten colours
+    for i, r in enumerate(runs):
+        c = colours(i % 20)
         by_depth = r.sim.simd_efficiency_by_depth()
         d = np.array(sorted(by_depth))
-        left.plot(d, [by_depth[k] for k in d], marker="o", ms=2, label=r.variant)
+        left.plot(d, [by_depth[k] for k in d], marker="o", ms=2, label=r.variant, color=c)
         lengths = r.stats.get("ray_list_length_by_depth")
         if lengths:
             dl = np.array(sorted(int(k) for k in lengths))
             right.plot(dl, [lengths[k] if k in lengths else lengths[str(k)] for k in dl], marker="o", ms=2,
-                       label=r.variant)
+                       label=r.variant, color=c)
     left.set_xlabel("BVH depth")
     left.set_ylabel("SIMD efficiency")
     left.set_ylim(0, 1)
