@@ -55,7 +55,7 @@ from kernels import stack_traversal as st
 from .addressmap import AddressMap
 from .rays import Hits, RaySet
 from .traverse import (WAVE, Accel, StackOverflowError, TraversalResult, Variant, _EventStore, _finish,
-                       finish_stats, register_variant)
+                       finish_stats, register_variant, run_workers)
 
 WORKGROUP_SIZES = (64, 128, 256)
 #: Default LDS per workgroup for stacks and lists: 16 KB, what a 64-entry LDS stack takes per
@@ -397,16 +397,7 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
                 span[0], span[1] = 1, 0
 
     t0 = time.perf_counter()
-    if threads == 1:
-        worker(0)
-    else:
-        ts = [threading.Thread(target=worker, args=(s,)) for s in range(threads)]
-        for t in ts:
-            t.start()
-        for t in ts:
-            t.join()
-    if errors:
-        raise errors[0]
+    run_workers(worker, threads, errors)
     events = None
     if keep:
         events = _finish(result, side, placed, n_hw, first_lane)

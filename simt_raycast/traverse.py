@@ -762,16 +762,7 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
                 span[0], span[1] = 1, 0  # stop the other worker
 
     t0 = time.perf_counter()
-    if threads == 1:
-        worker(0)
-    else:
-        worker_threads = [threading.Thread(target=worker, args=(s,)) for s in range(threads)]
-        for t in worker_threads:
-            t.start()
-        for t in worker_threads:
-            t.join()
-    if errors:
-        raise errors[0]
+    run_workers(worker, threads, errors)
     events = None
     if keep:
         events = _finish(result, side, placed, n, lane0)
@@ -799,6 +790,25 @@ for _v in (
             ("singular_implicit_localStack",), family="stack", treelets=True),
 ):
     register_variant(_v)
+
+
+def run_workers(worker, threads: int, errors: list) -> None:
+    """Run ``worker(slot)`` for slots ``0 .. threads - 1``, each on its own Python thread.
+
+    A CPU launch releases the GIL, so two threads launching disjoint chunks use
+    both cores. A worker appends what it raises to ``errors`` (and stops the
+    others); the first is raised here, in the calling thread.
+    """
+    if threads == 1:
+        worker(0)
+    else:
+        pool = [threading.Thread(target=worker, args=(slot,)) for slot in range(threads)]
+        for t in pool:
+            t.start()
+        for t in pool:
+            t.join()
+    if errors:
+        raise errors[0]
 
 
 def _lane_range(lanes, n_rays: int) -> tuple[int, int]:
