@@ -300,6 +300,27 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, wmask: wp.uint64, t_arr
     return done, l2q, dq, dram
 
 
+@wp.func
+def _heap_push(heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), ist: wp.array(dtype=wp.int64),
+               t: wp.float64, slot: int):
+    """Push ``slot`` at time ``t`` on the wave-slot min-heap (ties by slot: the order stays deterministic)."""
+    hq = int(ist[IS_HEAP_N])
+    heap_t[hq] = t
+    heap_s[hq] = slot
+    while hq > 0:
+        par = (hq - 1) / 2
+        if heap_t[par] < heap_t[hq] or (heap_t[par] == heap_t[hq] and heap_s[par] < heap_s[hq]):
+            break
+        tt = heap_t[par]
+        ts = heap_s[par]
+        heap_t[par] = heap_t[hq]
+        heap_s[par] = heap_s[hq]
+        heap_t[hq] = tt
+        heap_s[hq] = ts
+        hq = par
+    ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+
+
 @wp.kernel(enable_backward=False, module="cachemodel_eventsim")
 def _event_kernel(
     cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
@@ -411,22 +432,7 @@ def _event_kernel(
                 while p < 64:
                     s_pc_ready[slot * 64 + p] = t0
                     p += 1
-                # heap push
-                hn = int(ist[IS_HEAP_N])
-                heap_t[hn] = t0
-                heap_s[hn] = slot
-                while hn > 0:
-                    par = (hn - 1) / 2
-                    if heap_t[par] < heap_t[hn] or (heap_t[par] == heap_t[hn] and heap_s[par] < heap_s[hn]):
-                        break
-                    tt = heap_t[par]
-                    ts = heap_s[par]
-                    heap_t[par] = heap_t[hn]
-                    heap_s[par] = heap_s[hn]
-                    heap_t[hn] = tt
-                    heap_s[hn] = ts
-                    hn = par
-                ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+                _heap_push(heap_t, heap_s, ist, t0, slot)
                 i += 1
         if paused != 0:
             break
@@ -515,21 +521,7 @@ def _event_kernel(
                         if s_wave[o] >= wp.int64(0) and s_phase[o] == PH_BARRIER:
                             acc[7] = acc[7] + (now - s_wait_t[o])
                             s_phase[o] = PH_ISSUE
-                            hq = int(ist[IS_HEAP_N])
-                            heap_t[hq] = now
-                            heap_s[hq] = o
-                            while hq > 0:
-                                par = (hq - 1) / 2
-                                if heap_t[par] < heap_t[hq] or (heap_t[par] == heap_t[hq] and heap_s[par] < heap_s[hq]):
-                                    break
-                                tt = heap_t[par]
-                                ts = heap_s[par]
-                                heap_t[par] = heap_t[hq]
-                                heap_s[par] = heap_s[hq]
-                                heap_t[hq] = tt
-                                heap_s[hq] = ts
-                                hq = par
-                            ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+                            _heap_push(heap_t, heap_s, ist, now, o)
                         i += 1
                     blk_arrived[blk] = 0
             else:
@@ -596,21 +588,7 @@ def _event_kernel(
                                 if o != slot and s_wave[o] >= wp.int64(0) and s_phase[o] == PH_BARRIER:
                                     acc[7] = acc[7] + (s0 - s_wait_t[o])
                                     s_phase[o] = PH_ISSUE
-                                    hq = int(ist[IS_HEAP_N])
-                                    heap_t[hq] = s0
-                                    heap_s[hq] = o
-                                    while hq > 0:
-                                        par = (hq - 1) / 2
-                                        if heap_t[par] < heap_t[hq] or (heap_t[par] == heap_t[hq] and heap_s[par] < heap_s[hq]):
-                                            break
-                                        tt = heap_t[par]
-                                        ts = heap_s[par]
-                                        heap_t[par] = heap_t[hq]
-                                        heap_s[par] = heap_s[hq]
-                                        heap_t[hq] = tt
-                                        heap_s[hq] = ts
-                                        hq = par
-                                    ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+                                    _heap_push(heap_t, heap_s, ist, s0, o)
                                 i += 1
                             blk_arrived[blk] = 0
                             nxt = s0
@@ -870,21 +848,7 @@ def _event_kernel(
                                     s_valu[slot] = vops * valu_c
                                     nxt = wp.max(done, accept)
         if push != 0:
-            hq = int(ist[IS_HEAP_N])
-            heap_t[hq] = nxt
-            heap_s[hq] = slot
-            while hq > 0:
-                par = (hq - 1) / 2
-                if heap_t[par] < heap_t[hq] or (heap_t[par] == heap_t[hq] and heap_s[par] < heap_s[hq]):
-                    break
-                tt = heap_t[par]
-                ts = heap_s[par]
-                heap_t[par] = heap_t[hq]
-                heap_s[par] = heap_s[hq]
-                heap_t[hq] = tt
-                heap_s[hq] = ts
-                hq = par
-            ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
+            _heap_push(heap_t, heap_s, ist, nxt, slot)
     r_n[0] = wp.int64(n_ret)
 
 @wp.kernel(enable_backward=False, module="cachemodel_eventsim_cov")
