@@ -51,7 +51,7 @@ from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, 
 from .lane_record import LaneRec, begin, flush, record
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
 from . import resources
-from .ray_streaming import LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW
+from .ray_streaming import LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, store_hits
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
 from .stack_traversal import Bvh2Arrays, Rays
 
@@ -494,17 +494,8 @@ def _make_kernel(traced: bool):
                 if status != STATUS_OK:
                     break
             out.wg_arena[tid] = wp.where(p.inplace != 0, nr, 2 * nr)
-            for i in range(nr):
-                r = r0 + i
-                out.status[r] = status
-                out.max_sp[r] = max_sp
-                bt = s.best_tri[r]
-                if status != STATUS_OK or bt < 0:
-                    out.tri[r] = -1
-                    out.t[r] = wp.inf
-                else:
-                    out.tri[r] = bvh.tri_ids[bt]
-                    out.t[r] = s.best_t[r]
+            store_hits(out.tri, out.t, out.status, out.max_sp, s.best_tri, s.best_t, bvh.tri_ids, r0, nr, status,
+                       max_sp)
             if wp.static(traced):
                 cursor = flush(rb, nl, lane0, cursor)
         if wp.static(traced):

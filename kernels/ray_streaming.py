@@ -279,6 +279,25 @@ class StreamOut:
 
 
 @wp.func
+def store_hits(tri: wp.array(dtype=wp.int32), t: wp.array(dtype=wp.float32), status_out: wp.array(dtype=wp.int32),
+               max_sp_out: wp.array(dtype=wp.int32), best_tri: wp.array(dtype=wp.int32),
+               best_t: wp.array(dtype=wp.float32), tri_ids: wp.array(dtype=wp.int32), r0: int, n: int, status: int,
+               max_sp: int):
+    """Write rays ``r0 .. r0 + n - 1`` of a finished workgroup: their hits (input-file ids; none if it overflowed)."""
+    for j in range(n):
+        r = r0 + j
+        status_out[r] = status
+        max_sp_out[r] = max_sp
+        bt = best_tri[r]
+        if status != STATUS_OK or bt < 0:
+            tri[r] = -1
+            t[r] = wp.inf
+        else:
+            tri[r] = tri_ids[bt]
+            t[r] = best_t[r]
+
+
+@wp.func
 def list_addr(p: StreamParams, wg: int, i: int):
     """Address of arena entry ``i`` of workgroup ``wg``: an LDS offset below list_lds, else global."""
     if i < p.list_lds:
@@ -587,17 +606,8 @@ def _make_kernel(traced: bool):
                 if status != STATUS_OK:
                     break
             out.wg_arena[tid] = max_arena
-            for j in range(nl):
-                r = r0 + j
-                out.status[r] = status
-                out.max_sp[r] = max_sp
-                bt = s.best_tri[r]
-                if status != STATUS_OK or bt < 0:
-                    out.tri[r] = -1
-                    out.t[r] = wp.inf
-                else:
-                    out.tri[r] = bvh.tri_ids[bt]
-                    out.t[r] = s.best_t[r]
+            store_hits(out.tri, out.t, out.status, out.max_sp, s.best_tri, s.best_t, bvh.tri_ids, r0, nl, status,
+                       max_sp)
             if wp.static(traced):
                 cursor = flush(rb, nl, lane0, cursor)
         if wp.static(traced):
