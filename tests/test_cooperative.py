@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scene_cases import accel_of, scene_params
 import warp as wp
 
 from cachemodel.replay import replay
@@ -9,12 +10,12 @@ from cachemodel.simulate import simulate
 from kernels import lane_record
 from kernels import partition as kp
 from kernels import ray_streaming as ks
-from simt_raycast.catalogue import load_scene, scene_dir
+from simt_raycast.catalogue import scene_dir
 from simt_raycast import cooperative as coop
 from simt_raycast.cooperative import ListOverflowError, memory_plan
 from simt_raycast.rays import make_rays
 from simt_raycast.reference import compare_hits, reference_for
-from simt_raycast.traverse import VARIANTS, build_accel, get_variant, run
+from simt_raycast.traverse import VARIANTS, get_variant, run
 
 COOP = ("stream-ray-inplace", "stream-ray-copy", "stream-child-inplace", "stream-child-copy",
         "partition-inplace", "partition-copy")
@@ -22,13 +23,6 @@ ALIASES = {"stream-ray-inplace": "bvh2_static_threadPerRay_inplace", "stream-ray
            "stream-child-inplace": "bvh2_static_threadPerRayPerChild_inplace",
            "stream-child-copy": "bvh2_static_threadPerRayPerChild_copy",
            "partition-inplace": "bvh2_partitioning_inplace", "partition-copy": "bvh2_partitioning_copy"}
-_ACCEL = {}
-
-
-def accel_of(name):
-    if name not in _ACCEL:
-        _ACCEL[name] = build_accel(load_scene(name))
-    return _ACCEL[name]
 
 
 def test_registry_order_and_aliases():
@@ -38,17 +32,8 @@ def test_registry_order_and_aliases():
         assert get_variant(alias).name == name
 
 
-def _scenes():
-    out = [pytest.param("bumpy", id="bumpy"), pytest.param("interior", id="interior")]
-    folder = scene_dir()
-    for name in ("teapot", "cornell_box", "bunny", "sponza", "conference"):
-        out.append(pytest.param(name, id=name, marks=pytest.mark.skipif(
-            folder is None or not (folder / f"{name}.ply").exists(),
-            reason=f"{name}.ply not found: set SIMT_RAYCAST_SCENES to the shared scenes folder")))
-    return out
 
-
-@pytest.mark.parametrize("scene", _scenes())
+@pytest.mark.parametrize("scene", scene_params())
 @pytest.mark.parametrize("kind", ["primary", "ao", "bounce1", "bounce2"])
 def test_every_hit_agrees_with_embree(scene, kind):
     acc = accel_of(scene)

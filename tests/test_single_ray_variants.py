@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from scene_cases import accel_of, scene_params
 
 from cachemodel.replay import replay
 from cachemodel.simulate import simulate
@@ -16,7 +17,7 @@ from simt_raycast.layout import default_treelet_nodes, treelet_record_ends
 from simt_raycast.rays import make_rays
 from simt_raycast.reference import EmbreeReference, compare_hits, reference_for
 from simt_raycast.tracefile import load_trace
-from simt_raycast.traverse import VARIANTS, build_accel, run, variant_stats
+from simt_raycast.traverse import VARIANTS, run, variant_stats
 
 KINDS = ("primary", "ao", "bounce1", "bounce2", "bounce3")
 FILE_SCENES = ("teapot", "bunny", "sponza", "conference")
@@ -24,26 +25,10 @@ NEW = ("stackless", "implicit", "implicit-stack-lds")
 SINGLE_RAY = ("stack-lds", "stack-global", "stack-scratch") + NEW
 
 
-def _scenes():
-    out = [pytest.param("bumpy", id="bumpy"), pytest.param("interior", id="interior")]
-    folder = scene_dir()
-    for name in FILE_SCENES:
-        out.append(pytest.param(name, id=name, marks=pytest.mark.skipif(
-            folder is None or not (folder / f"{name}.ply").exists(),
-            reason=f"{name}.ply not found: set SIMT_RAYCAST_SCENES to the shared scenes folder")))
-    return out
 
 
-_ACCEL = {}
 
-
-def accel_of(name):
-    if name not in _ACCEL:
-        _ACCEL[name] = build_accel(load_scene(name))
-    return _ACCEL[name]
-
-
-@pytest.mark.parametrize("scene", _scenes())
+@pytest.mark.parametrize("scene", scene_params(FILE_SCENES))
 def test_every_hit_agrees_with_embree(scene):
     acc = accel_of(scene)
     sc = acc.scene

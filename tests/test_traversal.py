@@ -2,39 +2,22 @@
 
 import numpy as np
 import pytest
+from scene_cases import accel_of, scene_params
 
 from cachemodel.replay import replay
 from kernels import stack_traversal as st
-from simt_raycast.catalogue import load_scene, scene_dir
+from simt_raycast.catalogue import load_scene
 from simt_raycast.rays import make_rays
 from simt_raycast.reference import compare_hits, reference_for
 from simt_raycast.traverse import VARIANTS, StackOverflowError, build_accel, get_variant, run
 
 KINDS = ("primary", "ao", "bounce1", "bounce2", "bounce3")
-# conference has 53,627 degenerate triangles (16%): they must never be hit
-FILE_SCENES = ("teapot", "cornell_box", "bunny", "sponza", "conference")
 
 
-def _scenes():
-    out = [pytest.param("bumpy", id="bumpy"), pytest.param("interior", id="interior")]
-    folder = scene_dir()
-    for name in FILE_SCENES:
-        out.append(pytest.param(name, id=name, marks=pytest.mark.skipif(
-            folder is None or not (folder / f"{name}.ply").exists(),
-            reason=f"{name}.ply not found: set SIMT_RAYCAST_SCENES to the shared scenes folder")))
-    return out
 
 
-_ACCEL = {}
 
-
-def accel_of(name):
-    if name not in _ACCEL:
-        _ACCEL[name] = build_accel(load_scene(name))
-    return _ACCEL[name]
-
-
-@pytest.mark.parametrize("scene", _scenes())
+@pytest.mark.parametrize("scene", scene_params())
 def test_every_hit_agrees_with_embree(scene):
     acc = accel_of(scene)
     sc = acc.scene
