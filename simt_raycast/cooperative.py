@@ -39,7 +39,6 @@ never a clipped list.
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass
 
@@ -55,7 +54,7 @@ from kernels import stack_traversal as st
 from .addressmap import AddressMap
 from .rays import Hits, RaySet
 from .traverse import (WAVE, Accel, StackOverflowError, TraversalResult, Variant, _EventStore, _finish,
-                       finish_stats, register_variant, run_workers)
+                       finish_stats, register_variant, run_chunks)
 
 WORKGROUP_SIZES = (64, 128, 256)
 #: Default LDS per workgroup for stacks and lists: 16 KB, what a 64-entry LDS stack takes per
@@ -321,18 +320,7 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
     side = _EventStore((n // 2 + chunk) * per_ray) if keep and threads == 2 else None
     placed: dict = {}
     n_events = [0] * n_chunks
-    span = [0, n_chunks - 1]
-    lock = threading.Lock()
-    errors: list = []
     workers = [_Worker(partition, plan, chunk, events_per_ray_hint) for _ in range(threads)]
-
-    def take(slot: int):
-        with lock:
-            if span[0] > span[1]:
-                return None
-            ci = span[0] if slot == 0 else span[1]
-            span[slot] += 1 if slot == 0 else -1
-            return ci
 
     def launch(slot: int, ci: int):
         wk = workers[slot]
@@ -384,20 +372,8 @@ def run_cooperative(variant: Variant, accel: Accel, rays: RaySet, *, traced: boo
             placed[ci] = (dest.used, used)
         dest.used += used
 
-    def worker(slot: int):
-        try:
-            while (ci := take(slot)) is not None:
-                launch(slot, ci)
-                if progress is not None:
-                    with lock:
-                        progress(min(starts[ci] + chunk, n) - starts[ci])
-        except BaseException as exc:  # surfaced in the calling thread below
-            errors.append(exc)
-            with lock:
-                span[0], span[1] = 1, 0
-
     t0 = time.perf_counter()
-    run_workers(worker, threads, errors)
+    run_chunks(launch, [min(lo + chunk, n) - lo for lo in starts], threads, progress)
     events = None
     if keep:
         events = _finish(result, side, placed, n_hw, first_lane)

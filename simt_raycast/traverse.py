@@ -703,18 +703,6 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
         side.used = 0
     placed: dict = {}  # chunk -> (first event in worker 1's store, events)
     n_events = [0] * n_chunks
-    span = [0, n_chunks - 1]  # next chunk from the front, next from the back
-    lock = threading.Lock()
-    errors: list = []
-
-    def take(slot: int):
-        with lock:
-            if span[0] > span[1]:
-                return None
-            ci = span[0] if slot == 0 else span[1]
-            span[slot] += 1 if slot == 0 else -1
-            return ci
-
     def launch(slot: int, ci: int):
         lo, hi = starts[ci], ends[ci]
         rs = st.Rays()
@@ -749,20 +737,8 @@ def _launch_chunks(kernel, bvh_arrays, ap, rays: RaySet, lane0: int, lane1: int,
                 placed[ci] = (store.used, used)
             store.used += used
 
-    def worker(slot: int):
-        try:
-            while (ci := take(slot)) is not None:
-                launch(slot, ci)
-                if progress is not None:
-                    with lock:
-                        progress(ends[ci] - starts[ci])
-        except BaseException as exc:  # surfaced in the calling thread below
-            errors.append(exc)
-            with lock:
-                span[0], span[1] = 1, 0  # stop the other worker
-
     t0 = time.perf_counter()
-    run_workers(worker, threads, errors)
+    run_chunks(launch, [hi - lo for lo, hi in zip(starts, ends)], threads, progress)
     events = None
     if keep:
         events = _finish(result, side, placed, n, lane0)
@@ -792,13 +768,39 @@ for _v in (
     register_variant(_v)
 
 
-def run_workers(worker, threads: int, errors: list) -> None:
-    """Run ``worker(slot)`` for slots ``0 .. threads - 1``, each on its own Python thread.
+def run_chunks(launch, chunk_rays: list, threads: int, progress=None) -> None:
+    """Call ``launch(slot, ci)`` for every chunk ``ci``, on ``threads`` (1 or 2) Python threads.
 
-    A CPU launch releases the GIL, so two threads launching disjoint chunks use
-    both cores. A worker appends what it raises to ``errors`` (and stops the
-    others); the first is raised here, in the calling thread.
+    Worker 0 takes chunks from the front and worker 1 from the back, each on
+    its own thread (a CPU launch releases the GIL, so two threads launching
+    disjoint chunks use both cores), until they meet. ``progress`` is called
+    with each finished chunk's ``chunk_rays``. The first error a worker raises
+    stops both and is raised here, in the calling thread.
     """
+    span = [0, len(chunk_rays) - 1]  # next chunk from the front, next from the back
+    lock = threading.Lock()
+    errors: list = []
+
+    def take(slot: int):
+        with lock:
+            if span[0] > span[1]:
+                return None
+            ci = span[0] if slot == 0 else span[1]
+            span[slot] += 1 if slot == 0 else -1
+            return ci
+
+    def worker(slot: int):
+        try:
+            while (ci := take(slot)) is not None:
+                launch(slot, ci)
+                if progress is not None:
+                    with lock:
+                        progress(chunk_rays[ci])
+        except BaseException as exc:  # surfaced in the calling thread below
+            errors.append(exc)
+            with lock:
+                span[0], span[1] = 1, 0  # stop the other worker
+
     if threads == 1:
         worker(0)
     else:
