@@ -200,6 +200,16 @@ class MemoryTotals:
     #: L2 read fills of lines present but only partly written (DRAM reads of the rest of the line).
     l2_partial_fills: int = 0
 
+    def add_requests(self, req: Requests, lds: LdsConflicts) -> None:
+        """Add a chunk's coalescer and LDS counts (the same in either timing model)."""
+        self.requests += req.n_requests
+        self.request_instructions += int(req.n_instructions)
+        self.bytes_requested += int(req.bytes_requested)
+        self.lds_instructions += lds.n_instructions
+        self.lds_cycles += int(lds.cycles.sum())
+        self.lds_conflict_cycles += int(lds.conflict_cycles.sum())
+        self.lds_active_halves += int(lds.active_halves.sum())
+
 
 class MemorySystem:
     """Caches of a whole GPU, fed chunk by chunk (each chunk whole dispatch rounds).
@@ -382,13 +392,7 @@ class MemorySystem:
         # nothing on a write miss); writes are dirty lines written back.
         t.dram_read_bytes += int(l2_res.stats.read_misses) * gpu.l2.line_bytes
         t.dram_write_bytes += int(l2_res.stats.writebacks) * gpu.l2.line_bytes
-        t.requests += req.n_requests
-        t.request_instructions += int(req.n_instructions)
-        t.bytes_requested += int(req.bytes_requested)
-        t.lds_instructions += lds.n_instructions
-        t.lds_cycles += int(lds.cycles.sum())
-        t.lds_conflict_cycles += int(lds.conflict_cycles.sum())
-        t.lds_active_halves += int(lds.active_halves.sum())
+        t.add_requests(req, lds)
         v_wave = k_wave[v["k"]]
         self._wave_l1_requests.append(np.bincount(v_wave, minlength=rep.n_waves).astype(np.int64))
         self._wave_l1_misses.append(np.bincount(v_wave[~l1_res.hit.astype(bool)], minlength=rep.n_waves)

@@ -292,14 +292,7 @@ class Simulator:
             self._mem.process(rep, req, lds)
         else:
             self._ev.feed(rep, req, lds, ev)
-            t = self._static
-            t.requests += req.n_requests
-            t.request_instructions += int(req.n_instructions)
-            t.bytes_requested += int(req.bytes_requested)
-            t.lds_instructions += lds.n_instructions
-            t.lds_cycles += int(lds.cycles.sum())
-            t.lds_conflict_cycles += int(lds.conflict_cycles.sum())
-            t.lds_active_halves += int(lds.active_halves.sum())
+            self._static.add_requests(req, lds)
         self._n_lanes += ev.n_lanes
         self._n_events += len(ev)
         self._n_k += rep.n_winstr
