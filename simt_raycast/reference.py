@@ -467,21 +467,26 @@ def _graze_tol(t: np.ndarray, extent: float) -> np.ndarray:
     return 8.0 * 2.0**-24 * (extent + np.abs(t))
 
 
-def _at_edge(rays, idx, tris, tri_ids, t, extent, rtol) -> np.ndarray:
-    """Rays ``idx`` meet triangles ``tri_ids`` at distance ``t`` (float64 check) within rounding of an edge."""
+def _float64_check(rays, idx, tris, tri_ids, t, extent, rtol):
+    """Rays ``idx`` against triangles ``tri_ids`` in float64: whether the distance matches ``t``, and how far
+    outside the triangle and from its nearest edge the hit point lies (see :func:`_ray_triangle_float64`)."""
     o = rays.origins[idx].astype(np.float64)
     d = rays.directions[idx].astype(np.float64)
-    t64, _, edge = _ray_triangle_float64(o, d, tris[tri_ids].astype(np.float64))
+    t64, outside, edge = _ray_triangle_float64(o, d, tris[tri_ids].astype(np.float64))
     tol_t = rtol * np.abs(t) + 16.0 * 2.0**-24 * extent
     with np.errstate(invalid="ignore"):
-        return (np.abs(t64 - t) <= tol_t) & (edge <= _graze_tol(t, extent))
+        return np.abs(t64 - t) <= tol_t, outside, edge
+
+
+def _at_edge(rays, idx, tris, tri_ids, t, extent, rtol) -> np.ndarray:
+    """Rays ``idx`` meet triangles ``tri_ids`` at distance ``t`` (float64 check) within rounding of an edge."""
+    same_t, _, edge = _float64_check(rays, idx, tris, tri_ids, t, extent, rtol)
+    with np.errstate(invalid="ignore"):
+        return same_t & (edge <= _graze_tol(t, extent))
 
 
 def _genuine_hit(rays, idx, tris, tri_ids, t, extent, rtol) -> np.ndarray:
     """Rays ``idx`` really hit triangles ``tri_ids`` at distance ``t`` (float64 check)."""
-    o = rays.origins[idx].astype(np.float64)
-    d = rays.directions[idx].astype(np.float64)
-    t64, outside, _ = _ray_triangle_float64(o, d, tris[tri_ids].astype(np.float64))
-    tol_t = rtol * np.abs(t) + 16.0 * 2.0**-24 * extent
+    same_t, outside, _ = _float64_check(rays, idx, tris, tri_ids, t, extent, rtol)
     with np.errstate(invalid="ignore"):
-        return (np.abs(t64 - t) <= tol_t) & (outside <= _graze_tol(t, extent))
+        return same_t & (outside <= _graze_tol(t, extent))
