@@ -46,6 +46,7 @@ sec. 3.4 "Program Control").
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass, field
 from typing import Iterable, Union
@@ -74,6 +75,155 @@ class Kind(enum.IntEnum):
 #: Largest pc a program may declare; masks of pcs are 64-bit words in native code.
 MAX_PCS = 64
 
+#: The classes of compiled GCN instructions a program's costs count (:class:`Cost`); what each costs
+#: a wave is hardware data (:class:`cachemodel.hardware.IssueConfig`, with its sources). ``stall_*``
+#: count dependency stalls, which cost only a wave its SIMD holds alone.
+ISSUE_CLASSES = (
+    "valu",             # full-rate VALU: 32-bit arithmetic, moves, selects, 32-bit compares, v_mad_f32
+    "valu_mul32",       # 32-bit integer multiply (v_mul_lo/hi_u32/i32)
+    "valu_mad64",       # 64-bit multiply-add (v_mad_u64_u32, v_mad_i64_i32)
+    "valu_trans",       # f32 transcendentals (v_rcp, v_rsq, v_sqrt, v_exp, v_log, v_sin, v_cos)
+    "valu_div",         # f32 division steps (v_div_scale, v_div_fmas, v_div_fixup)
+    "valu_fma32",       # v_fma_f32
+    "valu_shift64",     # 64-bit shifts (v_lshlrev_b64, v_lshrrev_b64, v_ashrrev_i64)
+    "valu_dp",          # FP64 add class, conversions to and from FP64, 64-bit compares
+    "valu_dp_mul",      # FP64 multiply, fma, reciprocal, square root
+    "valu_lane",        # v_readfirstlane, v_readlane, v_writelane
+    "salu",             # scalar ALU
+    "salu_exec",        # scalar ALU writing EXEC (the EXEC-mask moves of divergent control flow)
+    "salu_saveexec",    # s_*_saveexec_b64
+    "salu_setreg",      # s_setreg (the FP-mode switch around an f32 division)
+    "smem",             # scalar memory, up to 4 dwords
+    "smem_x8",          # scalar memory, 8 dwords
+    "smem_x16",         # scalar memory, 16 dwords
+    "branch",           # s_branch (always taken)
+    "cbranch_taken",    # a conditional branch taken (a loop's back edge)
+    "cbranch_untaken",  # a conditional branch not taken (a skip over an arm that runs)
+    "waitcnt",          # s_waitcnt
+    "sopp",             # other program-control instructions (s_nop, s_endpgm, s_barrier, ...)
+    "lds",              # LDS instruction issue (its LDS cycles are the LDS model's)
+    "vmem_load",        # vector memory instruction issue (its texture-addresser pass is the memory model's)
+    "vmem_store",
+    "vmem_atomic",
+    "stall_valu_salu",  # a scalar instruction waiting on an integer VALU carry or readlane result
+    "stall_branch",     # a conditional branch right after the write of the VCC, EXEC or SCC it tests
+)
+
+
+def _counts(items, what: str) -> tuple:
+    """``((class, count), ...)`` sorted by class, checked: known classes, finite counts >= 0, zeros dropped."""
+    pairs = dict(items.items() if isinstance(items, dict) else items)
+    out = []
+    for k in sorted(pairs):
+        v = pairs[k]
+        if k not in ISSUE_CLASSES:
+            raise ValueError(f"{what}: unknown instruction class {k!r}; the classes are {', '.join(ISSUE_CLASSES)}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
+            raise ValueError(f"{what}: the count of {k} must be a finite number >= 0, got {v!r}")
+        if v:
+            out.append((k, float(v)))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Cost:
+    """The compiled GCN instructions a wave issues with one issue of an instruction, by class.
+
+    Measured from the variant's compiled rendering (:mod:`kernels.gcn`, the
+    table ``kernels/resources.toml``); the cycles of a class are hardware data
+    (:class:`cachemodel.hardware.IssueConfig`).
+
+    Attributes:
+        issue: ``((class, count), ...)`` issued before the instruction waits for
+            its own data: its address arithmetic, the access itself, for a store
+            or marker everything.
+        use: issued after that wait (a load's consumer: the box test after a
+            node fetch), so they wait for the data.
+        round_trips: serialised round trips of a load: the compiled code issues
+            ``round_trips - 1`` of its loads only after the data of the one
+            before has come (a triangle read as three ``dwordx4``, each awaited:
+            3); 1 for a load read in one round trip, 0 for the rest.
+        vmem: vector memory instructions per issue (texture-addresser passes);
+            0 for an access through LDS or the scalar cache.
+    """
+
+    issue: tuple = ()
+    use: tuple = ()
+    round_trips: float = 0.0
+    vmem: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "issue", _counts(self.issue, "Cost.issue"))
+        object.__setattr__(self, "use", _counts(self.use, "Cost.use"))
+        for name in ("round_trips", "vmem"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
+                raise ValueError(f"Cost.{name} must be a finite number >= 0, got {v!r}")
+            object.__setattr__(self, name, float(v))
+
+    @classmethod
+    def from_region(cls, row: dict, loads: bool) -> "Cost":
+        """The charge of a compiled region (a row of ``kernels/resources.toml``, see :mod:`kernels.gcn`).
+
+        The rule: the region's main instructions with every issue; its
+        conditional arms without a pc of their own (``cond``) too, since a wave
+        runs an arm when any lane takes it (an upper bound: the trace cannot
+        tell), after the data for a load, before it otherwise; its ``rare``
+        arms (the source's RT_RARE: taken only in cases of measure zero) not
+        at all; a pc the compiler emitted ``copies`` times, the mean of its
+        copies. Without data to wait for (a store, a marker) the use part is
+        issued with the rest.
+
+        Args:
+            row: ``{"copies", "issue", "use", "cond", "round_trips", "vmem"}``.
+            loads: the instruction is a load or atomic (it has a use part).
+        """
+        n = max(int(row.get("copies", 1)), 1)
+        issue = {k: v / n for k, v in row.get("issue", {}).items()}
+        use = {k: v / n for k, v in row.get("use", {}).items()}
+        cond = {k: v / n for k, v in row.get("cond", {}).items()}
+        into = use if loads else issue
+        for k, v in cond.items():
+            into[k] = into.get(k, 0.0) + v
+        if not loads:
+            for k, v in use.items():
+                issue[k] = issue.get(k, 0.0) + v
+            use = {}
+        trips = float(row.get("round_trips", 0.0)) / n
+        return cls(issue=issue, use=use, round_trips=max(trips, 1.0) if loads else 0.0,
+                   vmem=float(row.get("vmem", 0.0)) / n)
+
+    def plus(self, other: "Cost", part: str = "issue") -> "Cost":
+        """This cost with all of ``other``'s instructions added to its ``part`` ("issue" or "use")."""
+        if part not in ("issue", "use"):
+            raise ValueError(f"Cost.plus: part must be 'issue' or 'use', got {part!r}")
+        add = dict(other.issue)
+        for k, v in other.use:
+            add[k] = add.get(k, 0.0) + v
+        mine = dict(getattr(self, part))
+        for k, v in add.items():
+            mine[k] = mine.get(k, 0.0) + v
+        return dataclasses.replace(self, **{part: mine})
+
+    def scaled(self, factor: float) -> "Cost":
+        """Every instruction count times ``factor`` (the sensitivity run's instruction-count variation)."""
+        return Cost(issue={k: v * factor for k, v in self.issue}, use={k: v * factor for k, v in self.use},
+                    round_trips=self.round_trips, vmem=self.vmem)
+
+    def count(self, part: str | None = None) -> float:
+        """Instructions per issue (stall entries excluded) of ``part`` ("issue", "use"), or of both."""
+        parts = ("issue", "use") if part is None else (part,)
+        return sum(v for p in parts for k, v in getattr(self, p) if not k.startswith("stall_"))
+
+    def to_dict(self) -> dict:
+        return {"issue": dict(self.issue), "use": dict(self.use), "round_trips": self.round_trips,
+                "vmem": self.vmem}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Cost":
+        return cls(issue=d.get("issue", {}), use=d.get("use", {}), round_trips=float(d.get("round_trips", 0.0)),
+                   vmem=float(d.get("vmem", 0.0)))
+
 
 @dataclass(frozen=True)
 class Instr:
@@ -86,8 +236,9 @@ class Instr:
         space: the memory space it accesses (``NONE`` for markers and barriers).
         size: bytes each lane accesses (0 for markers and barriers).
         valu_ops: vector ALU instructions the wave issues with it (the work a
-            marker stands for: a box test, a triangle test); feeds issue time.
-            A load's (or atomic's) VALU work uses its data, so it waits for it.
+            marker stands for: a box test, a triangle test); feeds issue time
+            when the instruction has no compiled ``cost``. A load's (or
+            atomic's) VALU work uses its data, so it waits for it.
         waits_for: pcs of the loads whose latest results this instruction
             needs before it issues (its address or data come from them). None
             (the default) means every load the wave issued before it, which is
@@ -95,6 +246,9 @@ class Instr:
             none.
         uniform: wave-uniform: recorded once per wave by its first lane, issued
             with every lane of EXEC (see the module docstring).
+        cost: the compiled instructions the wave issues with it (:class:`Cost`,
+            from the variant's compiled kernel); None: ``valu_ops`` VALU
+            operations and the hardware's ``address_valu_ops`` for an access.
     """
 
     pc: int
@@ -105,6 +259,7 @@ class Instr:
     valu_ops: int = 0
     uniform: bool = False
     waits_for: tuple | None = None
+    cost: Cost | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "kind", Kind(self.kind))
@@ -131,6 +286,8 @@ class Instr:
             raise ValueError(f"Instr.size: {self.size} bytes does not fit 16 bits")
         if self.valu_ops < 0:
             raise ValueError(f"Instr.valu_ops: {self.valu_ops} is negative")
+        if self.cost is not None and not isinstance(self.cost, Cost):
+            raise ValueError(f"Instr {self.name}: cost must be a Cost, got {type(self.cost).__name__}")
 
     def to_dict(self) -> dict:
         d = {"pc": self.pc, "name": self.name, "kind": self.kind.name, "space": self.space.name,
@@ -139,14 +296,18 @@ class Instr:
             d["waits_for"] = list(self.waits_for)
         if self.uniform:
             d["uniform"] = True
+        if self.cost is not None:
+            d["cost"] = self.cost.to_dict()
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Instr":
         waits = d.get("waits_for")
+        cost = d.get("cost")
         return cls(pc=int(d["pc"]), name=str(d["name"]), kind=Kind[d["kind"]], space=Space[d["space"]],
                    size=int(d["size"]), valu_ops=int(d.get("valu_ops", 0)), uniform=bool(d.get("uniform", False)),
-                   waits_for=None if waits is None else tuple(waits))
+                   waits_for=None if waits is None else tuple(waits),
+                   cost=None if cost is None else Cost.from_dict(cost))
 
 
 @dataclass(frozen=True)
@@ -402,6 +563,8 @@ class Program:
             no SGPR limit), e.g. the compiler's NumSgprs.
         scratch_bytes_per_lane: private (scratch) memory a lane uses, e.g. the
             compiler's ScratchSize (0 = none or unknown); informational.
+        provenance: where the resources and instruction costs come from
+            (compiler and version, the rendering and its hash); "" if declared.
     """
 
     name: str
@@ -412,6 +575,7 @@ class Program:
     waves_per_workgroup: int = 1
     sgprs_per_wave: int = 0
     scratch_bytes_per_lane: int = 0
+    provenance: str = ""
     _by_pc: dict = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -463,12 +627,49 @@ class Program:
             out[ins.pc] = int(getattr(ins, column))
         return out
 
+    def with_costs(self, regions: dict, provenance: str = "") -> "Program":
+        """This program with each instruction's compiled :class:`Cost` (see :meth:`Cost.from_region`).
+
+        ``regions`` maps an instruction name to its compiled region (a row of
+        ``kernels/resources.toml``); ``ENTRY``, the kernel's code before its
+        first access, is added to the issue part of the body's first
+        instruction and ``END``, after its last, to that of its last (each
+        issued once a wave). An instruction without a region (a marker whose
+        statement compiled to nothing) costs nothing: its code is in the
+        regions around it. Without regions (a rendering without RT_PC anchors)
+        the instructions keep no cost, and only the provenance is set.
+
+        Raises:
+            ValueError: a region names no instruction of the program.
+        """
+        if not regions:
+            return dataclasses.replace(self, provenance=provenance or self.provenance)
+        names = {i.name for i in self.instrs}
+        unknown = sorted(set(regions) - names - {"ENTRY", "END"})
+        if unknown:
+            raise ValueError(f"Program {self.name}: the compiled kernel has regions of {', '.join(unknown)}, which "
+                             "the program does not declare (a rendering's RT_PC names a pc of the program)")
+        costs = {i.name: Cost.from_region(regions[i.name], i.kind in (Kind.LOAD, Kind.ATOMIC))
+                 if i.name in regions else Cost() for i in self.instrs}
+        ops = _ops_in_order(self.body)
+        if ops:
+            first, last = self.instr(ops[0]).name, self.instr(ops[-1]).name
+            if "ENTRY" in regions:
+                costs[first] = costs[first].plus(Cost.from_region(regions["ENTRY"], False))
+            if "END" in regions:
+                costs[last] = costs[last].plus(Cost.from_region(regions["END"], False))
+        instrs = tuple(dataclasses.replace(i, cost=costs[i.name]) for i in self.instrs)
+        return dataclasses.replace(self, instrs=instrs, provenance=provenance or self.provenance)
+
     def to_dict(self) -> dict:
-        return {"name": self.name, "instrs": [i.to_dict() for i in self.instrs],
-                "body": _node_to_json(self.body), "vgprs_per_lane": self.vgprs_per_lane,
-                "lds_bytes_per_wave": self.lds_bytes_per_wave,
-                "waves_per_workgroup": self.waves_per_workgroup, "sgprs_per_wave": self.sgprs_per_wave,
-                "scratch_bytes_per_lane": self.scratch_bytes_per_lane}
+        d = {"name": self.name, "instrs": [i.to_dict() for i in self.instrs],
+             "body": _node_to_json(self.body), "vgprs_per_lane": self.vgprs_per_lane,
+             "lds_bytes_per_wave": self.lds_bytes_per_wave,
+             "waves_per_workgroup": self.waves_per_workgroup, "sgprs_per_wave": self.sgprs_per_wave,
+             "scratch_bytes_per_lane": self.scratch_bytes_per_lane}
+        if self.provenance:
+            d["provenance"] = self.provenance
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Program":
@@ -478,9 +679,27 @@ class Program:
                        lds_bytes_per_wave=int(d.get("lds_bytes_per_wave", 0)),
                        waves_per_workgroup=int(d.get("waves_per_workgroup", 1)),
                        sgprs_per_wave=int(d.get("sgprs_per_wave", 0)),
-                       scratch_bytes_per_lane=int(d.get("scratch_bytes_per_lane", 0)))
+                       scratch_bytes_per_lane=int(d.get("scratch_bytes_per_lane", 0)),
+                       provenance=str(d.get("provenance", "")))
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed program description: {exc}") from None
+
+
+def _ops_in_order(node) -> list:
+    """The pcs of a body's Ops in the order written (depth first)."""
+    if node is None:
+        return []
+    if isinstance(node, Op):
+        return [node.pc]
+    if isinstance(node, Seq):
+        return [p for c in node.body for p in _ops_in_order(c)]
+    if isinstance(node, If):
+        return _ops_in_order(node.then) + _ops_in_order(node.orelse)
+    if isinstance(node, (Loop, WaveLoop)):
+        return _ops_in_order(node.body)
+    if isinstance(node, (Sync, Prefix)):
+        return [node.pc] + _ops_in_order(node.then)
+    raise TypeError(f"not a program node: {node!r}")
 
 
 def instrs(*items: Iterable) -> tuple:

@@ -9,9 +9,12 @@ atomically.
 Layout: a table's plain keys first, in the mapping's order, then each nested
 mapping as a ``[dotted.name]`` table after a blank line. A table that holds
 only tables gets no header line of its own (TOML defines it implicitly, as in
-``[variants.stack-lds]``). Comments are given per key path: ``comments["a.b"]``
-is written above key (or table) ``b`` of table ``a``, ``comments[""]`` at the
-top of the file; a text of several lines becomes several comment lines.
+``[variants.stack-lds]``). A mapping wrapped in :class:`Inline` is written as
+an inline table on its key's line (``issue = { valu = 12, salu = 3 }``), for
+small tables of many that a header each would bury. Comments are given per
+key path: ``comments["a.b"]`` is written above key (or table) ``b`` of table
+``a``, ``comments[""]`` at the top of the file; a text of several lines becomes
+several comment lines.
 """
 
 from __future__ import annotations
@@ -26,6 +29,10 @@ from .atomicio import atomic_write
 _BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 # TOML basic strings escape these by name; any other control character as \uXXXX
 _ESCAPES = {"\\": "\\\\", '"': '\\"', "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+
+
+class Inline(dict):
+    """A mapping :func:`dumps` writes as an inline table (of plain values); it reads back as a dict."""
 
 
 def dumps(data: Mapping, comments: Mapping[str, str] | None = None) -> str:
@@ -62,8 +69,8 @@ def write(path, data: Mapping, comments: Mapping[str, str] | None = None) -> Pat
 
 
 def _table(data: Mapping, path: tuple, lines: list, comments: dict) -> None:
-    plain = [(k, v) for k, v in data.items() if not isinstance(v, Mapping)]
-    tables = [(k, v) for k, v in data.items() if isinstance(v, Mapping)]
+    plain = [(k, v) for k, v in data.items() if not isinstance(v, Mapping) or isinstance(v, Inline)]
+    tables = [(k, v) for k, v in data.items() if isinstance(v, Mapping) and not isinstance(v, Inline)]
     name = ".".join(path)
     if path and (plain or not tables or name in comments):
         lines.append("")
@@ -105,6 +112,12 @@ def _value(v, key_path: str) -> str:
         return repr(float(v))
     if isinstance(v, str):
         return _string(v)
+    if isinstance(v, Inline):
+        if any(isinstance(x, Mapping) for x in v.values()):
+            raise ValueError(f"cannot write key {key_path!r} to TOML: an inline table holds plain values only")
+        items = ", ".join(f"{_key(_check_key(k, (key_path,)))} = {_value(x, key_path + '.' + k)}"
+                          for k, x in v.items())
+        return "{ " + items + " }" if items else "{}"
     if isinstance(v, (list, tuple)):
         if any(isinstance(x, Mapping) for x in v):
             raise ValueError(f"cannot write key {key_path!r} to TOML: a list of tables is not supported")

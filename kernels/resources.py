@@ -23,8 +23,16 @@ triangle test's double-precision re-evaluation of exactly-zero edge functions:
 it is measured apart (the probe compiled with and without it) because a wave
 enters it only when one of its lanes hits an edge exactly.
 
+Each rendering's compiled instruction stream is also cut into one region per
+traced pc (:mod:`kernels.gcn`: anchors from a ``-g`` build's line tables,
+address spaces from the final machine IR), and the table keeps each region's
+instruction counts by class, its ``s_waitcnt`` operands and its round trips:
+the costs the event simulation issues with each traced instruction
+(:meth:`cachemodel.program.Program.with_costs`). A rendering with no
+``RT_PC`` anchor gets no regions (its programs keep their declared VALU work).
+
 The numbers are checked in (``kernels/resources.toml``, with the clang version,
-the command and the date); ``simt-raycast resources --write`` regenerates the
+the command, the date and a SHA-256 of each rendering's sources); ``simt-raycast resources --write`` regenerates the
 table from the variant registry (each :class:`simt_raycast.variants.Variant`
 names its rendering as a :class:`KernelSpec`), ``simt-raycast resources``
 prints it and ``--check`` compares it with a fresh compile. Programs read it
@@ -35,15 +43,18 @@ is given.
 from __future__ import annotations
 
 import datetime
+import hashlib
 import re
 import shutil
 import subprocess
 import tempfile
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from cachemodel.tomlio import dumps
+from cachemodel.tomlio import Inline, dumps
+
+from . import gcn
 
 __all__ = [
     "CLANG_ARGS",
@@ -122,6 +133,10 @@ class KernelResources:
     vgpr_spills: int  #: VGPRs spilled to scratch (0: nothing spilled)
     sgpr_spills: int  #: SGPRs spilled (0: nothing spilled)
     code_bytes: int  #: size of the kernel's machine code
+    #: the compiled regions by pc name (and ENTRY, END): rows of :meth:`kernels.gcn.Region.row`; {} if none
+    regions: dict = field(default_factory=dict, hash=False)
+    #: where the numbers come from: the compiler and version, the rendering, its sources' SHA-256
+    provenance: str = ""
 
     @property
     def waves_per_workgroup(self) -> int:
@@ -129,7 +144,7 @@ class KernelResources:
         return -(-self.workgroup_lanes // WAVE_LANES)
 
 
-_INT_FIELDS = tuple(f.name for f in fields(KernelResources) if f.name != "variant")
+_INT_FIELDS = tuple(f.name for f in fields(KernelResources) if f.name not in ("variant", "regions", "provenance"))
 
 
 # --------------------------------------------------------------------------- compiling
@@ -165,17 +180,23 @@ def _merged(defines) -> list[tuple[str, int]]:
     return [(k, v) for k, v in DEFAULT_PARAMETERS.items() if k not in given] + list(given.items())
 
 
-def compile_kernel(source: str, defines=(), clang: str | None = None) -> str:
+def compile_kernel(source: str, defines=(), clang: str | None = None, extra=()) -> str:
     """Compile one file of kernels/opencl/ for Fiji and return the assembly text.
 
     Args:
         source: file name in kernels/opencl/.
         defines: (name, value) pairs; DEFAULT_PARAMETERS apply where not given.
         clang: the clang executable (default: ``clang`` on PATH).
+        extra: more clang arguments (``-g`` for the regions' line tables).
 
     Raises:
         ResourceError: if clang is missing or the compile fails (its message included).
     """
+    return _compile(source, defines, clang, extra)[0]
+
+
+def _compile(source: str, defines, clang, extra=()) -> tuple:
+    """``(assembly, stderr)`` of one compile (see :func:`compile_kernel`)."""
     exe = _clang(clang)
     path = OPENCL_DIR / source
     if not path.is_file():
@@ -184,11 +205,75 @@ def compile_kernel(source: str, defines=(), clang: str | None = None) -> str:
     with tempfile.TemporaryDirectory(prefix="simt-cl-") as tmp:
         args = command_line(source, merged)
         args[-1] = str(Path(tmp) / "out.s")
-        out = subprocess.run([exe, *args], cwd=OPENCL_DIR, capture_output=True, text=True, timeout=300,
+        out = subprocess.run([exe, *args, *extra], cwd=OPENCL_DIR, capture_output=True, text=True, timeout=300,
                              check=False)
         if out.returncode != 0:
             raise ResourceError(f"clang failed on {source} {merged}:\n{out.stderr.strip()}")
-        return (Path(tmp) / "out.s").read_text()
+        return (Path(tmp) / "out.s").read_text(), out.stderr
+
+
+#: The measured compile's final machine IR, where each memory operand names its address space.
+MIR_ARGS = ("-mllvm", "-print-after=si-insert-waitcnts")
+
+
+def sources_of(source: str) -> list:
+    """The rendering and the headers it includes (``#include "..."`` of kernels/opencl/, followed)."""
+    out, todo = [], [OPENCL_DIR / source]
+    while todo:
+        p = todo.pop(0)
+        if p in out:
+            continue
+        out.append(p)
+        for m in re.finditer(r'^\s*#\s*include\s+"([^"]+)"', p.read_text(), re.M):
+            q = (p.parent / m.group(1)).resolve()
+            if q.is_file() and q not in out:
+                todo.append(q)
+    return out
+
+
+def source_sha256(source: str) -> str:
+    """SHA-256 of a rendering's sources (the file, then each header it includes, by name and content)."""
+    h = hashlib.sha256()
+    for p in sources_of(source):
+        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def compile_regions(source: str, defines=(), clang: str | None = None):
+    """The rendering's measured kernel cut into per-pc regions (:func:`kernels.gcn.compile_regions`).
+
+    Compiles as measured (with the final MIR printed), with ``-g``, and runs
+    the preprocessor for the RT_PC lines of this configuration.
+
+    Returns:
+        ``(assembly, kernels.gcn.CompiledKernel)``; the assembly is the measured one.
+
+    Raises:
+        ResourceError: clang or LLVM's tools are missing, a compile fails, or the regions cannot be cut.
+    """
+    exe = _clang(clang)
+    asm, mir = _compile(source, defines, exe, MIR_ARGS)
+    asm_g, _ = _compile(source, defines, exe, ("-g",))
+    pre_args = command_line(source, _merged(defines))[:-4]  # the compile's own arguments, without -S SOURCE -o OUT
+    try:
+        active = gcn.active_pc_lines(OPENCL_DIR / source, pre_args, exe)
+        ck = gcn.compile_regions(asm, asm_g, mir, sources_of(source), exe, KERNEL_NAME, active=active)
+    except gcn.AsmError as e:
+        raise ResourceError(f"{source} {list(defines)}: {e}") from None
+    return asm, ck
+
+
+def has_anchors(source: str) -> bool:
+    """Whether a rendering marks its traced accesses (``RT_PC``) in its own file."""
+    return bool(gcn.pc_lines([OPENCL_DIR / source]))
+
+
+def region_rows(ck) -> dict:
+    """The regions of a :class:`kernels.gcn.CompiledKernel` as table rows (counts as inline tables)."""
+    out = {}
+    for name, row in ck.rows().items():
+        out[name] = {k: Inline(v) if isinstance(v, dict) else v for k, v in row.items()}
+    return out
 
 
 # --------------------------------------------------------------------------- parsing
@@ -368,7 +453,12 @@ def measure_all(specs: dict, clang: str | None = None, aliases: dict | None = No
     probes = measure_probes(clang)
     variants = {}
     for name, spec in specs.items():
-        r = parse_asm(compile_kernel(spec.source, spec.defines, clang))
+        if has_anchors(spec.source):
+            asm, ck = compile_regions(spec.source, spec.defines, clang)
+            regions = region_rows(ck)
+        else:
+            asm, regions = compile_kernel(spec.source, spec.defines, clang), {}
+        r = parse_asm(asm)
         variants[name] = {
             "command": "clang " + " ".join(command_line(spec.source, _merged(spec.defines))).replace(
                 "OUT.s", f"{name}.s"),
@@ -382,6 +472,8 @@ def measure_all(specs: dict, clang: str | None = None, aliases: dict | None = No
             "tri_test_valu_ops": probes["tri"],
             "tri_fallback_valu_ops": probes["tri_with_fallback"] - probes["tri"],
             **{f: r[f] for f in ("vgpr_spills", "sgpr_spills", "code_bytes")},
+            "source_sha256": source_sha256(spec.source),
+            "regions": regions,
         }
     provenance = {
         "clang_version": version,
@@ -393,17 +485,26 @@ def measure_all(specs: dict, clang: str | None = None, aliases: dict | None = No
         "regenerate": "simt-raycast resources --write",
         "method": "resources: the assembly's Kernel info comments and amdhsa metadata of kernel 'traverse'; "
                   "VALU counts: v_* instructions between the inline-asm markers of probes.cl "
-                  "(see kernels/resources.py)",
+                  "(see kernels/resources.py); regions: the measured kernel cut at its RT_PC anchors, found "
+                  "through a -g build's line tables and the final MIR (see kernels/gcn.py)",
+        "source_sha256": "SHA-256 of the rendering and the headers it includes (kernels.resources.source_sha256)",
     }
     return {"provenance": provenance, "probes": probes, "variants": variants}
 
 
 def to_toml(table: dict) -> str:
     """TOML text of a :func:`measure_all` table."""
-    return dumps(table, comments={
+    comments = {
         "": "Kernel resources from LLVM's AMDGPU backend (Fiji, gfx803) for the OpenCL renderings\n"
             "in kernels/opencl/. Generated by `simt-raycast resources --write`: do not edit by hand.",
-        "probes": "VALU instructions of each probe kernel's test (kernels/opencl/probes.cl)"})
+        "probes": "VALU instructions of each probe kernel's test (kernels/opencl/probes.cl)"}
+    for name, row in table["variants"].items():
+        if row.get("regions"):
+            comments[f"variants.{name}.regions"] = (
+                f"{name}: per traced pc, the compiled instructions by class (kernels/gcn.py): issue (before the\n"
+                "wait for its data), use (after), cond (arms without a pc, charged on every issue), rare\n"
+                "(RT_RARE arms, not charged), summed over copies; the compiled waits; the round trips")
+    return dumps(table, comments=comments)
 
 
 def write_table(specs: dict, path: Path = TABLE_PATH, clang: str | None = None, aliases: dict | None = None) -> dict:
@@ -453,8 +554,31 @@ def load_table(path: Path = TABLE_PATH, required=()) -> dict:
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ResourceError(f"kernel resource table {path}: {name}.{f} must be a non-negative integer, "
                                     f"got {v!r}")
+        _check_regions(path, name, row.get("regions", {}))
     _TABLE_CACHE[path] = table
     return table
+
+
+def _check_regions(path, name: str, regions) -> None:
+    """Refuse a damaged regions table of a variant row (naming the region and key)."""
+    from cachemodel.program import Cost
+
+    if not isinstance(regions, dict):
+        raise ResourceError(f"kernel resource table {path}: {name}.regions must be a table")
+    for pc, reg in regions.items():
+        where = f"kernel resource table {path}: {name}.regions.{pc}"
+        if not isinstance(reg, dict) or not isinstance(reg.get("copies"), int) or reg["copies"] < 0:
+            raise ResourceError(f"{where}: a region needs a non-negative integer 'copies'")
+        for part in ("issue", "use", "cond", "rare"):
+            if not isinstance(reg.get(part, {}), dict):
+                raise ResourceError(f"{where}.{part} must be a table of counts")
+        if not all(isinstance(w, str) for w in reg.get("waits", [])):
+            raise ResourceError(f"{where}.waits must be a list of s_waitcnt operands")
+        try:
+            Cost.from_region(reg, True)
+            Cost(issue=reg.get("rare", {}))
+        except (ValueError, TypeError) as e:
+            raise ResourceError(f"{where}: {e}") from None
 
 
 def get(variant_name: str, path: Path = TABLE_PATH) -> KernelResources:
@@ -472,7 +596,20 @@ def get(variant_name: str, path: Path = TABLE_PATH) -> KernelResources:
         raise ResourceError(f"no kernel resources for '{variant_name}' in {path}; it has {', '.join(rows)} "
                             "(regenerate it with simt-raycast resources --write)")
     row = rows[variant_name]
-    return KernelResources(variant=variant_name, **{f: int(row[f]) for f in _INT_FIELDS})
+    prov = load_table(path)["provenance"]
+    return KernelResources(variant=variant_name, **{f: int(row[f]) for f in _INT_FIELDS},
+                           regions=_plain(row.get("regions", {})), provenance=_provenance(prov, row))
+
+
+def _plain(d):
+    return {k: _plain(v) if isinstance(v, dict) else v for k, v in d.items()}
+
+
+def _provenance(prov: dict, row: dict) -> str:
+    sha = row.get("source_sha256", "")
+    return (f"{prov.get('clang_version', '?')} for gfx803 (kernels/resources.toml, {prov.get('date', '?')}): "
+            f"{row.get('source', '?')} {' '.join('-D' + d for d in row.get('defines', []))}".rstrip()
+            + (f", sources sha256 {sha[:16]}" if sha else ""))
 
 
 def measure(variant_name: str, spec: KernelSpec, clang: str | None = None, **parameters: int) -> KernelResources:
@@ -498,12 +635,21 @@ def measure(variant_name: str, spec: KernelSpec, clang: str | None = None, **par
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ResourceError(f"kernel parameter {key} must be a non-negative integer, got {value!r}")
         extra.append((macro, value))
-    r = parse_asm(compile_kernel(spec.source, extra + list(spec.defines), clang))
+    defines = extra + list(spec.defines)
+    if has_anchors(spec.source):
+        asm, ck = compile_regions(spec.source, defines, clang)
+        regions = _plain(region_rows(ck))
+    else:
+        asm, regions = compile_kernel(spec.source, defines, clang), {}
+    r = parse_asm(asm)
     probes = measure_probes(clang)
+    row = {"source": spec.source, "defines": [f"{k}={v}" for k, v in defines],
+           "source_sha256": source_sha256(spec.source)}
+    prov = {"clang_version": clang_version(clang), "date": datetime.date.today().isoformat() + ", compiled now"}
     return KernelResources(
         variant=name, box_test_valu_ops=probes[spec.box_probe], tri_test_valu_ops=probes["tri"],
         tri_fallback_valu_ops=probes["tri_with_fallback"] - probes["tri"],
-        **{f: r[f] for f in _INT_FIELDS if f in r})
+        **{f: r[f] for f in _INT_FIELDS if f in r}, regions=regions, provenance=_provenance(prov, row))
 
 
 # --------------------------------------------------------------------------- reports

@@ -62,3 +62,17 @@ def test_write_replaces_the_file_whole(tmp_path):
     assert write(path, {"new": 2}, {"": "hello"}) == path
     assert path.read_text() == "# hello\nnew = 2\n"
     assert [p.name for p in tmp_path.iterdir()] == ["f.toml"]  # no temporary left beside it
+
+
+def test_inline_tables_read_back_as_tables():
+    import tomllib
+
+    from cachemodel.tomlio import Inline
+
+    data = {"regions": {"FETCH_TRI": {"issue": Inline({"valu": 12.5, "salu": 3}), "waits": ["vmcnt(0)"],
+                                      "empty": Inline({})}}}
+    text = dumps(data)
+    assert 'issue = { valu = 12.5, salu = 3 }' in text and "empty = {}" in text
+    assert tomllib.loads(text) == data
+    with pytest.raises(ValueError, match="inline table holds plain values only"):
+        dumps({"a": Inline({"b": {"c": 1}})})

@@ -221,7 +221,8 @@ static inline float rt_triangle(const RtPre *p, RtTri tri, float tmin, float tma
     float v = ax * cy - ay * cx;
     float w = bx * ay - by * ax;
 #if RT_TRI_EXACT_FALLBACK
-    if (u == 0.0f || v == 0.0f || w == 0.0f) {
+    /* RT_RARE (kernels/gcn.py): a lane enters this arm only for an edge function of exactly zero */
+    if (u == 0.0f || v == 0.0f || w == 0.0f) {  /* RT_RARE */
         u = (float)((double)cx * (double)by - (double)cy * (double)bx);
         v = (float)((double)ax * (double)cy - (double)ay * (double)cx);
         w = (float)((double)bx * (double)ay - (double)by * (double)ax);
@@ -257,6 +258,7 @@ static inline int rt_leaf(const RtPre *p, __global const RtTri *tris, int first,
                           float *best_t, int *best, int any_hit)
 {
     for (int k = 0; k < count; ++k) {
+        RT_PC(FETCH_TRI, first + k);
         float t = rt_triangle(p, tris[first + k], tmin, *best_t);
         if (t >= 0.0f) {
             *best_t = t;
@@ -276,10 +278,14 @@ static inline int rt_leaf_indexed(const RtPre *p, __global const RtFace *faces, 
 {
     for (int k = 0; k < count; ++k) {
         __global const RtFace *f = faces + first + k;
+        RT_PC(FETCH_FACE, first + k);
         int3 idx = (int3)(f->i0, f->i1, f->i2);
         RtTri tri;
+        RT_PC(FETCH_V0, idx.x);
         tri.v0 = (float4)(verts[idx.x], 0.0f);
+        RT_PC(FETCH_V1, idx.y);
         tri.v1 = (float4)(verts[idx.y], 0.0f);
+        RT_PC(FETCH_V2, idx.z);
         tri.v2 = (float4)(verts[idx.z], 0.0f);
         float t = rt_triangle(p, tri, tmin, *best_t);
         if (t >= 0.0f) {

@@ -475,8 +475,9 @@ class RayStreamFamily(CooperativeFamily):
 
     def program(self, variant: Variant, run_params: dict):
         waves = -(-int(run_params["workgroup_size"]) // WAVE)
-        return ks.program(variant.name, _PER[variant.per], variant.inplace, int(run_params["lds_bytes_per_workgroup"]),
+        prog = ks.program(variant.name, _PER[variant.per], variant.inplace, int(run_params["lds_bytes_per_workgroup"]),
                           waves, res=resources.of(variant))
+        return resources.costed(prog, variant)
 
 
 class PartitionFamily(CooperativeFamily):
@@ -505,8 +506,9 @@ class PartitionFamily(CooperativeFamily):
 
     def program(self, variant: Variant, run_params: dict):
         group, packet = int(run_params["workgroup_size"]), int(run_params["packet_size"])
-        return kp.program(variant.name, variant.inplace, int(run_params["lds_bytes_per_workgroup"]),
+        prog = kp.program(variant.name, variant.inplace, int(run_params["lds_bytes_per_workgroup"]),
                           -(-group // WAVE), packet > group, res=resources.of(variant))
+        return resources.costed(prog, variant)
 
 
 class DrstFamily(CooperativeFamily):
@@ -527,7 +529,8 @@ class DrstFamily(CooperativeFamily):
 
     def program(self, variant: Variant, run_params: dict):
         waves = -(-int(run_params["workgroup_size"]) // WAVE)
-        return kd.program(variant.name, int(run_params["lds_bytes_per_workgroup"]), waves, res=resources.of(variant))
+        prog = kd.program(variant.name, int(run_params["lds_bytes_per_workgroup"]), waves, res=resources.of(variant))
+        return resources.costed(prog, variant)
 
 
 class MbvhStreamFamily(CooperativeFamily):
@@ -554,7 +557,8 @@ class MbvhStreamFamily(CooperativeFamily):
 
     def program(self, variant: Variant, run_params: dict):
         waves = -(-int(run_params["workgroup_size"]) // WAVE)
-        return km.program(variant.name, int(run_params["lds_bytes_per_workgroup"]), waves, res=resources.of(variant))
+        prog = km.program(variant.name, int(run_params["lds_bytes_per_workgroup"]), waves, res=resources.of(variant))
+        return resources.costed(prog, variant)
 
 
 STREAM = RayStreamFamily()

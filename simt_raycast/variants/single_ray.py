@@ -263,10 +263,11 @@ class StackFamily(SingleRayFamily):
                            int(run_params.get("global_stack_entries", 0)) > 0)]
 
     def program(self, variant: Variant, run_params: dict):
-        return st.program(variant.placement, int(run_params["stack_entries"]), variant.name,
+        prog = st.program(variant.placement, int(run_params["stack_entries"]), variant.name,
                           res=resources.of(variant, run_params), entry_bytes=int(run_params["stack_entry_bytes"]),
                           treelets=variant.treelets, node_layout=run_params.get("node_layout", "bvh2-64"),
                           spill=int(run_params.get("global_stack_entries", 0)) > 0)
+        return resources.costed(prog, variant, run_params)
 
     def address_map(self, variant: Variant, accel, n_rays: int, run_params: dict) -> AddressMap:
         entries, entry_bytes = int(run_params["stack_entries"]), int(run_params["stack_entry_bytes"])
@@ -344,8 +345,9 @@ class StacklessFamily(SingleRayFamily):
         return sl.KERNELS[(traced, variant.treelets, run_params.get("triangle_layout") == "indexed")]
 
     def program(self, variant: Variant, run_params: dict):
-        return sl.program(variant.name, res=resources.of(variant, run_params), treelets=variant.treelets,
+        prog = sl.program(variant.name, res=resources.of(variant, run_params), treelets=variant.treelets,
                           triangle_layout=run_params.get("triangle_layout", "tri-48"))
+        return resources.costed(prog, variant, run_params)
 
     def address_map(self, variant: Variant, accel, n_rays: int, run_params: dict) -> AddressMap:
         regions = [("rays", n_rays * st.RAY_BYTES), ("hits", n_rays * st.HIT_BYTES),
