@@ -6,12 +6,24 @@ caches are simulated inside it, so the order in which requests reach each
 vector L1, scalar cache and the L2 is the order of simulated time, and cache
 statistics and time come from the same execution.
 
-Machine (numbers and their sources: :mod:`cachemodel.hardware`):
+Machine (numbers and their sources: :mod:`cachemodel.hardware`; [GCN], [OCL],
+[CLRX] as cited there):
 
 * ``cus`` compute units of ``simds_per_cu`` SIMDs; a CU holds ``occupancy``
   wave slots in blocks of one workgroup; slot ``i`` of a CU issues on SIMD
-  ``i mod simds_per_cu``. A wave64 VALU instruction keeps its SIMD busy
-  ``valu_cycles`` (4) cycles [GCN].
+  ``i mod simds_per_cu``. GCN3's issue rules [GCN][OCL]: a SIMD gets an issue
+  turn every 4 cycles; in a turn it issues up to one instruction of each type
+  (vector ALU, scalar ALU or scalar memory, vector memory, LDS, branch), each
+  from a different wave, so a wave issues at most one instruction a turn; a
+  wave64 VALU instruction occupies the SIMD16 ``valu_cycles`` (4) cycles, a
+  slower one (64-bit shifts, quarter-rate multiplies, FP64) its
+  ``gpu.issue`` cycles. The model: each SIMD has a vector-ALU and a
+  scalar-ALU unit that waves reserve for the cycles of their blocks of
+  instructions; a wave's own time is the sum of its instructions' cycles (in
+  order), so waves of one SIMD overlap one's scalar work with another's vector
+  work, and a wave alone on its SIMD also pays the dependency stalls (an
+  SALU waiting 16 cycles on a VALU carry, a branch on a flag just written)
+  that other waves would hide [CLRX].
 * Dynamic dispatch: workgroups go, in dispatch order, to the CU blocks that
   are free, in the order they became free (at the start: workgroup ``i`` to
   CU ``i mod cus``); a block is free when all waves of its workgroup have
@@ -23,21 +35,32 @@ Machine (numbers and their sources: :mod:`cachemodel.hardware`):
      from the previous one's data); a program may declare instead, per
      instruction, which instructions' results it needs
      (:attr:`~cachemodel.program.Instr.waits_for`);
-  2. issues ``address_valu_ops + overhead`` operations, one a turn of 4
-     cycles (the address computation, and the fitted per-instruction overhead,
-     see :class:`~cachemodel.timing.Calibration`); the address op and the VALU
-     share of the overhead keep the SIMD busy, the rest (scalar and branch
-     instructions) only the wave;
+  2. issues its compiled instructions up to its data (the *issue* part of its
+     :class:`~cachemodel.program.Cost`: address arithmetic, loop control,
+     EXEC-mask moves, ``s_waitcnt``, the access itself; for a store or marker
+     all of them) by class at :func:`issue_costs`' cycles, plus the optional
+     per-instruction overhead (:class:`~cachemodel.timing.Calibration`, of
+     which only the VALU share holds the SIMD); an instruction without a cost
+     issues ``address_valu_ops`` (an access) or ``valu_ops`` (a marker) VALU
+     operations;
   3. a GLOBAL or SCRATCH access goes through the CU's texture addresser (TA),
-     one instruction at a time, ``ceil4(size) * wave_size /
-     ta_bytes_per_cycle`` cycles (a dword load 4, a dwordx4 16 [GCN][ISA3]);
+     one instruction at a time, ``wave_size / ta_addresses_per_cycle`` cycles
+     for each of its vector memory instructions (16 a wave64 instruction, a
+     dword or a dwordx4; a 64-byte node read as four dwordx4 64);
      its line requests then enter the L1, one per cycle; a hit returns after
      the L1 latency; a miss (and every store, the L1 being write-through)
      takes one of the CU's ``l1_miss_limit`` miss slots, reaches its L2 slice
      after half the L2 latency, is served in the slice's bandwidth, and an L2
      miss in DRAM's bandwidth; LDS accesses use the CU's LDS for their
-     conflict-serialised cycles; SCALAR loads the CU group's scalar cache;
-  4. a load's own VALU work (``valu_ops``) waits for its data.
+     conflict-serialised cycles; SCALAR loads the CU group's scalar cache.
+     Every latency is a load-to-use total: an unloaded one-instruction load
+     served by a level takes the level's latency from issue to data, so the
+     legs after the TA pass take the rest. A load the compiled code reads in
+     pieces, each awaited before the next issues, waits one L1 load-to-use
+     latency more a later piece (the triangle's three ``dwordx4``);
+  4. a load's *use* part (its consumer, from the compiled wait for its data
+     on: the box test after a node fetch; ``valu_ops`` without a cost) waits
+     for its data.
 
 * GCN3 wait rules [ISA3 sec. 4.4]: ``vmcnt`` counts vector-memory loads *and
   stores* and decrements in issue order, so waiting for a load also waits
@@ -61,14 +84,18 @@ Machine (numbers and their sources: :mod:`cachemodel.hardware`):
   from DRAM (a "partial fill"), so DRAM reads are exactly the L2's read fills.
   A write's mask is the union of its lanes' bytes on the line.
 
-Simplifications (documented, not hidden): a wave's VALU block (``valu_ops``)
-holds its SIMD as one reservation, so waves on a SIMD interleave between
-blocks, not between single operations; the texture-data return path (TD) is
-not a separate queue; LDS and scalar accesses have separate per-CU paths; the
-TA processes all ``wave_size`` lanes of an instruction whatever its EXEC mask
-(ASSUMPTION); a hit on a line still being filled waits for the fill; a wave's
-slot is released when its last accesses have completed (``s_endpgm``);
-dispatch has no launch cost; scratch addresses keep the trace's slab per
+Simplifications (documented, not hidden): a wave's block of instructions
+(an issue or a use part) holds each SIMD unit it uses as one reservation from
+the block's start, so waves on a SIMD interleave between blocks, not between
+single instructions, and the branch, LDS and vector-memory issue slots are
+not contended at the SIMD (their units are: the TA, the LDS); a later piece of
+a load read in awaited pieces holds the TA with the first (its lines came
+with the first); the texture-data return path (TD) is not a separate queue;
+LDS and scalar accesses have separate per-CU paths; the TA processes all
+``wave_size`` lanes of an instruction whatever its EXEC mask (ASSUMPTION); a
+hit on a line still being filled waits for the fill; a wave's slot is
+released when its last accesses have completed (``s_endpgm``); dispatch has
+no launch cost; scratch addresses keep the trace's slab per
 wave (hardware reuses a slab per resident slot: the footprint, not the
 per-wave pattern, is overstated).
 
@@ -85,6 +112,7 @@ import numpy as np
 import warp as wp
 
 from ._warp import cpu_array
+from .hardware import IssueConfig
 from .program import MAX_PCS, Kind, Space
 
 #: Width of the time buckets in which L2 slices and DRAM count the lines they serve.
@@ -112,9 +140,15 @@ N_VM = len(VM_PARTS)
  A_BARRIER) = range(N_CAUSES)
 V_TA, V_L1_QUEUE, V_L1, V_MISS_QUEUE, V_L2_QUEUE, V_L2, V_DRAM_QUEUE, V_DRAM, V_ORDER = range(N_VM)
 #: Per-CU resources whose busy cycles the simulation counts (busy: one row of these per CU).
-BUSY = ("simd", "ta", "l1", "lds", "scalar")
+BUSY = ("simd", "ta", "l1", "lds", "scalar", "salu")
 N_BUSY = len(BUSY)
-B_SIMD, B_TA, B_L1, B_LDS, B_SCALAR = range(N_BUSY)
+B_SIMD, B_TA, B_L1, B_LDS, B_SCALAR, B_SALU = range(N_BUSY)
+
+# per-pc issue costs (pc_cost, N_PCC a pc): the wave's cycles, its SIMD's vector-ALU and scalar-ALU cycles and the
+# dependency stalls (paid only by a wave alone on its SIMD) of the issue part and of the use part (after the data),
+# and the extra latency of a load's serialised round trips
+(PCC_CI, PCC_VI, PCC_SI, PCC_XI, PCC_CU, PCC_VU, PCC_SU, PCC_XU, PCC_RTX) = range(9)
+N_PCC = 9
 
 # instruction kinds and memory spaces as the kernel compares them (cachemodel.program's codes)
 K_LOAD, K_STORE, K_ATOMIC, K_BARRIER, K_MARKER = (int(k) for k in (Kind.LOAD, Kind.STORE, Kind.ATOMIC, Kind.BARRIER,
@@ -143,8 +177,8 @@ N_FAC = 4
 N_CFI = 20
 # float config (cff)
 (CF_VALU, CF_ADDR_OPS, CF_OVERHEAD, CF_LAT1, CF_LAT_SC, CF_LAT2, CF_LAT_MEM, CF_LAT_LDS, CF_BUCKET,
- CF_DRAM_SERVICE, CF_SLICE_SERVICE, CF_SHARE) = range(12)
-N_CFF = 12
+ CF_DRAM_SERVICE, CF_SLICE_SERVICE, CF_SHARE, CF_TA1) = range(13)
+N_CFF = 13
 
 
 def l2_slice(line: np.ndarray, line_bytes: int, interleave_bytes: int, slices: int) -> np.ndarray:
@@ -460,11 +494,39 @@ def _vmcnt_wait(acc: wp.array(dtype=wp.float64), vmc: wp.array(dtype=wp.float64)
         vmc[V_ORDER] = vmc[V_ORDER] + wait
 
 
+@wp.func
+def _simd_start(now: wp.float64, simd: int, v: wp.float64, sc: wp.float64, simd_free: wp.array(dtype=wp.float64),
+                salu_free: wp.array(dtype=wp.float64)):
+    """When a block of ``v`` vector-ALU and ``sc`` scalar-ALU cycles can start on its SIMD.
+
+    Once the units it uses are free.
+    """
+    s0 = now
+    if v > wp.float64(0.0):
+        s0 = wp.max(s0, simd_free[simd])
+    if sc > wp.float64(0.0):
+        s0 = wp.max(s0, salu_free[simd])
+    return s0
+
+
+@wp.func
+def _simd_reserve(s0: wp.float64, simd: int, cu: int, v: wp.float64, sc: wp.float64,
+                  simd_free: wp.array(dtype=wp.float64), salu_free: wp.array(dtype=wp.float64),
+                  busy: wp.array(dtype=wp.float64)):
+    # the block holds each unit it uses from s0 for its cycles there
+    if v > wp.float64(0.0):
+        simd_free[simd] = s0 + v
+        busy[cu * N_BUSY + B_SIMD] = busy[cu * N_BUSY + B_SIMD] + v
+    if sc > wp.float64(0.0):
+        salu_free[simd] = s0 + sc
+        busy[cu * N_BUSY + B_SALU] = busy[cu * N_BUSY + B_SALU] + sc
+
+
 @wp.kernel(enable_backward=False, module="cachemodel_eventsim")
 def _event_kernel(
     cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
     # pc tables
-    pc_kind: wp.array(dtype=wp.int32), pc_space: wp.array(dtype=wp.int32), pc_valu: wp.array(dtype=wp.float64),
+    pc_kind: wp.array(dtype=wp.int32), pc_space: wp.array(dtype=wp.int32), pc_cost: wp.array(dtype=wp.float64),
     pc_ta: wp.array(dtype=wp.float64), pc_wait: wp.array(dtype=wp.uint64),
     # the instruction store of this call
     k_pc: wp.array(dtype=wp.int32), k_req: wp.array(dtype=wp.int64), k_lds: wp.array(dtype=wp.float64),
@@ -477,11 +539,12 @@ def _event_kernel(
     fifo_blk: wp.array(dtype=wp.int32), fifo_t: wp.array(dtype=wp.float64),
     blk_alive: wp.array(dtype=wp.int32), blk_arrived: wp.array(dtype=wp.int32),
     s_wave: wp.array(dtype=wp.int64), s_k: wp.array(dtype=wp.int64), s_phase: wp.array(dtype=wp.int32),
-    s_valu: wp.array(dtype=wp.float64), s_wait_t: wp.array(dtype=wp.float64), s_start: wp.array(dtype=wp.float64),
+    s_upc: wp.array(dtype=wp.int32), s_wait_t: wp.array(dtype=wp.float64), s_start: wp.array(dtype=wp.float64),
     s_vm: wp.array(dtype=wp.float64), s_vml: wp.array(dtype=wp.float64), s_lg: wp.array(dtype=wp.float64),
     s_lgl: wp.array(dtype=wp.float64), s_pc_ready: wp.array(dtype=wp.float64), s_parts: wp.array(dtype=wp.float64),
     s_l1req: wp.array(dtype=wp.int64), s_l1miss: wp.array(dtype=wp.int64),
-    simd_free: wp.array(dtype=wp.float64), ta_free: wp.array(dtype=wp.float64), l1_free: wp.array(dtype=wp.float64),
+    simd_free: wp.array(dtype=wp.float64), salu_free: wp.array(dtype=wp.float64), simd_waves: wp.array(dtype=wp.int32),
+    ta_free: wp.array(dtype=wp.float64), l1_free: wp.array(dtype=wp.float64),
     lds_free: wp.array(dtype=wp.float64), sc_free: wp.array(dtype=wp.float64),
     miss_ring: wp.array(dtype=wp.float64), miss_ptr: wp.array(dtype=wp.int32), cu_last: wp.array(dtype=wp.float64),
     l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64), l1_clock: wp.array(dtype=wp.int64),
@@ -567,6 +630,8 @@ def _event_kernel(
                 s_lgl[slot] = t0
                 s_l1req[slot] = wp.int64(0)
                 s_l1miss[slot] = wp.int64(0)
+                sd = cu * simds + (slot % occ) % simds
+                simd_waves[sd] = simd_waves[sd] + 1
                 p = int(0)
                 while p < MAX_PCS:
                     s_pc_ready[slot * MAX_PCS + p] = t0
@@ -587,14 +652,16 @@ def _event_kernel(
         nxt = now
         push = int(1)
         if s_phase[slot] == PH_VALU:
-            # a load's own VALU work, now that its data is back
-            s0 = wp.max(now, simd_free[simd])
+            # a load's use part (its consumer: the box test after a node fetch), now that its data is back
+            up = int(s_upc[slot]) * N_PCC
+            cw = pc_cost[up + PCC_CU]
+            if simd_waves[simd] == 1:
+                cw = cw + pc_cost[up + PCC_XU]  # a dependency stall no other wave of the SIMD hides
+            s0 = _simd_start(now, simd, pc_cost[up + PCC_VU], pc_cost[up + PCC_SU], simd_free, salu_free)
             acc[A_SIMD_CONTENTION] = acc[A_SIMD_CONTENTION] + (s0 - now)
-            vc = s_valu[slot] + zero
-            simd_free[simd] = s0 + vc
-            busy[cu * N_BUSY + B_SIMD] = busy[cu * N_BUSY + B_SIMD] + vc
-            acc[A_ISSUE] = acc[A_ISSUE] + vc
-            nxt = s0 + vc
+            _simd_reserve(s0, simd, cu, pc_cost[up + PCC_VU], pc_cost[up + PCC_SU], simd_free, salu_free, busy)
+            acc[A_ISSUE] = acc[A_ISSUE] + cw
+            nxt = s0 + cw
             s_phase[slot] = PH_ISSUE
         else:
             k = s_k[slot]
@@ -617,6 +684,7 @@ def _event_kernel(
                 r_l1miss[n_ret] = s_l1miss[slot]
                 n_ret += 1
                 s_wave[slot] = wp.int64(-1)
+                simd_waves[simd] = simd_waves[simd] - 1
                 cu_last[cu] = wp.max(cu_last[cu], now)
                 fac[F_END] = wp.max(fac[F_END], now)
                 blk_alive[blk] = blk_alive[blk] - 1
@@ -693,20 +761,18 @@ def _event_kernel(
                             is_write = 1
                         if kind == K_ATOMIC:
                             is_write = 1
-                        # the wave issues its operations one a turn (c cycles of its time); of the
-                        # overhead only the VALU share keeps the SIMD from other waves (cs)
-                        own_ops = cff[CF_ADDR_OPS]
-                        if kind == K_MARKER:
-                            own_ops = pc_valu[pc]
-                        elif is_load == 0:
-                            # a store's VALU work (its data) comes before it
-                            own_ops = own_ops + pc_valu[pc]
-                        c = (own_ops + cff[CF_OVERHEAD]) * valu_c
-                        cs = (own_ops + cff[CF_OVERHEAD] * cff[CF_SHARE]) * valu_c
-                        s0 = wp.max(now, simd_free[simd])
+                        # the issue part: the wave's instructions in order, one a turn (c cycles of its time);
+                        # its vector and scalar ALU work (cs, ss) keep the SIMD's units from other waves; of the
+                        # fitted overhead only the VALU share does
+                        pco = pc * N_PCC
+                        c = pc_cost[pco + PCC_CI] + cff[CF_OVERHEAD] * valu_c
+                        if simd_waves[simd] == 1:
+                            c = c + pc_cost[pco + PCC_XI]  # a dependency stall no other wave of the SIMD hides
+                        cs = pc_cost[pco + PCC_VI] + cff[CF_OVERHEAD] * cff[CF_SHARE] * valu_c
+                        ss = pc_cost[pco + PCC_SI]
+                        s0 = _simd_start(now, simd, cs, ss, simd_free, salu_free)
                         acc[A_SIMD_CONTENTION] = acc[A_SIMD_CONTENTION] + (s0 - now)
-                        simd_free[simd] = s0 + cs
-                        busy[cu * N_BUSY + B_SIMD] = busy[cu * N_BUSY + B_SIMD] + cs
+                        _simd_reserve(s0, simd, cu, cs, ss, simd_free, salu_free, busy)
                         acc[A_ISSUE] = acc[A_ISSUE] + c
                         t = s0 + c
                         nxt = t
@@ -787,6 +853,12 @@ def _event_kernel(
                                     bp_dram_q = p_dram_q
                                     bp_dram = p_dram
                                 q += wp.int64(1)
+                            if is_load != 0:
+                                # a load the compiled code reads in pieces, each awaited before the next is
+                                # issued: every later piece finds its lines in the L1 (the first fetched them)
+                                rtx = pc_cost[pc * N_PCC + PCC_RTX]
+                                done = done + rtx
+                                bp_l1 = bp_l1 + rtx
                             # vmcnt: in order over loads and stores
                             own = done
                             chain = wp.max(s_vm[slot], done)
@@ -846,7 +918,8 @@ def _event_kernel(
                                                                      clk, is_write, tq + lat_sc, cnt, C_SC_READS)
                                 if is_write != 0 or miss != 0:
                                     d2, l2q, drq, from_dram = _l2_access(
-                                        line, is_write, 0, q_full[q], tq + lat2h, cfi, cff, l2_tags, l2_stamps,
+                                        line, is_write, 0, q_full[q], tq + cff[CF_TA1] + lat2h, cfi, cff, l2_tags,
+                                        l2_stamps,
                                         l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_front, dr_tag, dr_front, cnt,
                                         slice_lines)
                                     dq = d2
@@ -862,7 +935,7 @@ def _event_kernel(
                             done = chain
                         if kind != K_MARKER:
                             nxt = accept
-                            vops = pc_valu[pc]
+                            vops = pc_cost[pc * N_PCC + PCC_CU]
                             if vops > zero:
                                 if is_load != 0:
                                     # 4. the load's own VALU work waits for its data
@@ -872,7 +945,7 @@ def _event_kernel(
                                         else:
                                             _vmcnt_wait(acc, vmc, s_parts, slot * N_VM, done - accept)
                                     s_phase[slot] = PH_VALU
-                                    s_valu[slot] = vops * valu_c
+                                    s_upc[slot] = pc
                                     nxt = wp.max(done, accept)
         if push != 0:
             _heap_push(heap_t, heap_s, ist, nxt, slot)
@@ -933,6 +1006,60 @@ def _coverage_kernel(ks: wp.array(dtype=wp.int64), ev_start: wp.array(dtype=wp.i
 
 
 
+def ta_cycles(gpu, instructions: float) -> float:
+    """Texture-addresser cycles of ``instructions`` wave instructions: each takes the wave's lane addresses."""
+    return float(instructions) * -(-gpu.wave_size // gpu.pipeline.ta_addresses_per_cycle)
+
+
+def issue_costs(program, gpu, instruction_scale: float = 1.0) -> np.ndarray:
+    """The event simulation's per-pc issue costs (``MAX_PCS * N_PCC`` cycles, see ``PCC_*``).
+
+    An instruction with a compiled :class:`~cachemodel.program.Cost` issues its
+    classes at the rates of ``gpu.issue`` (:class:`~cachemodel.hardware.IssueConfig`):
+    the wave's cycles are every instruction's, in order; the SIMD's vector
+    (scalar) ALU cycles those of its ``valu*`` (``salu*``, ``smem*``)
+    instructions; the stall entries only a wave alone on its SIMD pays; a load
+    of ``r`` round trips waits ``r - 1`` more L1-hit load-to-use latencies (each
+    later piece finds its lines in the L1, which the first fetched). Without a
+    cost it issues ``valu_ops`` VALU operations (after its data for a load),
+    and ``pipeline.address_valu_ops`` for an access, as the model did before
+    compiled costs. ``instruction_scale`` multiplies every
+    instruction count (the sensitivity run's variation).
+    """
+    out = np.zeros(MAX_PCS * N_PCC, np.float64)
+    rates = gpu.issue
+    valu = float(gpu.valu_cycles)
+    piece = max(float(gpu.l1.latency_cycles), ta_cycles(gpu, 1))  # a later piece: one more L1-hit load
+    for ins in program.instrs:
+        o = ins.pc * N_PCC
+        memory = ins.kind in (Kind.LOAD, Kind.STORE, Kind.ATOMIC)
+        loads = ins.kind in (Kind.LOAD, Kind.ATOMIC)
+        if ins.cost is None:
+            ops = float(ins.valu_ops) if ins.kind == Kind.MARKER else float(gpu.pipeline.address_valu_ops)
+            if memory and not loads:
+                ops += ins.valu_ops  # a store's VALU work (its data) comes before it
+            use = float(ins.valu_ops) if loads else 0.0
+            out[o + PCC_CI] = out[o + PCC_VI] = ops * valu * instruction_scale
+            out[o + PCC_CU] = out[o + PCC_VU] = use * valu * instruction_scale
+            continue
+        for part, (ci, vi, si, xi) in (("issue", (PCC_CI, PCC_VI, PCC_SI, PCC_XI)),
+                                       ("use", (PCC_CU, PCC_VU, PCC_SU, PCC_XU))):
+            for cls, n in getattr(ins.cost, part):
+                cyc = n * rates.cycles(cls) * instruction_scale
+                if cls.startswith("stall_"):
+                    out[o + xi] += cyc
+                    continue
+                out[o + ci] += cyc
+                unit = IssueConfig.unit(cls)
+                if unit == "valu":
+                    out[o + vi] += cyc
+                elif unit == "salu":
+                    out[o + si] += cyc
+        if loads and ins.space in (Space.GLOBAL, Space.SCRATCH):
+            out[o + PCC_RTX] = max(ins.cost.round_trips - 1.0, 0.0) * piece
+    return out
+
+
 #: Mask meaning "the default dependency": every load the wave issued before.
 WAIT_DEFAULT = np.uint64(0xFFFFFFFFFFFFFFFF)
 
@@ -990,9 +1117,15 @@ class EventSimulator:
         cfi[CI_LINE_BYTES] = line
         cff = np.zeros(N_CFF, np.float64)
         cff[[CF_VALU, CF_ADDR_OPS, CF_OVERHEAD]] = gpu.valu_cycles, pl.address_valu_ops, overhead_ops
+        # Latencies are load-to-use totals: an unloaded one-instruction load served by a level takes that
+        # level's latency from issue to data. The texture addresser's pass (ta1) comes first, so the L1,
+        # L2 and DRAM legs after it take the rest; a scalar load (no TA) that misses the scalar cache
+        # takes the L2's total from its lookup.
+        ta1 = ta_cycles(gpu, 1)
+        cff[CF_TA1] = ta1
         cff[[CF_LAT1, CF_LAT_SC, CF_LAT2, CF_LAT_MEM, CF_LAT_LDS]] = (
-            gpu.l1.latency_cycles, gpu.scalar.latency_cycles, gpu.l2.latency_cycles, gpu.dram.latency_cycles,
-            gpu.lds.latency_cycles)
+            max(gpu.l1.latency_cycles - ta1, 0.0), gpu.scalar.latency_cycles, max(gpu.l2.latency_cycles - ta1, 0.0),
+            max(gpu.dram.latency_cycles - ta1, 0.0), gpu.lds.latency_cycles)
         cff[CF_BUCKET] = BUCKET_CYCLES
         cff[CF_SHARE] = overhead_simd_share
         cff[CF_DRAM_SERVICE] = BUCKET_CYCLES / cfi[CI_DRAM_CAP]
@@ -1005,9 +1138,13 @@ class EventSimulator:
         space = program.table("space").astype(np.int32)
         size = program.table("size").astype(np.int64)
         self.pc_kind, self.pc_space = kind, space
-        self.pc_valu = program.table("valu_ops").astype(np.float64)
-        # TA: each 16-byte piece of every lane of the wave, at ta_bytes_per_cycle
-        self.pc_ta = np.ceil(-(-size // 4) * 4 * gpu.wave_size / pl.ta_bytes_per_cycle).astype(np.float64)
+        self.pc_cost = issue_costs(program, gpu)
+        # TA: every vector memory instruction of the access, each taking the wave's lane addresses at
+        # ta_addresses_per_cycle (compiled: its region's count; declared: one a 16-byte piece)
+        self.pc_ta = np.zeros(MAX_PCS, np.float64)
+        for ins in program.instrs:
+            pieces = ins.cost.vmem if ins.cost is not None else -(-ins.size // 16)
+            self.pc_ta[ins.pc] = ta_cycles(gpu, pieces) if ins.space in (Space.GLOBAL, Space.SCRATCH) else 0.0
         wait = np.full(MAX_PCS, WAIT_DEFAULT, np.uint64)
         for ins in program.instrs:
             if ins.waits_for is not None:
@@ -1033,12 +1170,15 @@ class EventSimulator:
         self.s_k = np.zeros(S, np.int64)
         self.s_phase = np.zeros(S, np.int32)
         f = lambda n=S: np.zeros(n, np.float64)  # noqa: E731
-        self.s_valu, self.s_wait_t, self.s_start, self.s_vm, self.s_vml, self.s_lg, self.s_lgl = (f() for _ in range(7))
+        self.s_wait_t, self.s_start, self.s_vm, self.s_vml, self.s_lg, self.s_lgl = (f() for _ in range(6))
+        self.s_upc = np.zeros(S, np.int32)
         self.s_pc_ready = f(S * MAX_PCS)
         self.s_parts = f(S * N_VM)
         self.s_l1req = np.zeros(S, np.int64)
         self.s_l1miss = np.zeros(S, np.int64)
         self.simd_free = f(cus * gpu.simds_per_cu)
+        self.salu_free = f(cus * gpu.simds_per_cu)
+        self.simd_waves = np.zeros(cus * gpu.simds_per_cu, np.int32)
         self.ta_free, self.l1_free, self.lds_free, self.sc_free, self.cu_last = (f(cus) for _ in range(5))
         self.miss_ring = f(cus * pl.l1_miss_limit)
         self.miss_ptr = np.zeros(cus, np.int32)
@@ -1157,7 +1297,7 @@ class EventSimulator:
         first_new_gid = int(st["w_gid"][first_new]) if first_new < len(st["w_gid"]) else self.n_waves_fed
         wp.launch(_event_kernel, dim=1, device="cpu", inputs=[
             cpu_array(self.cfi, wp.int64), cpu_array(self.cff, wp.float64),
-            cpu_array(self.pc_kind, wp.int32), cpu_array(self.pc_space, wp.int32), cpu_array(self.pc_valu, wp.float64),
+            cpu_array(self.pc_kind, wp.int32), cpu_array(self.pc_space, wp.int32), cpu_array(self.pc_cost, wp.float64),
             cpu_array(self.pc_ta, wp.float64), cpu_array(self.pc_wait, wp.uint64),
             cpu_array(ensure(st["k_pc"], np.int32), wp.int32), cpu_array(k_req, wp.int64),
             cpu_array(ensure(st["k_lds"], np.float64), wp.float64),
@@ -1170,13 +1310,14 @@ class EventSimulator:
             cpu_array(self.heap_s, wp.int32), cpu_array(self.fifo_blk, wp.int32), cpu_array(self.fifo_t, wp.float64),
             cpu_array(self.blk_alive, wp.int32), cpu_array(self.blk_arrived, wp.int32),
             cpu_array(self.s_wave, wp.int64), cpu_array(self.s_k, wp.int64), cpu_array(self.s_phase, wp.int32),
-            cpu_array(self.s_valu, wp.float64), cpu_array(self.s_wait_t, wp.float64),
+            cpu_array(self.s_upc, wp.int32), cpu_array(self.s_wait_t, wp.float64),
             cpu_array(self.s_start, wp.float64),
             cpu_array(self.s_vm, wp.float64), cpu_array(self.s_vml, wp.float64), cpu_array(self.s_lg, wp.float64),
             cpu_array(self.s_lgl, wp.float64), cpu_array(self.s_pc_ready, wp.float64),
             cpu_array(self.s_parts, wp.float64),
             cpu_array(self.s_l1req, wp.int64), cpu_array(self.s_l1miss, wp.int64),
-            cpu_array(self.simd_free, wp.float64), cpu_array(self.ta_free, wp.float64),
+            cpu_array(self.simd_free, wp.float64), cpu_array(self.salu_free, wp.float64),
+            cpu_array(self.simd_waves, wp.int32), cpu_array(self.ta_free, wp.float64),
             cpu_array(self.l1_free, wp.float64),
             cpu_array(self.lds_free, wp.float64), cpu_array(self.sc_free, wp.float64),
             cpu_array(self.miss_ring, wp.float64), cpu_array(self.miss_ptr, wp.int32),

@@ -39,7 +39,7 @@ table per nested configuration::
     write_allocate = false
     shared_by_cus = 1
     slices = 1
-    latency_cycles = 114
+    latency_cycles = 190
     bytes_per_cycle = 64
 
     [scalar]
@@ -49,23 +49,28 @@ table per nested configuration::
     # ... same keys as [l1]
 
     [dram]
-    bandwidth_bytes_per_s = 512000000000
-    latency_cycles = 400
+    bandwidth_bytes_per_s = 442069000000
+    latency_cycles = 450
 
     [pipeline]
-    ta_bytes_per_cycle = 64
+    ta_addresses_per_cycle = 4
     l1_miss_limit = 64
     l2_interleave_bytes = 256
     address_valu_ops = 1
     sgprs_per_simd = 800
 
+    [issue]
+    valu = 4
+    # ... every instruction class of cachemodel.program.ISSUE_CLASSES
+
 Load it with ``load_hardware("my-gcn.toml")``; ``load_hardware("fury-x")`` and
 ``load_hardware("rx-480")`` return the presets. Every key must be present:
 a configuration file describes a whole GPU, so nothing is silently defaulted,
-with one exception: a file without the ``[pipeline]`` table (the event
+with two exceptions: a file without the ``[pipeline]`` table (the event
 model's parameters, added after the format was first used) gets the GCN3
-values of :data:`FURY_X_PIPELINE`; a ``[pipeline]`` table that is present
-must be complete.
+values of :data:`FURY_X_PIPELINE`, and one without the ``[issue]`` table (the
+cycles of each class of compiled instruction) those of :data:`FURY_X_ISSUE`;
+a table that is present must be complete.
 
 Numbers without a documented source are marked ``ESTIMATE`` or
 ``ASSUMPTION`` in the presets; :data:`UNCERTAIN` lists them for the
@@ -81,8 +86,10 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 from . import tomlio
+from .program import ISSUE_CLASSES
 
 __all__ = [
+    "IssueConfig",
     "CacheConfig",
     "LdsConfig",
     "DramConfig",
@@ -260,8 +267,9 @@ class DramConfig:
 class PipelineConfig:
     """Issue and memory-pipeline parameters of the event simulation (:mod:`cachemodel.eventsim`)."""
 
-    #: Lane bytes the texture addresser (TA) of one CU processes per cycle (per 16-byte piece of each lane).
-    ta_bytes_per_cycle: int = 64
+    #: Lane addresses the texture addresser (TA) of one CU takes per cycle, each of up to 16 bytes: a
+    #: vector memory instruction of a wave takes ``wave_size / ta_addresses_per_cycle`` cycles.
+    ta_addresses_per_cycle: int = 4
     #: L1 misses (and written-through stores) one CU may have outstanding at the L2 at once.
     l1_miss_limit: int = 64
     #: Bytes of one L2 channel interleave granule (consecutive granules go to hashed slices).
@@ -272,10 +280,75 @@ class PipelineConfig:
     sgprs_per_simd: int = 800
 
     def __post_init__(self) -> None:
-        for name in ("ta_bytes_per_cycle", "l1_miss_limit", "l2_interleave_bytes", "sgprs_per_simd"):
+        for name in ("ta_addresses_per_cycle", "l1_miss_limit", "l2_interleave_bytes", "sgprs_per_simd"):
             _require_int(self, name)
         _require_int(self, "address_valu_ops", minimum=0)
         _require_pow2(self, "l2_interleave_bytes")
+
+
+@dataclass(frozen=True)
+class IssueConfig:
+    """Cycles one wave64 instruction of each class occupies its unit (and its wave): the issue model's rates.
+
+    The classes are those of :data:`cachemodel.program.ISSUE_CLASSES` (the
+    compiled kernel's instructions, :mod:`kernels.gcn`). A wave issues its
+    instructions in order, one a turn of its SIMD (a turn every
+    ``valu_cycles`` = 4 cycles), so an instruction costs its wave these cycles;
+    the ``valu*`` classes also occupy the SIMD's vector ALU and the ``salu*``
+    and ``smem*`` classes its scalar ALU for as long (the units waves of one
+    SIMD share; instructions of different types from different waves issue in
+    the same turn). The ``stall_*`` entries are dependency stalls, paid by a
+    wave that its SIMD holds alone (another wave's instructions hide them).
+    """
+
+    valu: int = 4
+    valu_mul32: int = 16
+    valu_mad64: int = 16
+    valu_trans: int = 16
+    valu_div: int = 16
+    valu_fma32: int = 16
+    valu_shift64: int = 32
+    valu_dp: int = 32
+    valu_dp_mul: int = 64
+    valu_lane: int = 4
+    salu: int = 4
+    salu_exec: int = 4
+    salu_saveexec: int = 8
+    salu_setreg: int = 8
+    smem: int = 4
+    smem_x8: int = 8
+    smem_x16: int = 20
+    branch: int = 16
+    cbranch_taken: int = 16
+    cbranch_untaken: int = 4
+    waitcnt: int = 4
+    sopp: int = 4
+    lds: int = 4
+    vmem_load: int = 4
+    vmem_store: int = 4
+    vmem_atomic: int = 4
+    stall_valu_salu: int = 16
+    stall_branch: int = 4
+
+    def __post_init__(self) -> None:
+        names = tuple(f.name for f in fields(self))
+        if names != ISSUE_CLASSES:
+            raise ValueError(f"IssueConfig's fields must be the instruction classes {ISSUE_CLASSES}, got {names}")
+        for name in names:
+            _require_int(self, name, minimum=0)
+
+    def cycles(self, cls: str) -> int:
+        """Cycles of one instruction of class ``cls``."""
+        return getattr(self, cls)
+
+    @staticmethod
+    def unit(cls: str) -> str:
+        """The SIMD unit an instruction class occupies: ``"valu"``, ``"salu"``, or ``""`` (only the wave's turns)."""
+        if cls.startswith("valu"):
+            return "valu"
+        if cls.startswith(("salu", "smem")):
+            return "salu"
+        return ""
 
 
 @dataclass(frozen=True)
@@ -315,6 +388,9 @@ class GpuConfig:
     #: Issue and memory-pipeline parameters of the event simulation (optional in TOML: a file
     #: written before they existed gets the GCN3 values of :data:`FURY_X_PIPELINE`).
     pipeline: PipelineConfig = PipelineConfig()
+    #: Cycles of each class of compiled instruction (optional in TOML, like ``pipeline``: a file
+    #: without it gets the GCN3 values of :data:`FURY_X_ISSUE`).
+    issue: IssueConfig = IssueConfig()
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -324,7 +400,8 @@ class GpuConfig:
                      "max_workgroups_per_cu", "clock_hz"):
             _require_int(self, name)
         for name, typ in (("lds", LdsConfig), ("l1", CacheConfig), ("scalar", CacheConfig),
-                          ("l2", CacheConfig), ("dram", DramConfig), ("pipeline", PipelineConfig)):
+                          ("l2", CacheConfig), ("dram", DramConfig), ("pipeline", PipelineConfig),
+                          ("issue", IssueConfig)):
             if not isinstance(getattr(self, name), typ):
                 raise ValueError(
                     f"GpuConfig.{name} must be a {typ.__name__}, got "
@@ -473,9 +550,10 @@ class GpuConfig:
             ValueError: on unknown or missing keys (named) or invalid values.
         """
         nested = {"lds": LdsConfig, "l1": CacheConfig, "scalar": CacheConfig,
-                  "l2": CacheConfig, "dram": DramConfig, "pipeline": PipelineConfig}
+                  "l2": CacheConfig, "dram": DramConfig, "pipeline": PipelineConfig, "issue": IssueConfig}
         d = dict(d)
         d.setdefault("pipeline", dataclasses.asdict(FURY_X_PIPELINE))
+        d.setdefault("issue", dataclasses.asdict(FURY_X_ISSUE))
         kwargs = _check_keys(cls, d, "")
         for key, typ in nested.items():
             sub = kwargs[key]
@@ -489,7 +567,16 @@ class GpuConfig:
         return tomlio.dumps(self.to_dict())
 
 
+#: Keys older files may hold, and why they are refused now.
+_RETIRED = {"pipeline.ta_bytes_per_cycle": "replaced by pipeline.ta_addresses_per_cycle (the texture addresser takes "
+                                           "4 lane addresses a clock, so a wave64 access is 16 cycles whatever its "
+                                           "width; set ta_addresses_per_cycle = 4)"}
+
+
 def _check_keys(cls: type, d: Mapping[str, Any], prefix: str) -> dict[str, Any]:
+    for k in d:
+        if prefix + k in _RETIRED:
+            raise ValueError(f"{cls.__name__}: key {prefix + k} was {_RETIRED[prefix + k]}")
     names = [f.name for f in fields(cls)]
     unknown = sorted(set(d) - set(names))
     if unknown:
@@ -510,23 +597,33 @@ def _check_keys(cls: type, d: Mapping[str, Any], prefix: str) -> dict[str, Any]:
 #   [GCN]    AMD, "AMD Graphics Cores Next (GCN) Architecture", white paper, 2012.
 #   [ISA3]   AMD, "AMD Graphics Core Next Architecture, Generation 3" ISA reference guide, 2016.
 #   [LLVM]   LLVM AMDGPU backend user guide (AMDGPUUsage), COMPUTE_PGM_RSRC2.LDS_SIZE.
-#   [CLRX]   CLRX "GCN ISA Instruction Timings" wiki, occupancy table.
 #   [OCL]    AMD Accelerated Parallel Processing OpenCL Optimization Guide (GCN chapter).
 #   [FIJI]   AMD Radeon R9 Fury X product specifications (amd.com, 2015).
 #   [P10]    AMD Radeon RX 480 product specifications (amd.com, 2016) and
 #            AMD "Polaris architecture" white paper, 2016.
-#   [TA]     AMD GCN white paper (2012), "Vector memory": 16 load/store units and a
-#            64 B/clk L1 per CU, i.e. 16 lanes of dwords (a wave64 dword load in 4
-#            clocks, a dwordx4 in 16) -- as the issue tracker's review of GCN3 cites it.
+#   [GPUOPEN] AMD GPUOpen, "Understanding Memory Coalescing on GCN" (gpuopen.com/learn/
+#            gcn-memory-coalescing): peak per-wave rates of the vector memory path (one
+#            2x2 quad of addresses a clock; multi-channel buffer loads 16 clocks a wave).
+#   [CLRX]   CLRX "GCN ISA Instruction Timings" (doc/GcnTimings.md, github.com/CLRX/CLRX-mirror at
+#            fb8fbf97, 2025): the occupancy table and instruction cycles measured on GCN 1.0 to
+#            1.2 (GCN 1.2 = GCN3) hardware.
+#   [NAVI]   Bao et al., "NaviSim: A Highly Accurate GPU Simulator for AMD RDNA GPUs", PACT 2022
+#            (doi 10.1145/3559009.3569666), sec. 1 and Fig. 1: pointer-chase latencies of an
+#            R9 Nano (Fiji, 1000 MHz).
+#   [BABEL]  GPU-STREAM (now BabelStream, github.com/UoB-HPC/BabelStream at 57637d57),
+#            results/v2.0/furyx/ocl.txt and results/v1.0/opencl/amd-r9-fury-x.txt.
 #   [LAT]    GPU pointer-chasing microbenchmarks (Mei & Chu, "Dissecting GPU memory
-#            hierarchy through microbenchmarking", TPDS 2017, method; Chips and
-#            Cheese, "Measuring GPU Memory Latency", 2021, GCN results). GCN
-#            latencies vary with clock and access pattern: ESTIMATES.
+#            hierarchy through microbenchmarking", TPDS 2017, the method): no GCN3 number
+#            for the LDS or the scalar cache: ESTIMATES.
 # ---------------------------------------------------------------------------
 
 #: Pipeline parameters of GCN3 (Fiji); see each field's source tag.
 FURY_X_PIPELINE = PipelineConfig(
-    ta_bytes_per_cycle=64,       # [TA] 16 lanes x 4 B per clock (dword 4 clk, dwordx4 16 clk per wave64)
+    # [OCL] sec. 2.4: the texture addresser takes four addresses a clock, each of up to 16 bytes (64 B/clk);
+    # [GPUOPEN]: a wave's multi-channel buffer load takes 16 clocks. So a wave64 vector memory instruction
+    # is 16 cycles whatever its width (a dword one too: the 4-clock case of single-dword loads, under
+    # "specific cases" of coalescing the post leaves open, is not modelled: ASSUMPTION)
+    ta_addresses_per_cycle=4,
     # ASSUMPTION: no published figure for GCN3's outstanding L1 misses per CU; 64 (one
     # per lane of a wave) is flagged as uncertain and varied by the sensitivity run.
     l1_miss_limit=64,
@@ -538,11 +635,52 @@ FURY_X_PIPELINE = PipelineConfig(
     sgprs_per_simd=800,          # [ISA3][LLVM] 800 SGPRs per SIMD on GFX8 (80 SGPRs -> 10 waves)
 )
 
+#: Issue rates of GCN3 on a 1/16-rate FP64 part (Fiji): cycles a wave64 instruction of each class
+#: occupies its unit. [CLRX] gives every rate as measured on GCN 1.2 (= GCN3) hardware; its
+#: DPFACTOR is 8 on 1/16-DP parts such as Fiji ([OCL] FP64 at 1/16 of FP32 on GCN devices other
+#: than the Tahiti and Hawaii high end).
+FURY_X_ISSUE = IssueConfig(
+    valu=4,              # [CLRX] "All VOP2 instructions take 4 cycles"; [OCL] a wave64 on a SIMD16 in 4 cycles
+    valu_mul32=16,       # [CLRX] VOP3 table: V_MUL_LO_U32, V_MUL_HI_U32/I32 16
+    valu_mad64=16,       # [CLRX] VOP3 table: V_MAD_U64_U32, V_MAD_I64_I32 16
+    valu_trans=16,       # [CLRX] VOP1 table: V_RCP_F32, V_RSQ_F32, V_SQRT_F32, V_EXP_F32, V_LOG_F32, V_SIN/COS_F32 16
+    valu_div=16,         # [CLRX] VOP3 table: V_DIV_SCALE_F32, V_DIV_FMAS_F32, V_DIV_FIXUP_F32 16
+    valu_fma32=16,       # [CLRX] VOP3 table note (1): V_FMA_F32 16 cycles except on 1/2-, 1/4- and 1/8-DP parts
+    valu_shift64=32,     # [CLRX] VOP3 table: V_LSHLREV_B64, V_LSHRREV_B64, V_ASHRREV_I64 DPFACTOR*4 = 32
+    valu_dp=32,          # [CLRX] V_ADD_F64, V_CVT_F64_F32, V_CVT_F32_F64, 64-bit VOPC compares: DPFACTOR*4 = 32
+    valu_dp_mul=64,      # [CLRX] V_MUL_F64, V_FMA_F64, V_RCP_F64, V_SQRT_F64: DPFACTOR*8 = 64
+    valu_lane=4,         # [CLRX] V_READFIRSTLANE_B32 4; ASSUMPTION: v_readlane / v_writelane the same (no source)
+    salu=4,              # [CLRX] SOP1, SOP2, SOPK, SOPC instructions 4 cycles
+    salu_exec=4,         # [CLRX] an SOP1/SOP2 writing EXEC: 4 cycles as any other
+    salu_saveexec=8,     # [CLRX] "The S_*_SAVEEXEC_B64 instructions take 8 cycles"
+    salu_setreg=8,       # [CLRX] S_SETREG_B32 and S_SETREG_IMM32_B32 8 cycles
+    smem=4,              # [CLRX] SMRD table: S_LOAD_DWORD .. DWORDX4 4 cycles (issue; the latency is the cache's)
+    smem_x8=8,           # [CLRX] SMRD table: S_LOAD_DWORDX8 8
+    smem_x16=20,         # [CLRX] SMRD table: S_LOAD_DWORDX16 16-24: ESTIMATE, the middle
+    # [OCL] sec. 2.8.3 (flow control): a taken branch costs 16 cycles, one not taken 4; [CLRX] SOPP
+    # gives ~20 for a taken jump with a question mark
+    branch=16,
+    cbranch_taken=16,
+    cbranch_untaken=4,
+    waitcnt=4,           # ASSUMPTION: one issue turn (no source gives s_waitcnt's own cost; its wait is simulated)
+    sopp=4,              # ASSUMPTION: one issue turn (s_nop, s_endpgm: no source)
+    lds=4,               # [OCL] one instruction a wave a 4-cycle turn; the LDS's own cycles are the LDS model's
+    vmem_load=4,         # [OCL] one issue turn; the texture addresser's pass is the memory model's
+    vmem_store=4,
+    vmem_atomic=4,
+    # [CLRX] "Instruction scheduling": a 16-cycle delay between an integer V_ADD*/V_SUB*,
+    # V_READFIRSTLANE or V_READLANE and a following scalar ALU instruction, and a 4-cycle penalty
+    # for a conditional jump on VCCZ/EXECZ (SCC) right after the write of VCC or EXEC (SCC);
+    # "masked if there are more waves than 4*CUs", i.e. when a SIMD holds more than one wave
+    stall_valu_salu=16,
+    stall_branch=4,
+)
+
 #: The constants whose values are estimates or assumptions: the sensitivity run varies them
 #: (dotted field paths of GpuConfig).
 UNCERTAIN = (
     "lds.latency_cycles", "l1.latency_cycles", "scalar.latency_cycles", "l2.latency_cycles",
-    "dram.latency_cycles", "pipeline.l1_miss_limit", "pipeline.ta_bytes_per_cycle",
+    "dram.latency_cycles", "pipeline.l1_miss_limit", "pipeline.ta_addresses_per_cycle",
     "pipeline.l2_interleave_bytes", "pipeline.address_valu_ops",
 )
 
@@ -576,7 +714,9 @@ FURY_X = GpuConfig(
         write_allocate=False,    # [GCN] writes are passed to L2, not allocated in L1
         shared_by_cus=1,         # [GCN] one vector L1 per CU
         slices=1,                # [GCN] a single L1 array per CU
-        latency_cycles=114,      # [LAT] ESTIMATE: ~114 cycles L1 hit latency on GCN
+        # [NAVI] sec. 1 and Fig. 1: a pointer chase hits the vector L1 of an R9 Nano (Fiji, the Fury X's
+        # chip) after ~190 cycles, load-to-use (every latency here is such a total, see eventsim)
+        latency_cycles=190,
         bytes_per_cycle=64,      # [GCN] 64 B/clk L1 bandwidth per CU
     ),
     scalar=CacheConfig(
@@ -602,14 +742,22 @@ FURY_X = GpuConfig(
         write_allocate=True,     # [GCN] ESTIMATE: writes allocate in L2 (byte-masked, no fetch in hardware)
         shared_by_cus=64,        # [GCN] one L2 shared by all CUs
         slices=16,               # [FIJI] 16 L2 channels of 128 KB
-        latency_cycles=190,      # [LAT] ESTIMATE: ~190+ cycles L2 hit latency on GCN
+        # ESTIMATE: no measured L2-hit latency of a GCN3 part was found ([NAVI] plots Fiji's without a
+        # number); the middle of the L1 hit (190, measured) and the DRAM access (450, below): 320
+        latency_cycles=320,
         bytes_per_cycle=16 * 64, # [GCN] 64 B/clk per L2 channel, 16 channels
     ),
     dram=DramConfig(
-        bandwidth_bytes_per_s=512_000_000_000,  # [FIJI] 4096-bit HBM at 1 Gb/s per pin = 512 GB/s
-        latency_cycles=400,      # [LAT] ESTIMATE: DRAM latency ~350-500 cycles on GCN
+        # [BABEL] GPU-STREAM 2.0, OpenCL, Fury X (driver 1912.5): Triad 442.1 GB/s, Copy 429.6 GB/s, the
+        # achievable rate of the 512 GB/s peak ([FIJI]: 4096-bit HBM at 1 Gb/s per pin); an earlier
+        # driver measured 385 (Triad) to 400 GB/s (Mul) (GPU-STREAM 1.0)
+        bandwidth_bytes_per_s=442_069_000_000,
+        # ESTIMATE: [OCL] sec. 2.6.1 gives 300 to 600 cycles for a global memory read on AMD GPUs
+        # (load-to-use); the middle of that range
+        latency_cycles=450,
     ),
     pipeline=FURY_X_PIPELINE,
+    issue=FURY_X_ISSUE,
 )
 
 RX_480 = GpuConfig(
@@ -640,7 +788,7 @@ RX_480 = GpuConfig(
         write_allocate=False,    # [GCN] no write allocation
         shared_by_cus=1,         # [GCN] one per CU
         slices=1,                # [GCN] single array
-        latency_cycles=114,      # [LAT] ESTIMATE, as Fury X
+        latency_cycles=190,      # [NAVI] as Fury X: GCN4 keeps GCN3's CU and L1 (measured on Fiji)
         bytes_per_cycle=64,      # [GCN] 64 B/clk per CU
     ),
     scalar=CacheConfig(
@@ -666,14 +814,17 @@ RX_480 = GpuConfig(
         write_allocate=True,     # [GCN] ESTIMATE, as Fury X
         shared_by_cus=36,        # [GCN] shared by all CUs
         slices=8,                # [P10] 256-bit GDDR5 = 8 x 32-bit channels, one 256 KB L2 slice each
-        latency_cycles=190,      # [LAT] ESTIMATE
+        latency_cycles=320,      # ESTIMATE, as Fury X
         bytes_per_cycle=8 * 64,  # [GCN] 64 B/clk per channel, 8 channels
     ),
     dram=DramConfig(
-        bandwidth_bytes_per_s=256_000_000_000,  # [P10] 256-bit GDDR5 at 8 Gb/s = 256 GB/s
-        latency_cycles=450,      # [LAT] ESTIMATE: GDDR5 slightly slower than HBM in cycles at a higher clock
+        # ESTIMATE: no GPU-STREAM result of an RX 480 was found; the Fury X's achievable share of its peak
+        # ([BABEL], 442.1 of 512 GB/s) of the RX 480's 256 GB/s peak ([P10]: 256-bit GDDR5 at 8 Gb/s)
+        bandwidth_bytes_per_s=221_035_000_000,
+        latency_cycles=450,      # ESTIMATE, as Fury X ([OCL] sec. 2.6.1: 300 to 600 cycles)
     ),
     pipeline=FURY_X_PIPELINE,    # GCN4 keeps GCN3's CU and TA (sources as Fury X)
+    issue=FURY_X_ISSUE,          # GCN4 keeps GCN3's instruction rates; Polaris 10 is also a 1/16-DP part ([P10])
 )
 
 #: Presets by the names :func:`load_hardware` accepts.

@@ -369,7 +369,8 @@ def event_timing(gpu: GpuConfig, sim, n_rays: int, occupancy: int, records: dict
     cus = gpu.cus
     f = frame if frame > 0 else 1.0
     per_cu = sim.busy_by_resource()
-    per_cu["simd"] = per_cu["simd"] / gpu.simds_per_cu
+    per_cu["simd"] = per_cu["simd"] / gpu.simds_per_cu  # a CU's SIMDs summed: the mean SIMD
+    per_cu["salu"] = per_cu["salu"] / gpu.simds_per_cu
     util = {k: float(v.max(initial=0) / f) for k, v in per_cu.items()}
     mean = {k: float(v.mean() / f) for k, v in per_cu.items()}
     sl = sim.slice_lines * sim.slice_service

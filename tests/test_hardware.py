@@ -34,13 +34,22 @@ def test_fury_x_values():
     assert g.n_scalar_caches == 16
     assert (g.l2.size_bytes, g.l2.slices, g.l2.ways, g.l2.line_bytes) == (2 << 20, 16, 16, 64)
     assert g.l2.sets == 2048 and g.l2.write_policy == "write-back"
-    assert g.dram.bandwidth_bytes_per_s == 512_000_000_000
+    # GPU-STREAM 2.0 Triad on a Fury X (the achievable rate, not the 512 GB/s peak)
+    assert g.dram.bandwidth_bytes_per_s == 442_069_000_000
     assert g.waves_per_cu == 40
+    # load-to-use totals: the measured L1 hit, the L2 and DRAM estimates, in order
+    assert (g.l1.latency_cycles, g.l2.latency_cycles, g.dram.latency_cycles) == (190, 320, 450)
+    assert g.pipeline.ta_addresses_per_cycle == 4
+    # CLRX's GCN3 rates on a 1/16-DP part: full rate, quarter-rate multiplies, DPFACTOR 8 for 64-bit shifts
+    i = g.issue
+    assert (i.valu, i.valu_mul32, i.valu_mad64, i.valu_trans, i.valu_fma32) == (4, 16, 16, 16, 16)
+    assert (i.valu_shift64, i.valu_dp, i.valu_dp_mul) == (32, 32, 64)
+    assert (i.salu, i.salu_saveexec, i.branch, i.cbranch_untaken, i.stall_valu_salu) == (4, 8, 16, 4, 16)
 
 
 def test_second_preset_differs():
     assert RX_480.cus == 36 and RX_480.clock_hz == 1_266_000_000
-    assert RX_480.dram.bandwidth_bytes_per_s == 256_000_000_000
+    assert RX_480.dram.bandwidth_bytes_per_s == 221_035_000_000  # the Fury X's achievable share of 256 GB/s
     assert RX_480.l2.size_bytes == 2 << 20 and RX_480.l2.slices == 8
     assert set(PRESETS) == {"fury-x", "rx-480"}
     assert load_hardware("rx-480") is RX_480
@@ -195,10 +204,28 @@ def test_pipeline_table_is_optional_for_older_files_and_validated(tmp_path):
         PipelineConfig(l1_miss_limit=0)
 
 
+def test_issue_table_is_optional_and_a_retired_key_is_refused_with_its_replacement(tmp_path):
+    from cachemodel.hardware import FURY_X_ISSUE, IssueConfig
+
+    text = FURY_X.to_toml()
+    assert "[issue]" in text
+    old = tmp_path / "old.toml"
+    old.write_text(text.split("[issue]")[0])
+    assert load_hardware(old).issue == FURY_X_ISSUE
+    retired = tmp_path / "retired.toml"
+    retired.write_text(text.replace("ta_addresses_per_cycle = 4", "ta_bytes_per_cycle = 64"))
+    with pytest.raises(ValueError, match="pipeline.ta_bytes_per_cycle was replaced by pipeline.ta_addresses_per_cycle"):
+        load_hardware(retired)
+    with pytest.raises(ValueError, match="IssueConfig.valu must be >= 0"):
+        IssueConfig(valu=-4)
+    assert IssueConfig.unit("valu_dp") == "valu" and IssueConfig.unit("smem_x8") == "salu"
+    assert IssueConfig.unit("waitcnt") == ""
+
+
 def test_dotted_paths_get_and_replace_values():
     from cachemodel.hardware import UNCERTAIN
 
-    assert FURY_X.get("l2.latency_cycles") == 190
+    assert FURY_X.get("l2.latency_cycles") == 320
     g = FURY_X.with_value("pipeline.l1_miss_limit", 32)
     assert g.pipeline.l1_miss_limit == 32 and g.l2 == FURY_X.l2 and FURY_X.pipeline.l1_miss_limit == 64
     for path in UNCERTAIN:

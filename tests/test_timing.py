@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from cachemodel.eventsim import CAUSES
-from cachemodel.hardware import FURY_X, CacheConfig, LdsConfig, PipelineConfig
+from cachemodel.hardware import DramConfig, FURY_X, CacheConfig, LdsConfig, PipelineConfig
 from cachemodel.program import If, Instr, Kind, Op, Program, Seq, Space
 from cachemodel.simulate import Simulator, simulate
 from cachemodel.calibrate import check_measurement
@@ -29,17 +29,22 @@ WAVE = 64
 CAL0 = Calibration()
 
 
-def tiny(cus=1, simds=1, waves_per_simd=1, miss_limit=64, **kw):
+def tiny(cus=1, simds=1, waves_per_simd=1, miss_limit=64, ta_addresses=16, **kw):
+    """A small GPU with round latencies (load-to-use totals: L1 100, L2 200, DRAM 400 cycles).
+
+    Its texture addresser takes 16 addresses a clock unless asked, so a wave's instruction is 4
+    cycles of TA and a load's legs after it take 96, 196 and 396 cycles."""
     l1 = CacheConfig(name="L1", size_bytes=64 * 16 * 4, line_bytes=64, ways=4, latency_cycles=100)
     l2 = CacheConfig(name="L2", size_bytes=64 * 64 * 16, line_bytes=64, ways=16, write_policy="write-back",
                      write_allocate=True, shared_by_cus=cus, slices=1, latency_cycles=200, bytes_per_cycle=64)
     scalar = CacheConfig(name="scalar", size_bytes=64 * 16, line_bytes=64, ways=4, shared_by_cus=cus,
                          latency_cycles=40, bytes_per_cycle=16)
     lds = LdsConfig(size_bytes=65536, banks=32, bank_bytes=4, alloc_granule_bytes=512, latency_cycles=64)
-    pipe = PipelineConfig(ta_bytes_per_cycle=64, l1_miss_limit=miss_limit, l2_interleave_bytes=256,
+    pipe = PipelineConfig(ta_addresses_per_cycle=ta_addresses, l1_miss_limit=miss_limit, l2_interleave_bytes=256,
                           address_valu_ops=1, sgprs_per_simd=800)
+    dram = DramConfig(bandwidth_bytes_per_s=512_000_000_000, latency_cycles=400)
     return dataclasses.replace(FURY_X, name="tiny", cus=cus, simds_per_cu=simds, waves_per_simd=waves_per_simd,
-                               l1=l1, l2=l2, scalar=scalar, lds=lds, pipeline=pipe, **kw)
+                               l1=l1, l2=l2, scalar=scalar, lds=lds, dram=dram, pipeline=pipe, **kw)
 
 
 def events(waves):
@@ -70,36 +75,38 @@ def run(program, ev, gpu, **kw):
 
 
 def test_one_wave_one_load_then_an_l1_hit():
-    # LD0 cold: L1 lookup at 8, data at 408. LD1 (same line) waits for LD0 by default, issues at 408:
-    # address 408..412, TA 412..416, L1 hit at 416 + 100 = 516; the wave ends when its data is back.
+    # LD0 cold: address 0..4, TA 4..8, L1 lookup at 8, DRAM data at 4 + 400 = 404 (a load-to-use total).
+    # LD1 (same line) waits for LD0 by default, issues at 404: address 404..408, TA 408..412, L1 hit at
+    # 408 + 100 = 508; the wave ends when its data is back.
     p = prog([LD, Instr(1, "LD1", Kind.LOAD, Space.GLOBAL, 4)], Seq(Op(0), Op(1)))
     r = run(p, events([[(0, LINE), (1, LINE)]]), tiny())
-    assert r.timing.frame_cycles == 516
-    assert r.per_wave["cycles"].tolist() == [516]
+    assert r.timing.frame_cycles == 508
+    assert r.per_wave["cycles"].tolist() == [508]
     assert r.per_wave["l1_requests"].tolist() == [2] and r.per_wave["l1_misses"].tolist() == [1]
     assert r.memory.l1.hits == 1 and r.memory.l2.misses == 1 and r.memory.dram_read_bytes == 64
-    assert r.timing.mrays_per_s == pytest.approx(64 / (516 / FURY_X.clock_hz) / 1e6)
+    assert r.timing.mrays_per_s == pytest.approx(64 / (508 / FURY_X.clock_hz) / 1e6)
 
 
 def test_two_waves_hide_each_others_latency():
-    # One wave: load (data at 408), 10 VALU ops 408..448. Two waves on one SIMD: the second's
-    # address op waits for the SIMD (4..8), TA 8..12, data at 412; VALU 408..448 and 448..488.
+    # One wave: load (data at 404), 10 VALU ops 404..444. Two waves on one SIMD: the second's
+    # address op waits for the SIMD (4..8), TA 8..12, data at 408; VALU 404..444 and 444..484.
     p = prog([LD, ALU], Seq(Op(0), Op(1)))
     one = run(p, events([[(0, LINE), (1, 0)]]), tiny(waves_per_simd=2))
-    assert one.timing.frame_cycles == 448
+    assert one.timing.frame_cycles == 444
     two = run(p, events([[(0, LINE), (1, 0)], [(0, 2 * LINE), (1, 0)]]), tiny(waves_per_simd=2))
     assert two.occupancy == 2
-    assert two.timing.frame_cycles == 488
-    assert two.per_wave["cycles"].tolist() == [448, 488]
+    assert two.timing.frame_cycles == 484
+    assert two.per_wave["cycles"].tolist() == [444, 484]
     # the same two waves one at a time: the second is dispatched when the first ends
     serial = run(p, events([[(0, LINE), (1, 0)], [(0, 2 * LINE), (1, 0)]]), tiny(waves_per_simd=1))
-    assert serial.timing.frame_cycles == 896
+    assert serial.timing.frame_cycles == 888
 
 
 def test_a_store_delays_a_later_load_under_gcn3_vmcnt():
-    # LD X (cold, data 408); ALU waits, 408..412; ST of 64 lines: address 412..416, TA 416..420, L1 port
-    # 420..483, acks at 420+i+100+100, the last at 683; LD X again: address 416..420, TA 420..424, L1
-    # port free at 484 -> hit at 584. vmcnt is in order: the ALU after it waits for the store, to 683.
+    # LD X (cold, data 404); ALU waits, 404..408; ST of 64 lines: address 408..412, TA 412..416, L1 port
+    # 416..479, acks at 416+i+196 (the L2's total after the TA), the last at 675; LD X again: address
+    # 412..416, TA 416..420, L1 port free at 480 -> hit at 480 + 96 = 576. vmcnt is in order: the ALU
+    # after it waits for the store, to 675..679.
     st = Instr(2, "ST", Kind.STORE, Space.GLOBAL, 4)
     ld2 = Instr(3, "LD2", Kind.LOAD, Space.GLOBAL, 4)
     alu1 = Instr(1, "ALU", Kind.MARKER, Space.NONE, 0, 1)
@@ -107,55 +114,57 @@ def test_a_store_delays_a_later_load_under_gcn3_vmcnt():
     p = prog([LD, alu1, st, ld2, alu2], Seq(Op(0), Op(1), Op(2), Op(3), Op(4)))
     x = 7 * LINE
     r = run(p, events([[(0, x), (1, 0), (2, lambda i: 3 * LINE + 64 * i), (3, x), (4, 0)]]), tiny())
-    assert r.timing.frame_cycles == 687
-    assert r.timing.vmcnt_parts["vmcnt_order"] == pytest.approx(683 - 584)
+    assert r.timing.frame_cycles == 679
+    assert r.timing.vmcnt_parts["vmcnt_order"] == pytest.approx(675 - 576)
     assert r.memory.l2_write_allocations == 64 and r.memory.dram_read_bytes == 64
 
 
 def test_ta_bound_wave():
-    # Ten independent 64-byte loads of one line (waits_for=()): the TA takes 64 cycles each, the
-    # i-th TA slot 4+64i..68+64i; the last L1 hit at 644 + 100 = 744.
+    # Ten independent 64-byte loads of one line (waits_for=()), each four 16-byte instructions of 16
+    # cycles at GCN's 4 addresses a clock: the TA takes 64 cycles each, the i-th TA slot
+    # 4+64i..68+64i; the last L1 hit at 644 + (100 - 16) = 728 (the L1's total after one TA pass).
     ld = Instr(0, "LD", Kind.LOAD, Space.GLOBAL, 64, waits_for=())
     names = [dataclasses.replace(ld, pc=i, name=f"LD{i}") for i in range(10)]
     p = prog(names, Seq(*[Op(i) for i in range(10)]))
-    r = run(p, events([[(i, LINE) for i in range(10)]]), tiny())
-    assert r.timing.frame_cycles == 744
+    r = run(p, events([[(i, LINE) for i in range(10)]]), tiny(ta_addresses=4))
+    assert r.timing.frame_cycles == 728
     assert r.timing.bound == "ta"
-    assert r.timing.utilization["ta"] == pytest.approx(640 / 744)
+    assert r.timing.utilization["ta"] == pytest.approx(640 / 728)
 
 
 def test_miss_limit_bounds_a_cu():
-    # Six independent cold loads of distinct lines, 4 cycles of TA each: L1 lookups at 8, 12, ..., 28.
-    # With two miss slots the third waits for the first's data (408) and so on: 408, 412, 808, 812,
-    # 1208, 1212. With 64 slots the last is back at 28 + 400.
+    # Six independent cold loads of distinct lines, 4 cycles of TA each: L1 lookups at 8, 12, ..., 28,
+    # DRAM data 396 cycles after each (400 after its issue). With two miss slots the third waits for
+    # the first's data (404) and so on: 404, 408, 800, 804, 1196, 1200. With 64 slots the last is back
+    # at 28 + 396.
     names = [Instr(i, f"LD{i}", Kind.LOAD, Space.GLOBAL, 4, waits_for=()) for i in range(6)]
     p = prog(names, Seq(*[Op(i) for i in range(6)]))
     ev = events([[(i, (i + 1) * LINE) for i in range(6)]])
-    assert run(p, ev, tiny(miss_limit=2)).timing.frame_cycles == 1212
-    assert run(p, ev, tiny(miss_limit=64)).timing.frame_cycles == 428
+    assert run(p, ev, tiny(miss_limit=2)).timing.frame_cycles == 1200
+    assert run(p, ev, tiny(miss_limit=64)).timing.frame_cycles == 424
 
 
 def test_dynamic_dispatch_refills_the_cu_that_frees_first():
-    # Two CUs, one wave each. Wave 0: three dependent cold loads, data at 408, 816, 1224. Wave 1: one
-    # load, ends at 408; wave 2 then goes to CU 1 (free), not CU 0: ends at 408 + 408 = 816.
+    # Two CUs, one wave each. Wave 0: three dependent cold loads, data at 404, 808, 1212. Wave 1: one
+    # load, ends at 404; wave 2 then goes to CU 1 (free), not CU 0: ends at 404 + 404 = 808.
     ld = [Instr(i, f"LD{i}", Kind.LOAD, Space.GLOBAL, 4) for i in range(3)]
     p = prog(ld, Seq(Op(0), If(Seq(Op(1), Op(2)))))
     ev = events([[(0, LINE), (1, 2 * LINE), (2, 3 * LINE)], [(0, 4 * LINE)], [(0, 5 * LINE)]])
     r = run(p, ev, tiny(cus=2))
-    assert r.per_wave["cycles"].tolist() == [1224, 408, 408]
-    assert r.timing.frame_cycles == 1224
+    assert r.per_wave["cycles"].tolist() == [1212, 404, 404]
+    assert r.timing.frame_cycles == 1212
 
 
 def test_barrier_waits_for_the_workgroup():
-    # A workgroup of two waves on one SIMD. Wave A loads (data 408) and reaches the barrier after it;
-    # wave B reaches it at 4 (the SIMD is busy 0..4) and waits 404 cycles. Then ALU 408..412, 412..416.
+    # A workgroup of two waves on one SIMD. Wave A loads (data 404) and reaches the barrier after it;
+    # wave B reaches it at 4 (the SIMD is busy 0..4) and waits 400 cycles. Then ALU 404..408, 408..412.
     bar = Instr(1, "BAR", Kind.BARRIER)
     alu = Instr(2, "ALU", Kind.MARKER, Space.NONE, 0, 1)
     p = prog([LD, bar, alu], Seq(If(Op(0)), Op(1), Op(2)), waves_per_workgroup=2)
     r = run(p, events([[(0, LINE), (1, 0), (2, 0)], [(1, 0), (2, 0)]]), tiny(waves_per_simd=2))
     assert r.occupancy == 2
-    assert r.timing.frame_cycles == 416
-    assert r.timing.causes["barrier"] == 404
+    assert r.timing.frame_cycles == 412
+    assert r.timing.causes["barrier"] == 400
 
 
 def test_lds_scalar_and_atomic_are_charged_by_mechanism():
@@ -164,14 +173,15 @@ def test_lds_scalar_and_atomic_are_charged_by_mechanism():
     lds = Instr(0, "LDS", Kind.LOAD, Space.LDS, 4)
     r = run(prog([lds, alu], Seq(Op(0), Op(1)), lds_bytes_per_wave=256), events([[(0, 0), (1, 0)]]), tiny())
     assert r.timing.frame_cycles == 74 and r.timing.causes["lgkmcnt_wait"] == 66
-    # scalar load: scalar cache at 5, miss to L2 (arrives 105), DRAM: data at 405; ALU 405..409
+    # scalar load: scalar cache at 5, a miss takes the DRAM's total from there (no TA): data at 405;
+    # ALU 405..409
     sc = Instr(0, "SLD", Kind.LOAD, Space.SCALAR, 4)
     r = run(prog([sc, alu], Seq(Op(0), Op(1))), events([[(0, LINE), (1, 0)]]), tiny())
     assert r.timing.frame_cycles == 409 and r.memory.scalar.misses == 1
-    # atomic: executed at the L2, which reads the line from DRAM: old value back at 408, ALU 408..412
+    # atomic: executed at the L2, which reads the line from DRAM: old value back at 404, ALU 404..408
     at = Instr(0, "ATOM", Kind.ATOMIC, Space.GLOBAL, 4)
     r = run(prog([at, alu], Seq(Op(0), Op(1))), events([[(0, LINE), (1, 0)]]), tiny())
-    assert r.timing.frame_cycles == 412 and r.memory.dram_read_bytes == 64 and r.memory.dram_write_bytes == 64
+    assert r.timing.frame_cycles == 408 and r.memory.dram_read_bytes == 64 and r.memory.dram_write_bytes == 64
 
 
 def test_partial_line_writes_and_dram_reads_agree():
@@ -327,14 +337,14 @@ def test_l2_slices_follow_the_hashed_interleave():
 
 
 def test_declared_waits_replace_the_default_dependency():
-    # LD1 declares it needs nothing: it issues while LD0 is in flight (data 408 and 412), so the
-    # wave ends at 412 instead of 408 + 408.
+    # LD1 declares it needs nothing: it issues while LD0 is in flight (data 404 and 408), so the
+    # wave ends at 408 instead of 404 + 404.
     ld1 = Instr(1, "LD1", Kind.LOAD, Space.GLOBAL, 4, waits_for=())
     p = prog([LD, ld1], Seq(Op(0), Op(1)))
     ev = events([[(0, LINE), (1, 2 * LINE)]])
-    assert run(p, ev, tiny()).timing.frame_cycles == 412
+    assert run(p, ev, tiny()).timing.frame_cycles == 408
     p = prog([LD, Instr(1, "LD1", Kind.LOAD, Space.GLOBAL, 4)], Seq(Op(0), Op(1)))
-    assert run(p, ev, tiny()).timing.frame_cycles == 816
+    assert run(p, ev, tiny()).timing.frame_cycles == 808
     # the declaration survives a trace file's program description
     assert Program.from_dict(prog([LD, ld1], Seq(Op(0), Op(1))).to_dict()).instr(1).waits_for == ()
     with pytest.raises(ValueError, match="not a load"):
@@ -356,9 +366,10 @@ def test_overhead_slows_every_instruction_and_the_fit_finds_it():
 
     p = prog([LD, ALU], Seq(Op(0), Op(1)))
     ev = events([[(0, LINE), (1, 0)]])
-    # overhead 2.5 ops: address (1+2.5) ops 0..14, TA 14..18, data at 418; ALU (10+2.5) ops: 418..468
+    # overhead 2.5 ops: address (1+2.5) ops 0..14, TA 14..18, data at 18 + 396 = 414; ALU (10+2.5) ops:
+    # 414..464
     r = simulate(p, ev, tiny(), calibration=Calibration(overhead_ops=2.5))
-    assert r.timing.frame_cycles == 468
+    assert r.timing.frame_cycles == 464
     target = run(p, ev, tiny()).timing.mrays_per_s / 1.1
     x, predicted, r0 = fit_overhead(p, ev, tiny(), target)
     assert x > 0 and predicted == pytest.approx(target, rel=1e-3) and r0 > target
@@ -396,13 +407,13 @@ def test_sensitivity_varies_the_overhead_hypothesis_of_a_time_scale_calibration(
     cal = Calibration(time_scale=2.0, alternative_overhead_ops=2.5)
     _, alt = vary(tiny(), cal, CALIBRATION_CONSTANT, 1.0)
     assert alt.time_scale == 1.0 and alt.overhead_ops == 2.5  # the gap as overhead, not as a scale
-    assert simulate(p, ev, tiny(), calibration=alt).timing.frame_cycles == 468  # as in the overhead test above
+    assert simulate(p, ev, tiny(), calibration=alt).timing.frame_cycles == 464  # as in the overhead test above
     s = sensitivity([("a", p, ev)], tiny(), cal, constants=None, factors=(1.0,))
-    # the baseline: 448 cycles (no overhead) at time scale 2; the overhead hypothesis at x1, whatever
-    # the VALU share of one wave alone: 468 cycles at time scale 1
+    # the baseline: 444 cycles (no overhead) at time scale 2; the overhead hypothesis at x1, whatever
+    # the VALU share of one wave alone: 464 cycles at time scale 1
     clock = tiny().clock_hz
-    assert s.baseline["a"] == pytest.approx(WAVE / (2 * 448 / clock) / 1e6)
-    assert s.varied[(CALIBRATION_CONSTANT, 1.0)]["a"] == pytest.approx(WAVE / (468 / clock) / 1e6)
+    assert s.baseline["a"] == pytest.approx(WAVE / (2 * 444 / clock) / 1e6)
+    assert s.varied[(CALIBRATION_CONSTANT, 1.0)]["a"] == pytest.approx(WAVE / (464 / clock) / 1e6)
     assert s.varied[(SHARE_CONSTANT, 1.0)]["a"] == s.varied[(CALIBRATION_CONSTANT, 1.0)]["a"]
     # no hypothesis fitted: nothing to vary but the hardware constants
     s0 = sensitivity([("a", p, ev)], tiny(), Calibration(time_scale=2.0), factors=(1.0,))
@@ -418,8 +429,8 @@ def test_sensitivity_ranges_and_order():
     compute_bound = events([[(0, LINE), (1, 0)]])
     runs = [("mem", p, memory_bound), ("alu", prog([alu, ALU], Seq(Op(0), Op(1))), compute_bound)]
     s = sensitivity(runs, tiny(), CAL0, constants=("dram.latency_cycles", CALIBRATION_CONSTANT))
-    # doubling the DRAM latency: the memory-bound run goes from 448 to 848 cycles
-    assert s.varied[("dram.latency_cycles", 2.0)]["mem"] == pytest.approx(s.baseline["mem"] * 448 / 848)
+    # doubling the DRAM latency (a load-to-use total): the memory-bound run goes from 444 to 844 cycles
+    assert s.varied[("dram.latency_cycles", 2.0)]["mem"] == pytest.approx(s.baseline["mem"] * 444 / 844)
     lo, hi = s.range("mem")
     assert lo <= s.baseline["mem"] <= hi and lo < hi
     assert s.order() == ["mem", "alu"]
@@ -429,8 +440,8 @@ def test_sensitivity_ranges_and_order():
     dram = d["constants"]["dram.latency_cycles"]
     assert dram == {"value": 400, "x0.5": s.varied[("dram.latency_cycles", 0.5)],
                     "x2": s.varied[("dram.latency_cycles", 2.0)]}
-    # half the DRAM latency: data at 8 + 200, ALU 208..248
-    assert dram["x0.5"]["mem"] == pytest.approx(WAVE / (248 / tiny().clock_hz) / 1e6)
+    # half the DRAM latency: data at 4 + 200, ALU 204..244
+    assert dram["x0.5"]["mem"] == pytest.approx(WAVE / (244 / tiny().clock_hz) / 1e6)
     assert "holds under every variation" in s.report()
     with pytest.raises(ValueError, match="unique"):
         sensitivity([runs[0], runs[0]], tiny(), CAL0)
@@ -525,3 +536,71 @@ def test_a_chunk_larger_than_feed_events_is_simulated_in_pieces_with_the_same_re
     monkeypatch.setattr(simulate_module, "FEED_EVENTS", 1000)
     pieces = simulate_module.simulate(res.program, res.events, chunk_lanes=1 << 20).to_dict()
     assert pieces == whole
+
+
+# --------------------------------------------------------------------------- the compiled instruction stream
+
+def test_compiled_costs_issue_every_class_at_its_rate():
+    # A marker of 2 valu + 1 64-bit shift + 1 s_and_saveexec + 1 untaken branch: the wave's time is every
+    # instruction in order (4 + 4 + 32 + 8 + 4 = 52 cycles); its SIMD's vector ALU is busy 40 of them,
+    # its scalar ALU 8
+    from cachemodel.program import Cost
+
+    m = Instr(0, "M", Kind.MARKER, cost=Cost(issue={"valu": 2, "valu_shift64": 1, "salu_saveexec": 1,
+                                                     "cbranch_untaken": 1}))
+    r = run(prog([m], Op(0)), events([[(0, 0)]]), tiny())
+    assert r.timing.frame_cycles == 52
+    busy = r.timing.utilization
+    assert busy["simd"] == pytest.approx(40 / 52) and busy["salu"] == pytest.approx(8 / 52)
+    # two waves on one SIMD share its vector ALU: the second's block starts when the first's VALU part ends
+    # (40), and it is not alone on its SIMD any more
+    two = run(prog([m], Op(0)), events([[(0, 0)], [(0, 0)]]), tiny(waves_per_simd=2))
+    assert two.per_wave["cycles"].tolist() == [52, 92]
+
+
+def test_a_dependency_stall_costs_only_a_wave_alone_on_its_simd():
+    from cachemodel.program import Cost
+
+    m = Instr(0, "M", Kind.MARKER, cost=Cost(issue={"valu": 1, "stall_valu_salu": 1}))
+    alone = run(prog([m], Op(0)), events([[(0, 0)]]), tiny(waves_per_simd=2))
+    assert alone.timing.frame_cycles == 4 + 16
+    # with a second wave resident on the SIMD the other wave's instructions hide the stall
+    both = run(prog([m], Op(0)), events([[(0, 0)], [(0, 0)]]), tiny(waves_per_simd=2))
+    assert both.per_wave["cycles"].tolist() == [4, 8]
+
+
+def test_a_load_read_in_awaited_pieces_costs_a_round_trip_each_and_the_ta_a_pass_each():
+    # 48 bytes a lane read as three dwordx4, each awaited before the next: the access's issue turn 0..4,
+    # the TA's three passes 4..16 (16 addresses a clock), the first piece's DRAM leg to 16 + 396; each
+    # later piece finds its line in the L1: an L1 load-to-use latency (100) more
+    from cachemodel.program import Cost
+
+    one = Cost(issue={"vmem_load": 1}, round_trips=1, vmem=3)
+    three = Cost(issue={"vmem_load": 1}, round_trips=3, vmem=3)
+    for cost, frame in ((one, 4 + 12 + 396), (three, 4 + 12 + 396 + 2 * 100)):
+        ld = Instr(0, "TRI", Kind.LOAD, Space.GLOBAL, 48, cost=cost)
+        r = run(prog([ld], Op(0)), events([[(0, LINE)]]), tiny())
+        assert r.timing.frame_cycles == frame
+        assert r.timing.utilization["ta"] == pytest.approx(12 / frame)
+
+
+def test_latencies_are_load_to_use_totals_on_the_fury_x():
+    # A pointer chase: one wave, one dword load after another, each hitting one level: the time from a
+    # load's issue to its data is that level's latency (190, 320, 450 cycles), the TA pass included
+    from cachemodel.hardware import FURY_X
+    from cachemodel.program import Cost
+
+    ld = [Instr(i, f"LD{i}", Kind.LOAD, Space.GLOBAL, 4, cost=Cost(issue={"vmem_load": 1}, round_trips=1, vmem=1))
+          for i in range(3)]
+    p = prog(ld, Seq(Op(0), Op(1), Op(2)))
+    cold = run(p, events([[(0, LINE), (1, 2 * LINE), (2, 3 * LINE)]]), FURY_X)
+    hit = run(p, events([[(0, LINE), (1, LINE), (2, LINE)]]), FURY_X)
+    turn = FURY_X.issue.vmem_load
+    assert cold.timing.frame_cycles == 3 * (turn + FURY_X.dram.latency_cycles)
+    assert hit.timing.frame_cycles == turn + FURY_X.dram.latency_cycles + 2 * (turn + FURY_X.l1.latency_cycles)
+    # an L2 hit: the line in the L2 but not in this CU's L1 (the other CU's wave read it first)
+    two_cus = dataclasses.replace(FURY_X, cus=2, scalar=dataclasses.replace(FURY_X.scalar, shared_by_cus=2))
+    p2 = prog(ld[:2], Seq(Op(0), If(Op(1))))
+    l2 = run(p2, events([[(0, LINE)], [(0, 2 * LINE), (1, LINE)]]), two_cus)
+    miss = turn + FURY_X.dram.latency_cycles
+    assert l2.per_wave["cycles"].tolist() == [miss, miss + turn + FURY_X.l2.latency_cycles]
