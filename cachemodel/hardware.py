@@ -491,27 +491,40 @@ class GpuConfig:
                 f"occupancy: waves_per_workgroup must be in 1..{self.waves_per_cu}, "
                 f"got {waves_per_workgroup}"
             )
+        lim = self.occupancy_limits(vgprs_per_lane, lds_bytes_per_workgroup, waves_per_workgroup, sgprs_per_wave)
+        return min(lim.values())
+
+    def occupancy_limits(self, vgprs_per_lane: int, lds_bytes_per_workgroup: int, waves_per_workgroup: int = 1,
+                         sgprs_per_wave: int = 0) -> dict:
+        """Each limit on the resident waves of a CU, in waves (whole workgroups), by what sets it.
+
+        Keys: ``"wave slots"``, ``"VGPRs"``, ``"SGPRs"`` (when the kernel's count
+        is known), ``"LDS"`` (when it allocates any) and ``"workgroups"``; the
+        occupancy is the smallest (:meth:`occupancy` checks the arguments).
+        """
         g = self.vgpr_granule
         vgprs = -(-vgprs_per_lane // g) * g
         if isinstance(sgprs_per_wave, bool) or not isinstance(sgprs_per_wave, int) or sgprs_per_wave < 0 \
                 or sgprs_per_wave > self.pipeline.sgprs_per_simd:
             raise ValueError(f"occupancy: sgprs_per_wave must be in 0..{self.pipeline.sgprs_per_simd}, "
                              f"got {sgprs_per_wave!r}")
-        per_simd = min(self.waves_per_simd, self.vgprs_per_simd // vgprs)
-        if sgprs_per_wave:
-            per_simd = min(per_simd, self.pipeline.sgprs_per_simd // sgprs_per_wave)
-        waves_by_vgpr = self.simds_per_cu * per_simd
-        if waves_by_vgpr < waves_per_workgroup:
+        by_vgpr = self.simds_per_cu * min(self.waves_per_simd, self.vgprs_per_simd // vgprs)
+        if by_vgpr < waves_per_workgroup:
             raise ValueError(
                 f"occupancy: a workgroup of {waves_per_workgroup} waves at {vgprs_per_lane} "
-                f"VGPRs does not fit on one CU ({waves_by_vgpr} waves fit)"
+                f"VGPRs does not fit on one CU ({by_vgpr} waves fit)"
             )
-        limits = [waves_by_vgpr // waves_per_workgroup, self.max_workgroups_per_cu]
+        wpw = waves_per_workgroup
+        out = {"wave slots": self.waves_per_cu // wpw * wpw, "VGPRs": by_vgpr // wpw * wpw}
+        if sgprs_per_wave:
+            by_sgpr = self.simds_per_cu * min(self.waves_per_simd, self.pipeline.sgprs_per_simd // sgprs_per_wave)
+            out["SGPRs"] = by_sgpr // wpw * wpw
         if lds_bytes_per_workgroup > 0:
             lg = self.lds.alloc_granule_bytes
             lds = -(-lds_bytes_per_workgroup // lg) * lg
-            limits.append(self.lds.size_bytes // lds)
-        return min(limits) * waves_per_workgroup
+            out["LDS"] = self.lds.size_bytes // lds * wpw
+        out["workgroups"] = self.max_workgroups_per_cu * wpw
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """Nested dict of plain values whose keys are the field names."""

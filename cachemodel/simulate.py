@@ -77,6 +77,9 @@ class SimulationResult:
             ``l1_misses`` (of those, L1 misses, reads and writes) and ``cycles`` (the wave's
             simulated residency, from dispatch to its end). Under the bound
             model ``cycles`` is -1 (it has no per-wave time).
+        kernel: the kernel's resources (:func:`kernel_resources`): VGPRs, SGPRs,
+            LDS and scratch, the occupancy, each limit and the one that sets it,
+            and where the numbers come from.
     """
 
     program: Program
@@ -94,6 +97,7 @@ class SimulationResult:
     timing: EventTiming | TimingEstimate
     per_wave: dict = field(default_factory=dict)
     uniform_instructions: int = 0
+    kernel: dict = field(default_factory=dict)
 
     @property
     def lane_instructions(self) -> int:
@@ -172,6 +176,7 @@ class SimulationResult:
             # no rays, no rate: null rather than a number, and no bounding term
             "mrays_per_s": _num(self.timing.mrays_per_s) if self.n_lanes else None,
             "bound": self.timing.bound if self.n_lanes else None,
+            "kernel": dict(self.kernel),
         }
 
     def report(self) -> str:
@@ -181,10 +186,12 @@ class SimulationResult:
             return (f"{self.program.name} on {self.gpu.name}: no rays (the ray set is empty), so nothing was "
                     "simulated and there is no rate")
         out = [f"{self.program.name} on {self.gpu.name}: {self.n_lanes:,} rays, {self.n_events:,} lane-events, "
-               f"{self.occupancy} waves per CU",
-               "",
-               f"SIMD efficiency   {self.simd_efficiency:.1%} over {self.lane_instructions:,} lane instructions; "
-               f"wave-uniform instructions {self.uniform_instruction_share:.1%} of {self.wave_instructions:,} issued"]
+               f"{self.occupancy} waves per CU"]
+        if self.kernel:
+            out += kernel_lines(self.kernel)
+        out += ["",
+                f"SIMD efficiency   {self.simd_efficiency:.1%} over {self.lane_instructions:,} lane instructions; "
+                f"wave-uniform instructions {self.uniform_instruction_share:.1%} of {self.wave_instructions:,} issued"]
         out.append(format_table(["instruction", "wave instr", "SIMD eff"],
                                 [[self.program.instr(pc).name, f"{n:,}",
                                   "uniform" if self.program.instr(pc).uniform
@@ -267,6 +274,7 @@ class Simulator:
             raise ValueError(f"{program.name} does not fit a CU of {gpu.name}: {program.vgprs_per_lane} VGPRs and "
                              f"{program.lds_bytes_per_wave} B of LDS per wave leave room for no wave")
         self.program, self.gpu, self.occupancy, self.timing = program, gpu, occ, timing
+        self.kernel = kernel_resources(program, gpu)
         self.calibration = calibration if calibration is not None else load_calibration()
         if timing == "bound":
             self._mem = MemorySystem(gpu, program, occ, seed=seed)
@@ -395,7 +403,8 @@ class Simulator:
             program=self.program, gpu=self.gpu, n_lanes=self._n_lanes, n_events=self._n_events,
             occupancy=self.occupancy, wave_instructions=self._n_k, active_lanes=self._active, by_pc=by_pc,
             depth_lane_events=self._d_lanes, depth_instructions=self._d_instr, loop_iterations=self._loops,
-            memory=totals, timing=timing, per_wave=per_wave, uniform_instructions=self._n_uniform)
+            memory=totals, timing=timing, per_wave=per_wave, uniform_instructions=self._n_uniform,
+            kernel=self.kernel)
         return self._result
 
     def _event_totals(self) -> MemoryTotals:
@@ -434,6 +443,42 @@ class Simulator:
             lds_instructions=t.lds_instructions, lds_cycles=t.lds_cycles, lds_conflict_cycles=t.lds_conflict_cycles,
             lds_active_halves=t.lds_active_halves, l2_write_allocations=int(c[C_L2_WALLOC]),
             l2_partial_fills=int(c[C_L2_PARTIAL]))
+
+
+def kernel_resources(program: Program, gpu: GpuConfig) -> dict:
+    """What a kernel takes of a CU and what that allows: JSON-ready.
+
+    ``vgprs_per_lane``, ``sgprs_per_wave``, ``lds_bytes_per_workgroup`` and
+    ``scratch_bytes_per_lane`` as the program declares them (the compiler's,
+    for a variant); ``occupancy_waves_per_cu`` and ``occupancy_limits``: each of
+    the GPU's limits in waves a CU (:meth:`~cachemodel.hardware.GpuConfig.occupancy_limits`);
+    ``occupancy_set_by``: the limit(s) that give the occupancy; ``compiled_costs``:
+    whether the instructions carry the compiled kernel's costs; ``provenance``:
+    the compiler and version and the rendering's hash (or that the program declares them).
+    """
+    wpw = program.waves_per_workgroup
+    lds = program.lds_bytes_per_wave * wpw
+    limits = gpu.occupancy_limits(program.vgprs_per_lane, lds, wpw, program.sgprs_per_wave)
+    occ = min(limits.values())
+    return {"vgprs_per_lane": program.vgprs_per_lane, "sgprs_per_wave": program.sgprs_per_wave,
+            "lds_bytes_per_workgroup": lds, "scratch_bytes_per_lane": program.scratch_bytes_per_lane,
+            "waves_per_workgroup": wpw, "occupancy_waves_per_cu": occ, "occupancy_limits": limits,
+            "occupancy_set_by": " and ".join(k for k, v in limits.items() if v == occ),
+            "compiled_costs": any(i.cost is not None for i in program.instrs),
+            "provenance": program.provenance or "declared by the program (no compiled kernel)"}
+
+
+def kernel_lines(k: dict) -> list:
+    """The text report's lines on a kernel's resources (:func:`kernel_resources`)."""
+    others = ", ".join(f"{name} {v}" for name, v in k["occupancy_limits"].items()
+                       if v != k["occupancy_waves_per_cu"])
+    return [f"kernel            {k['vgprs_per_lane']} VGPRs, {k['sgprs_per_wave']} SGPRs, "
+            f"{k['lds_bytes_per_workgroup']:,} B LDS a workgroup of {k['waves_per_workgroup']} wave"
+            f"{'' if k['waves_per_workgroup'] == 1 else 's'}, {k['scratch_bytes_per_lane']:,} B scratch a lane: "
+            f"{k['occupancy_waves_per_cu']} waves a CU, set by {k['occupancy_set_by']}"
+            + (f" (other limits: {others})" if others else ""),
+            f"                  {k['provenance']}"
+            + ("; instruction costs compiled" if k["compiled_costs"] else "; instruction costs declared")]
 
 
 def _cat(parts):

@@ -147,6 +147,7 @@ class Run:
                 "l1_hit_rate": m.l1.hit_rate if m.l1.accesses else float("nan"),
                 "l2_hit_rate": m.l2.hit_rate if m.l2.accesses else float("nan"),
                 "bank_conflict_rate": self.sim.bank_conflict_rate, "waves_per_cu": self.sim.occupancy,
+                "occupancy_set_by": self.sim.kernel.get("occupancy_set_by", ""),
                 # a ray set without rays has no rate and no bounding term (NaN and None, never infinity)
                 "bound": t.bound if self.sim.n_lanes else None,
                 "mrays_per_s": t.mrays_per_s if self.sim.n_lanes else float("nan"),
@@ -172,17 +173,18 @@ class Comparison:
         for r in self.rows():
             label = f"{r['variant']} {r['setting']}" if r["setting"] else r["variant"]
             if not r["count"]:
-                out.append([r["rays"], label, "0", "-", "-", "-", "-", "-", "-", str(r["waves_per_cu"]),
+                out.append([r["rays"], label, "0", "-", "-", "-", "-", "-", "-",
+                            f"{r['waves_per_cu']} ({r['occupancy_set_by']})",
                             "no rays", "-", "-"])
                 continue
             out.append([r["rays"], label, f"{r['count']:,}", _pct(r["simd_efficiency"]),
                         _pct(r["uniform_instruction_share"]), _fixed(r["lines_per_request"], 2),
                         _pct(r["l1_hit_rate"]), _pct(r["l2_hit_rate"]), _pct(r["bank_conflict_rate"]),
-                        str(r["waves_per_cu"]), r["bound"], _fixed(r["mrays_per_s"], 1),
+                        f"{r['waves_per_cu']} ({r['occupancy_set_by']})", r["bound"], _fixed(r["mrays_per_s"], 1),
                         "ok" if r["embree_unexplained"] == 0 else f"{r['embree_unexplained']} differ"])
         # SIMD efficiency of the lane instructions, and beside it the share of the wave-uniform ones
         table = format_table(["rays", "variant", "count", "SIMD eff", "uniform", "lines/req", "L1 hit", "L2 hit",
-                              "LDS confl", "waves/CU", "bound", "Mrays/s", "vs Embree"], out)
+                              "LDS confl", "waves/CU (set by)", "bound", "Mrays/s", "vs Embree"], out)
         empty = list(dict.fromkeys(r.kind for r in self.runs if not r.sim.n_lanes))
         return "\n".join([table] + [no_rays_note(k, self.accel.scene) for k in empty])
 

@@ -242,3 +242,12 @@ def test_occupancy_by_sgprs_follows_gfx8(sgprs, waves):
     assert FURY_X.occupancy(24, 0, 1, sgprs) == waves
     with pytest.raises(ValueError, match="sgprs_per_wave"):
         FURY_X.occupancy(24, 0, 1, 900)
+
+
+def test_occupancy_limits_name_what_sets_the_occupancy():
+    # 57 VGPRs (16 waves a CU), 51 SGPRs (15 a SIMD: 40, the wave slots), 16 KB of LDS a one-wave workgroup (4)
+    lim = FURY_X.occupancy_limits(57, 16384, 1, 51)
+    assert lim == {"wave slots": 40, "VGPRs": 16, "SGPRs": 40, "LDS": 4, "workgroups": 40}
+    assert FURY_X.occupancy(57, 16384, 1, 51) == min(lim.values()) == 4
+    # two-wave workgroups count in whole workgroups
+    assert FURY_X.occupancy_limits(100, 0, 2)["VGPRs"] == 8 and "LDS" not in FURY_X.occupancy_limits(100, 0, 2)

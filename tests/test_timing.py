@@ -604,3 +604,23 @@ def test_latencies_are_load_to_use_totals_on_the_fury_x():
     l2 = run(p2, events([[(0, LINE)], [(0, 2 * LINE), (1, LINE)]]), two_cus)
     miss = turn + FURY_X.dram.latency_cycles
     assert l2.per_wave["cycles"].tolist() == [miss, miss + turn + FURY_X.l2.latency_cycles]
+
+
+def test_the_report_and_json_name_the_kernel_its_occupancy_limit_and_provenance():
+    from simt_raycast import load_scene, run as trace
+    from simt_raycast.accel import build_accel
+    from simt_raycast.rays import make_rays
+
+    scene = load_scene("bumpy")
+    # the earlier 64-entry LDS stack: its LDS sets the occupancy
+    res = trace("stack-lds", build_accel(scene), make_rays(scene, "primary", 16, 16), stack_entries=64,
+                global_stack_entries=0, node_layout="bvh2-64")
+    sim = simulate(res.program, res.events, calibration=CAL0)
+    k = sim.to_dict()["kernel"]
+    assert (k["vgprs_per_lane"], k["sgprs_per_wave"]) == (res.program.vgprs_per_lane, res.program.sgprs_per_wave)
+    assert k["lds_bytes_per_workgroup"] == 64 * 64 * 4 and k["occupancy_waves_per_cu"] == sim.occupancy == 4
+    assert k["occupancy_set_by"] == "LDS" and k["occupancy_limits"]["VGPRs"] == 16
+    assert k["compiled_costs"] and "clang version" in k["provenance"] and "stack.cl" in k["provenance"]
+    assert "sha256" in k["provenance"]
+    text = sim.report()
+    assert "4 waves a CU, set by LDS" in text and k["provenance"] in text
