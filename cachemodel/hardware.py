@@ -689,13 +689,27 @@ FURY_X_ISSUE = IssueConfig(
     stall_branch=4,
 )
 
-#: The constants whose values are estimates or assumptions: the sensitivity run varies them
-#: (dotted field paths of GpuConfig).
-UNCERTAIN = (
-    "lds.latency_cycles", "l1.latency_cycles", "scalar.latency_cycles", "l2.latency_cycles",
-    "dram.latency_cycles", "pipeline.l1_miss_limit", "pipeline.ta_addresses_per_cycle",
-    "pipeline.l2_interleave_bytes", "pipeline.address_valu_ops",
-)
+#: Each uncertain constant's variation in the sensitivity run: the factors applied to its value, spanning what its
+#: sources allow (an estimate without one: 0.5x and 2x).
+UNCERTAIN_FACTORS = {
+    "lds.latency_cycles": (0.5, 2.0),           # ESTIMATE, no source
+    "l1.latency_cycles": (0.8, 1.25),           # measured ([NAVI] "~190"): a reading of a plot
+    "scalar.latency_cycles": (0.5, 2.0),        # ESTIMATE, no source
+    "l2.latency_cycles": (0.6, 1.4),            # ESTIMATE: anywhere between the L1 hit (190) and DRAM (450)
+    "dram.latency_cycles": (300 / 450, 600 / 450),  # [OCL]'s 300 to 600 cycles
+    "dram.bandwidth_bytes_per_s": (385.2 / 442.1,),  # [BABEL] GPU-STREAM 1.0's Triad on an earlier driver
+    "pipeline.l1_miss_limit": (0.5, 2.0),       # ASSUMPTION
+    "pipeline.ta_addresses_per_cycle": (4.0,),  # [GPUOPEN] single-dword loads at 4 clocks "under specific cases"
+    "pipeline.l2_interleave_bytes": (0.5, 2.0),  # ASSUMPTION
+    "pipeline.address_valu_ops": (0.5, 2.0),    # ASSUMPTION (programs without compiled costs only)
+    "issue.cbranch_taken": (1.25,),             # [CLRX] ~20 cycles, against [OCL]'s 16
+    "issue.branch": (1.25,),                    # as cbranch_taken
+    "issue.waitcnt": (0.0, 2.0),                # ASSUMPTION: no issue cost, or two turns
+}
+
+#: The constants whose values are estimates or assumptions (or measured with a spread): the sensitivity run
+#: varies them (dotted field paths of GpuConfig), each by its :data:`UNCERTAIN_FACTORS`.
+UNCERTAIN = tuple(UNCERTAIN_FACTORS)
 
 FURY_X = GpuConfig(
     name="fury-x",

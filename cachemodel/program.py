@@ -685,6 +685,23 @@ class Program:
             raise ValueError(f"malformed program description: {exc}") from None
 
 
+def scale_instructions(program: Program, factor: float) -> Program:
+    """``program`` with every instruction's compiled instruction counts (or declared VALU work) times ``factor``.
+
+    The sensitivity run's variation of the instruction counts; the round trips
+    and the texture-addresser passes (properties of the memory access) stay.
+    """
+    if not factor >= 0:
+        raise ValueError(f"scale_instructions: factor must be >= 0, got {factor!r}")
+    instrs = []
+    for i in program.instrs:
+        if i.cost is not None:
+            instrs.append(dataclasses.replace(i, cost=i.cost.scaled(factor)))
+        else:
+            instrs.append(dataclasses.replace(i, valu_ops=int(round(i.valu_ops * factor))))
+    return dataclasses.replace(program, instrs=tuple(instrs))
+
+
 def _ops_in_order(node) -> list:
     """The pcs of a body's Ops in the order written (depth first)."""
     if node is None:

@@ -265,6 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--variants", default="all", help="comma-separated variants or measurement names, or 'all'")
     _add_variant_params(g, lists=True)
     _add_hw_args(p)
+    g = p.add_argument_group("robustness")
+    g.add_argument("--sensitivity", action="store_true",
+                   help="also simulate every run under each uncertain constant's variation (latencies, bandwidth, "
+                        "issue rates, the compiled instruction counts at 0.8x and 1.25x, the overhead hypothesis) "
+                        "and trace it again in each configuration alternative (stack size and layout, workgroup "
+                        "size), and print per ray type which orderings of the variants hold under all of them")
     g = p.add_argument_group("output")
     g.add_argument("--json", metavar="OUT", help="also write every run's statistics as JSON")
     g.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
@@ -540,9 +546,9 @@ def cmd_simulate(args) -> int:
                     yield from reader.iter_lanes(step)
             return read
 
-        from cachemodel.sensitivity import FACTORS, default_constants
+        from cachemodel.sensitivity import variations
 
-        n_sims = len(runs) * (1 + len(default_constants(cal)) * len(FACTORS))
+        n_sims = len(runs) * (1 + len(variations(cal)))
         with _progress(n_sims, "sensitivity", args.no_progress, unit="simulation") as bar:
             sens = sensitivity([(lab, prog, chunks(path)) for lab, (path, prog) in zip(labels, runs)], gpu, cal,
                                timing=args.timing, chunk_lanes=args.chunk_lanes, progress=lambda _: bar.update(1))
@@ -623,22 +629,44 @@ def cmd_run(args) -> int:
     # the total up front: every variant traces each ray type's set, of at most its bound; the bound is
     # corrected to the set's size as each set is made (rays that miss make no AO or bounce ray)
     bound = {k: _ray_bound(k, w, h, args.ao_samples) for k in kinds}
-    with _progress(n_var * sum(bound.values()), "trace + simulate", args.no_progress) as bar:
-        cmp = compare(args.scene, variants=variants, kinds=kinds, resolution=(w, h), order=args.order,
-                      seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size, gpu=gpu,
-                      calibration=cal, chunk_lanes=args.chunk_lanes, keep_per_ray=False, progress=bar.update,
-                      on_ray_set=lambda kind, n: bar.add_total(n_var * (n - bound[kind])), **_variant_params(args))
+    sens = None
+    if args.sensitivity:
+        from .experiment import configurations, sensitivity_study
+
+        names = list(VARIANTS) if variants is None else variants
+        if any(isinstance(v, list) for v in _variant_params(args).values()):
+            raise CliError("--sensitivity tries each parameter's alternatives itself; give a parameter one value")
+        fixed = _variant_params(args)
+        n_cfg = sum(1 for p, _ in configurations(names) if p not in fixed)
+        with _progress(None, "sensitivity: trace + simulate", args.no_progress) as bar:
+            cmp, sens = sensitivity_study(args.scene, variants=names, kinds=kinds, resolution=(w, h), order=args.order,
+                                          seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size,
+                                          gpu=gpu, calibration=cal, chunk_lanes=args.chunk_lanes,
+                                          progress=bar.update, **fixed)
+        print(f"sensitivity: every run simulated under each constant's variation and traced again in {n_cfg} "
+              "configuration alternatives", file=sys.stderr)
+    else:
+        with _progress(n_var * sum(bound.values()), "trace + simulate", args.no_progress) as bar:
+            cmp = compare(args.scene, variants=variants, kinds=kinds, resolution=(w, h), order=args.order,
+                          seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size, gpu=gpu,
+                          calibration=cal, chunk_lanes=args.chunk_lanes, keep_per_ray=False, progress=bar.update,
+                          on_ray_set=lambda kind, n: bar.add_total(n_var * (n - bound[kind])),
+                          **_variant_params(args))
     sc = cmp.accel.scene
     print(f"{sc.name}: {sc.n_triangles:,} triangles, BVH {cmp.accel.bvh.n_nodes:,} nodes; {gpu.name} model, "
           f"{w}x{h} pixels in {args.order} order, {n_var} variant{'' if n_var == 1 else 's'}")
     print(cmp.text())
     _warn(cmp.underfill_warning())
+    for kind, sk in (sens or {}).items():
+        print(f"\n{kind} rays: " + sk.report())
     if js is not None:
         from .variants import variant_stats
 
         data = cmp.to_dict()
         for d, r in zip(data["runs"], cmp.runs):  # per-variant statistics of the traversal and the replay
             d["variant_stats"] = dict(r.stats, **variant_stats(r.sim.program, r.sim))
+        if sens is not None:
+            data["sensitivity"] = {kind: sk.to_dict() for kind, sk in sens.items()}
         write_json(js, data)
         print(f"written      {js}")
     return 0

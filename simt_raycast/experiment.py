@@ -380,6 +380,130 @@ def run_one(variant, kind: str, accel, rays, ref_hits: Hits, *, gpu: GpuConfig =
                sim=sim.result(), stats=streamed.stats)
 
 
+def configurations(variants) -> list:
+    """``(parameter, value)`` of every configuration alternative the sensitivity run tries for ``variants``.
+
+    Each parameter of theirs declares its alternatives (``param(...,
+    sensitivity=...)`` in the families: the stack's size and LDS layout, the
+    workgroup's size, and whatever a family adds), each tried one at a time
+    with the rest at their defaults.
+    """
+    from .variants import all_param_fields, users_of
+
+    out = []
+    for name, f in all_param_fields().items():
+        if users_of(name, variants):
+            out += [(name, v) for v in f.metadata.get("sensitivity", ())]
+    return out
+
+
+def sensitivity_study(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=DEFAULT_RESOLUTION,
+                      order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, leaf_size: int = 1,
+                      gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, timing: str = "event",
+                      chunk_lanes: int = DEFAULT_CHUNK_LANES, constants=None, configs=None, progress=None,
+                      **params) -> tuple:
+    """Which orderings of the variants survive the model's uncertainty and the kernels' configuration.
+
+    Every variant's run of every ray type is traced once at its configuration
+    and simulated at the baseline and under every constant's variation
+    (:func:`cachemodel.sensitivity.variations`: the uncertain latencies,
+    bandwidths, issue rates and pipeline parameters, the compiled instruction
+    counts, the overhead hypothesis), each variation a simulator fed by the
+    same trace. Each configuration alternative (:func:`configurations`: a
+    parameter at another value, one at a time) needs its own traces: the
+    variants that use the parameter run again with it; the others keep their
+    baseline rate under it. A variant that cannot run in a configuration (its
+    stack overflows on this scene, its workgroup does not fit) has no rate
+    there and counts for no order.
+
+    Args:
+        scene, variants, kinds, resolution, order, seed, ao_samples, leaf_size, gpu, calibration, timing,
+            chunk_lanes, params: as :func:`compare` (``params`` fixes a parameter for every run; a
+            configuration alternative of a fixed parameter is not tried).
+        constants: the constants to vary (default: :func:`cachemodel.sensitivity.default_constants`).
+        configs: ``(parameter, value)`` alternatives (default: :func:`configurations`); ``()`` for none.
+        progress: called with the number of rays finished after each slice.
+
+    Returns:
+        ``(comparison, {ray type: Sensitivity})``: the baseline's :class:`Comparison` and, per ray
+        type, a :class:`cachemodel.sensitivity.Sensitivity` of the variants (labels: their names).
+    """
+    from cachemodel.sensitivity import Sensitivity, constant_value, program_for, vary
+    from cachemodel.sensitivity import variations as constant_variations
+
+    from .variants import StackOverflowError
+
+    from cachemodel.timing import load_calibration
+
+    gpu = as_gpu(gpu)
+    calibration = as_calibration(calibration) or load_calibration()
+    names = check_variant_names(variants)
+    if any(isinstance(v, (list, tuple)) for v in params.values()):
+        raise ValueError("sensitivity_study: a parameter is given a list of values; its alternatives are the "
+                         "configuration variations (configs)")
+    shares = split_params(names, params)
+    var = constant_variations(calibration, constants)
+    configs = [c for c in (configurations(names) if configs is None else configs) if c[0] not in params]
+    w, h = as_resolution(resolution)
+    check_memory(w, h, check_kinds(kinds), ao_samples=ao_samples, n_variants=len(names), keep_per_ray=False,
+                 slice_lanes=chunk_lanes, gpu=gpu)
+    sc = as_scene(scene)
+    accel = build_accel(sc, leaf_size=leaf_size)
+    for n in names:
+        head_of(n, accel, 0, **shares[n])
+    ref = reference_for(sc)
+    cmp = Comparison(scene=sc.name, accel=accel, gpu=gpu, resolution=(int(w), int(h)))
+    out = {}
+    for kind in check_kinds(kinds):
+        rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=ref)
+        ref_hits = reference_hits(ref, rays, chunk_lanes)
+        baseline, varied = {}, {key: {} for key in var}
+        for n in names:
+            head = head_of(n, accel, len(rays), **shares[n])
+            sims = [Simulator(head.program, gpu, calibration=calibration, timing=timing)]
+            for c, f in var:
+                g, k = vary(gpu, calibration, c, f)
+                sims.append(Simulator(program_for(head.program, c, f), g, calibration=k, timing=timing))
+            check = HitCheckSink(ref_hits, rays, accel.scene.triangles)
+            streamed = stream_run(head.variant, accel, rays, [SimulatorSink(x) for x in sims] + [check],
+                                  chunk_lanes=chunk_lanes, keep_per_ray=False, progress=progress, head=head)
+            results = [x.result() for x in sims]
+            cmp.runs.append(Run(kind=kind, variant=n, traversal=None, check=check.check, sim=results[0],
+                                stats=streamed.stats))
+            baseline[n] = results[0].timing.mrays_per_s
+            for key, r in zip(var, results[1:]):
+                varied[key][n] = r.timing.mrays_per_s
+        values = {c: constant_value(c, gpu, calibration) for c, _ in var}
+        for pname, value in configs:
+            key = (pname, str(value))  # a configuration: written "=16", not as a factor
+            varied[key] = {}
+            users = [n for n in names if pname in {f.name for f in get_variant(n).param_fields()}]
+            # the configuration's baseline value: each user's default (or its given one) as it runs,
+            # a derived default resolved (the LDS stack's 16 entries, the others' 64)
+            own = {n: _resolved(n, shares[n]).get(pname) for n in users}
+            values[pname] = "/".join(dict.fromkeys(str(x) for x in own.values()))
+            for n in names:
+                if n not in users or own[n] == value:
+                    varied[key][n] = baseline[n]  # no such configuration, or its own: the baseline
+                    continue
+                try:
+                    one = run_one(n, kind, accel, rays, ref_hits, gpu=gpu, calibration=calibration, timing=timing,
+                                  chunk_lanes=chunk_lanes, keep_per_ray=False, progress=progress,
+                                  **{**shares[n], pname: value})
+                    varied[key][n] = one.sim.timing.mrays_per_s
+                except (StackOverflowError, ValueError):
+                    varied[key][n] = None  # not a configuration this variant can run on this scene
+        out[kind] = Sensitivity(labels=tuple(names), baseline=baseline, varied=varied, values=values)
+        del rays, ref_hits
+    return cmp, out
+
+
+def _resolved(name: str, given: dict) -> dict:
+    """A variant's parameters as it runs with ``given`` (its family's derived defaults filled in)."""
+    v = get_variant(name)
+    return v.family.resolved(v, v.make_params(given))
+
+
 def as_names(names) -> tuple:
     """Names given as one string (``"primary"``) or as a sequence of them, as a tuple."""
     return (names,) if isinstance(names, str) else tuple(names)

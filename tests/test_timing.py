@@ -428,7 +428,7 @@ def test_sensitivity_ranges_and_order():
     alu = Instr(0, "LD", Kind.LOAD, Space.GLOBAL, 4, valu_ops=200)
     compute_bound = events([[(0, LINE), (1, 0)]])
     runs = [("mem", p, memory_bound), ("alu", prog([alu, ALU], Seq(Op(0), Op(1))), compute_bound)]
-    s = sensitivity(runs, tiny(), CAL0, constants=("dram.latency_cycles", CALIBRATION_CONSTANT))
+    s = sensitivity(runs, tiny(), CAL0, constants=("dram.latency_cycles", CALIBRATION_CONSTANT), factors=(0.5, 2.0))
     # doubling the DRAM latency (a load-to-use total): the memory-bound run goes from 444 to 844 cycles
     assert s.varied[("dram.latency_cycles", 2.0)]["mem"] == pytest.approx(s.baseline["mem"] * 444 / 844)
     lo, hi = s.range("mem")
@@ -624,3 +624,56 @@ def test_the_report_and_json_name_the_kernel_its_occupancy_limit_and_provenance(
     assert "sha256" in k["provenance"]
     text = sim.report()
     assert "4 waves a CU, set by LDS" in text and k["provenance"] in text
+
+
+def test_sensitivity_varies_the_compiled_instruction_counts():
+    from cachemodel.program import Cost
+    from cachemodel.sensitivity import INSTRUCTIONS_CONSTANT, factors_of, sensitivity
+
+    # a marker of 10 full-rate VALU instructions: 40 cycles, 50 at 1.25x, 32 at 0.8x
+    m = Instr(0, "M", Kind.MARKER, cost=Cost(issue={"valu": 10}))
+    s = sensitivity([("m", prog([m], Op(0)), events([[(0, 0)]]))], tiny(), CAL0, constants=(INSTRUCTIONS_CONSTANT,))
+    assert factors_of(INSTRUCTIONS_CONSTANT) == (0.8, 1.25)
+    assert s.varied[(INSTRUCTIONS_CONSTANT, 1.25)]["m"] == pytest.approx(s.baseline["m"] * 40 / 50)
+    assert s.varied[(INSTRUCTIONS_CONSTANT, 0.8)]["m"] == pytest.approx(s.baseline["m"] * 40 / 32)
+    # the measured and estimated constants are varied over their own ranges
+    assert factors_of("l1.latency_cycles") == (0.8, 1.25)
+    assert factors_of("dram.latency_cycles") == (300 / 450, 600 / 450)
+
+
+def test_sensitivity_with_configurations_a_variant_cannot_run():
+    from cachemodel.sensitivity import Sensitivity
+
+    # "a" cannot run with 16 stack entries (overflow): None, no order there; "b" is faster under it
+    s = Sensitivity(labels=("a", "b", "c"), baseline={"a": 100.0, "b": 80.0, "c": 50.0},
+                    varied={("stack_entries", "16"): {"a": None, "b": 90.0, "c": 50.0},
+                            ("x", 2.0): {"a": 110.0, "b": 70.0, "c": 60.0}},
+                    values={"stack_entries": 64, "x": 1})
+    assert s.range("a") == (100.0, 110.0)
+    assert s.robust_pairs() == {("a", "b"): True, ("a", "c"): True, ("b", "c"): True}
+    assert s.robust_order() == [["a", "b", "c"]]
+    text = s.report()
+    assert "=16" in text and "orderings that hold under every variation: a > b > c" in text
+    assert s.to_dict()["constants"]["stack_entries"]["=16"]["a"] is None
+
+
+def test_run_sensitivity_traces_each_configuration_once_more(tmp_path, capsys):
+    import json
+
+    from simt_raycast.cli import main
+
+    js = tmp_path / "s.json"
+    assert main(["run", "--variants", "stack-lds,stackless", "--rays", "primary", "--resolution", "16x16",
+                 "--sensitivity", "--no-progress", "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "orderings that hold under every variation" in out and "compiled.instruction_count" in out
+    sens = json.loads(js.read_text())["sensitivity"]["primary"]
+    assert set(sens["constants"]["stack_entries"]) == {"value", "=16", "=32", "=64", "=128"}
+    assert sens["constants"]["stack_entries"]["value"] == "16"  # the LDS stack's resolved default
+    # stackless has no stack: its rate is the baseline's under every stack configuration
+    base = sens["baseline_mrays_per_s"]["stackless"]
+    assert {sens["constants"]["stack_entries"][k]["stackless"] for k in ("=16", "=32", "=64", "=128")} == {base}
+    # stack-lds's own 16 entries are its baseline; another size is traced again (and runs here)
+    lds = sens["constants"]["stack_entries"]
+    assert lds["=16"]["stack-lds"] == sens["baseline_mrays_per_s"]["stack-lds"]
+    assert lds["=128"]["stack-lds"] > 0

@@ -66,6 +66,8 @@ WORKGROUP_SIZES = (64, 128, 256)
 #: synchronisation shows at 128 and 256, the sensitivity values (``table --workgroup-size
 #: 64,128,256``). Chosen from that evidence, not from the ranking it produces.
 DEFAULT_WORKGROUP_SIZE = 64
+#: The sensitivity run's alternatives to it (``run --sensitivity``).
+_OTHER_WORKGROUP_SIZES = tuple(w for w in WORKGROUP_SIZES if w != DEFAULT_WORKGROUP_SIZE)
 #: Default LDS per workgroup for stacks and lists: 16 KB, what a 64-entry LDS stack takes per
 #: wave in ``stack-lds`` (the measurements' kernels needed 10 to 15 KB per wave for 20 levels).
 DEFAULT_LDS_BUDGET = 16384
@@ -83,7 +85,7 @@ class RayStreamParams(Params):
     """Parameters of the ray-streaming family (``stream-*``)."""
 
     workgroup_size: int = param(DEFAULT_WORKGROUP_SIZE, "lanes per workgroup (one to four waves), one ray per lane",
-                                choices=WORKGROUP_SIZES)
+                                choices=WORKGROUP_SIZES, sensitivity=_OTHER_WORKGROUP_SIZES)
     lds_budget: int = param(DEFAULT_LDS_BUDGET, "LDS bytes a workgroup may allocate for its node stack, counters "
                             "and ray lists (the rest of the lists go to global memory)", at_least=1)
     list_entries: int | None = param(None, "ray-list arena capacity per workgroup, in entries", at_least=1,
@@ -95,7 +97,7 @@ class StreamOnlyParams(Params):
     """Parameters of ``mbvh-stream`` and ``drst``: the workgroup, its LDS, its list arena (a ray a lane)."""
 
     workgroup_size: int = param(DEFAULT_WORKGROUP_SIZE, "lanes per workgroup (one to four waves), one ray per lane",
-                                choices=WORKGROUP_SIZES)
+                                choices=WORKGROUP_SIZES, sensitivity=_OTHER_WORKGROUP_SIZES)
     lds_budget: int = param(DEFAULT_LDS_BUDGET, "LDS bytes a workgroup may allocate for its node stack, counters "
                             "and ray lists (the rest of the lists go to global memory)", at_least=1)
     list_entries: int | None = param(None, "ray-list arena capacity per workgroup, in entries", at_least=1,
@@ -107,7 +109,7 @@ class PartitionParams(Params):
     """Parameters of the partitioning family (``partition-*``)."""
 
     workgroup_size: int = param(DEFAULT_WORKGROUP_SIZE, "lanes per workgroup (one to four waves)",
-                                choices=WORKGROUP_SIZES)
+                                choices=WORKGROUP_SIZES, sensitivity=_OTHER_WORKGROUP_SIZES)
     lds_budget: int = param(DEFAULT_LDS_BUDGET, "LDS bytes a workgroup may allocate for its node stack, counters "
                             "and ray lists (the rest of the lists go to global memory)", at_least=1)
     list_entries: int | None = param(None, "ray-list arena capacity per workgroup, in entries", at_least=1,

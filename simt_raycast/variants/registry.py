@@ -35,7 +35,7 @@ from ..rays import RaySet
 
 
 def param(default, doc: str, *, choices: tuple | None = None, at_least=None, at_most=None,
-          applies: Callable | None = None, none: str = "", kind: type | None = None):
+          applies: Callable | None = None, none: str = "", kind: type | None = None, sensitivity: tuple = ()):
     """A field of a family's :class:`Params`: its default, its one-line doc and its checks.
 
     Args:
@@ -48,11 +48,16 @@ def param(default, doc: str, *, choices: tuple | None = None, at_least=None, at_
         none: what None means, for the docs (``"4,096 below 16,384 nodes, else 65,536"``).
         kind: its type (``int``, ``str``, ``float``); by default the default's type, ``int``
             for a None default.
+        sensitivity: the configuration's alternatives the sensitivity run tries
+            (``simt-raycast run --sensitivity``): the values the kernel could
+            as well have been configured with (the stack's size, the workgroup's);
+            one equal to a variant's resolved default is its baseline.
     """
     if kind is None:
         kind = type(default) if default is not None else int
     return field(default=default, metadata={"doc": doc, "choices": choices, "at_least": at_least,
-                                            "at_most": at_most, "applies": applies, "type": kind, "none": none})
+                                            "at_most": at_most, "applies": applies, "type": kind, "none": none,
+                                            "sensitivity": tuple(sensitivity)})
 
 
 @dataclass(frozen=True)

@@ -83,26 +83,29 @@ class StackParams(Params):
     is ``stack_entries=64, global_stack_entries=0, node_layout="bvh2-64"``.
     """
 
+    # the sensitivity run's alternatives: RadeonRays' 16 LDS slots, the project's earlier 64, and the
+    # issue's measured range of 16 to 128 entries (Sponza's deepest stack is 15)
     stack_entries: int | None = param(None, "traversal stack capacity per lane, in entries (of an LDS stack: its "
                                       "LDS slots, the sentinel's slot 0 included when it spills)", at_least=1,
                                       at_most=st.MAX_STACK_ENTRIES,
                                       none=f"{st.RR_LDS_STACK_ENTRIES} in LDS (RadeonRays' LDS_STACK_SIZE), "
-                                           f"else {DEFAULT_STACK_ENTRIES}")
+                                           f"else {DEFAULT_STACK_ENTRIES}", sensitivity=(16, 32, 64, 128))
     stack_entry_bytes: int = param(st.STACK_ENTRY_BYTES, "bytes of a stack entry (2: 16-bit node references, "
                                    "refused when the tree's references do not fit)", choices=st.STACK_ENTRY_CHOICES)
     lds_layout: str = param("interleaved", "LDS stack layout: entry i of all lanes together (interleaved), or each "
                             "lane's entries together (contiguous)", choices=("interleaved", "contiguous"),
-                            applies=_lds_stack)
+                            applies=_lds_stack, sensitivity=("contiguous",))
     global_stack_entries: int | None = param(None, "entries of a ray's global stack that a full LDS stack spills "
                                              "all but its sentinel to and refills from (0: no spill, a full LDS "
                                              "stack overflows)", at_least=0, at_most=st.MAX_GLOBAL_STACK_ENTRIES,
-                                             applies=_lds_stack,
+                                             applies=_lds_stack, sensitivity=(0,),
                                              none="2 x stack_entries: two spilled blocks, RadeonRays' STACK_SIZE "
                                                   f"{st.RR_GLOBAL_STACK_ENTRIES} for its {st.RR_LDS_STACK_ENTRIES} "
                                                   "LDS slots")
     node_layout: str | None = param(None, "node layout: two child boxes with the triangles in their own buffer "
                                     "(bvh2-64), or RadeonRays' bvh2_lds node with the triangle in the leaf node "
                                     "(bvh2-inline-64, leaves of one triangle)", choices=st.NODE_LAYOUTS, kind=str,
+                                    sensitivity=st.NODE_LAYOUTS,
                                     none="bvh2-inline-64 in LDS (RadeonRays intersect_bvh2_lds.cl), else bvh2-64")
     treelet_nodes: int | None = param(None, _TREELET_DOC, at_least=1, applies=_uses_treelets,
                                       none="4,096 below 16,384 nodes, else 65,536")
@@ -121,7 +124,8 @@ class StacklessParams(Params):
                                       none="4,096 below 16,384 nodes, else 65,536")
     triangle_layout: str = param("indexed", "triangle layout: 20-byte faces that index 16-byte vertices "
                                  "(indexed, RadeonRays intersect_bvh2_skiplinks.cl), or 48-byte triangle "
-                                 "records (tri-48)", choices=sl.TRIANGLE_LAYOUTS)
+                                 "records (tri-48)", choices=sl.TRIANGLE_LAYOUTS,
+                                 sensitivity=sl.TRIANGLE_LAYOUTS)
 
 
 class SingleRayFamily(Family):
