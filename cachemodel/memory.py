@@ -40,9 +40,10 @@ import warp as wp
 from ._warp import cpu_array
 from .cache import CacheState, CacheStats, next_level_requests, simulate
 from .coalescer import Requests
+from .eventsim import N_PCC, PCC_CI, PCC_CU, issue_costs
 from .hardware import GpuConfig
 from .lds import LdsConflicts
-from .program import Kind, Program, Space
+from .program import MAX_PCS, Kind, Program, Space
 from .replay import ReplayResult
 
 
@@ -240,7 +241,10 @@ class MemorySystem:
         self._is_cached = np.isin(space, [Space.GLOBAL, Space.SCRATCH, Space.SCALAR])
         self._is_scalar = space == Space.SCALAR
         self._is_load = kind == Kind.LOAD
-        self._issue = (gpu.valu_cycles * (1 + program.table("valu_ops").astype(np.int64))).astype(np.int64)
+        # a wave instruction's own issue cycles, as the event model issues them (its compiled instructions by
+        # class, or its declared VALU work)
+        costs = issue_costs(program, gpu).reshape(MAX_PCS, N_PCC)
+        self._issue = np.ceil(costs[:, PCC_CI] + costs[:, PCC_CU]).astype(np.int64)
         self._first_wave = 0
         self._buffers: dict = {}
         # per wave in dispatch order, one array per chunk (see :meth:`per_wave`)

@@ -95,10 +95,11 @@ def test_divergent_lanes_make_one_request_per_line_and_the_slowest_lane_sets_lat
     lanes = [[(0, 0x10000 + 64 * (i % 4)), (1, 0)] for i in range(WAVE)]
     res = simulate(program(), events_from(lanes), tiny_gpu(l1_sets=4), calibration=Calibration())
     assert res.memory.requests == 4 and res.lines_per_request == 4.0
-    # issue: (1 + 0) x 4 cycles for the load, (1 + 3) x 4 for the ALU marker = 20 cycles.
-    # latency: the load misses L1 and L2: DRAM latency (FURY_X's) + 20 cycles of issue.
-    assert res.memory.cu.issue_cycles[0] == 20
-    assert res.memory.cu.latency_cycles[0] == 20 + FURY_X.dram.latency_cycles
+    # issue, as the event model issues a program without compiled costs: the load's address op (4 cycles)
+    # and the ALU marker's 3 VALU ops (12) = 16 cycles.
+    # latency: the load misses L1 and L2: DRAM latency (FURY_X's) + 16 cycles of issue.
+    assert res.memory.cu.issue_cycles[0] == 16
+    assert res.memory.cu.latency_cycles[0] == 16 + FURY_X.dram.latency_cycles
 
 
 def test_stores_write_through_the_l1_without_allocating():
