@@ -669,6 +669,56 @@ def format_table(table: dict) -> str:
     return "\n".join(lines)
 
 
+#: Columns of :func:`format_regions`: label -> the instruction classes it adds up.
+REGION_COLUMNS = {
+    "VALU": ("valu", "valu_lane"),
+    "VALU 1/4": ("valu_mul32", "valu_mad64", "valu_trans", "valu_div", "valu_fma32"),
+    "64-bit": ("valu_shift64", "valu_dp", "valu_dp_mul"),
+    "SALU": ("salu", "salu_setreg", "smem", "smem_x8", "smem_x16"),
+    "EXEC": ("salu_exec", "salu_saveexec"),
+    "branch": ("branch", "cbranch_taken", "cbranch_untaken"),
+    "wait": ("waitcnt",),
+    "mem": ("lds", "vmem_load", "vmem_store", "vmem_atomic"),
+}
+
+
+def format_regions(table: dict, variants=None) -> str:
+    """Per variant and traced pc: the compiled instructions a wave issues with one issue of the pc.
+
+    The charge of :meth:`cachemodel.program.Cost.from_region` (main path and
+    conditional arms, copies averaged; RT_RARE arms apart), by column
+    (:data:`REGION_COLUMNS`), with the region's round trips and waits.
+    ``ENTRY`` and ``END`` are issued once a wave (with the first and the last
+    traced instruction).
+    """
+    from cachemodel.program import Cost
+
+    heads = ["variant", "pc", "issue", "use", "total", *REGION_COLUMNS, "trips", "rare", "waits"]
+    rows = []
+    for name, row in table["variants"].items():
+        if variants is not None and name not in variants:
+            continue
+        for pc, reg in row.get("regions", {}).items():
+            loads = any(m.split()[0].startswith(("flat_load", "buffer_load", "ds_read", "s_load", "flat_atomic",
+                                                   "buffer_atomic", "ds_add_rtn", "ds_min_rtn", "ds_max_rtn"))
+                        and not m.endswith(" cond") for m in reg.get("memory", []))
+            c = Cost.from_region(reg, loads)
+            both = dict(c.issue)
+            for k, v in c.use:
+                both[k] = both.get(k, 0.0) + v
+            cols = [sum(both.get(k, 0.0) for k in ks) for ks in REGION_COLUMNS.values()]
+            rows.append([name, pc, f"{c.count('issue'):.0f}", f"{c.count('use'):.0f}", f"{c.count():.0f}",
+                         *(f"{x:.0f}" for x in cols), f"{c.round_trips:g}" if loads else "",
+                         f"{sum(reg.get('rare', {}).values()) / max(reg.get('copies', 1), 1):.0f}",
+                         " ".join(reg.get("waits", []))])
+    w = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(heads)]
+    lines = ["  ".join(h.rjust(w[i]) if 1 < i < len(heads) - 1 else h.ljust(w[i]) for i, h in enumerate(heads)),
+             "  ".join("-" * x for x in w)]
+    lines += ["  ".join(c.rjust(w[i]) if 1 < i < len(heads) - 1 else c.ljust(w[i]) for i, c in enumerate(r))
+              for r in rows]
+    return "\n".join(ln.rstrip() for ln in lines)
+
+
 def diff_tables(a: dict, b: dict) -> list[str]:
     """Differences in measured values between two tables (provenance dates ignored)."""
     out = []

@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -301,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--check", action="store_true", help="compile now and compare with the checked-in table (exit 1 "
                    "on a difference)")
     p.add_argument("--clang", default=None, help="clang executable (default: clang on PATH)")
+    p.add_argument("--regions", nargs="?", const="all", metavar="VARIANTS",
+                   help="also print the compiled instructions behind each traced pc, by class (comma-separated "
+                        "variants, each with all its configurations' rows, or rows such as "
+                        "'stack-lds[node_layout=bvh2-64]'; or all)")
     p.set_defaults(func=cmd_resources)
     for action in sub._choices_actions:  # each command's --help opens with what it does, as the list says
         cmd = sub.choices[action.dest]
@@ -907,6 +912,24 @@ def cmd_resources(args) -> int:
     else:
         table = resources.load_table()
     print(format_table(table))
+    if args.regions:
+        from kernels.resources import format_regions
+
+        from .variants import get_variant
+
+        names = None
+        if args.regions != "all":
+            # a row of the table (variant[param=value,...]), or a variant: all its configurations' rows
+            names = []
+            for given in re.findall(r"[^,\[]+(?:\[[^\]]*\])?", args.regions):
+                given = given.strip()
+                if given in table["variants"] and "[" in given:
+                    names.append(given)
+                    continue
+                v = get_variant(given).name
+                names += [n for n in table["variants"] if n == v or n.startswith(v + "[")]
+        print()
+        print(format_regions(table, names))
     return 0
 
 

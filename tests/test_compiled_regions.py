@@ -245,3 +245,19 @@ def test_a_damaged_region_table_is_refused(tmp_path):
     with pytest.raises(kr.ResourceError, match=r"stack-lds\[node_layout=bvh2-64\].regions.FETCH_TRI: "
                                                r"Cost.issue: unknown instruction class 'valu_warp'"):
         kr.load_table(bad)
+
+
+def test_resources_command_prints_the_regions(capsys):
+    from simt_raycast.cli import main
+
+    assert main(["resources", "--regions", "stack-lds[node_layout=bvh2-64]"]) == 0
+    out = capsys.readouterr().out
+    row = next(ln.split() for ln in out.splitlines() if ln.startswith("stack-lds[") and " FETCH_TRI " in ln)
+    # issue, use, total, the columns, then the round trips and the RT_RARE arm, then the three waits
+    assert row[-3:] == ["vmcnt(0)"] * 3 and row[-5:-3] == ["3", "15"]
+    assert int(row[4]) == int(row[2]) + int(row[3]) > 100
+    assert not any(ln.startswith("stack-global") for ln in out.splitlines())
+    # a variant's name selects the rows of all its configurations
+    assert main(["resources", "--regions", "stack-lds"]) == 0
+    listed = {ln.split()[0] for ln in capsys.readouterr().out.split("\n\n")[-1].splitlines()[2:]}
+    assert listed == {n for n in vres.specs() if n == "stack-lds" or n.startswith("stack-lds[")}
