@@ -136,7 +136,7 @@ TriangleLayout, 48 bytes per triangle in leaf order::
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -243,8 +243,85 @@ def _require_bvh(bvh) -> None:
         raise ValueError(f"expected a simt_raycast.bvh.BVH, got {type(bvh).__name__}")
 
 
+def _triangles_of(bvh, triangles) -> np.ndarray:
+    """``triangles`` as an array, checked to be the (N, 3, 3) triangles ``bvh`` was built over.
+
+    Raises:
+        ValueError: ``bvh`` is not a :class:`BVH` or ``triangles`` do not match it.
+    """
+    _require_bvh(bvh)
+    tris = np.asarray(triangles)
+    if tris.shape != (bvh.n_prims, 3, 3):
+        raise ValueError(f"triangles must have shape ({bvh.n_prims}, 3, 3) to match the BVH, got {tris.shape}")
+    return tris
+
+
+def _pack(dtype: np.dtype, n: int, values: dict) -> bytes:
+    """``n`` records of the structured ``dtype``, each field named in ``values`` from it, the rest zero."""
+    rec = np.zeros(n, dtype=dtype)
+    for name, v in values.items():
+        rec[name] = v
+    return rec.tobytes()
+
+
+def _array(dtype, *shape):
+    """A layout's array field: its dtype and shape, a letter standing for a size the arrays share."""
+    return field(metadata={"dtype": dtype, "shape": shape})
+
+
+class _Records:
+    """What every layout shares: read-only typed arrays of agreeing shapes, counted and packed as records.
+
+    A layout is a frozen dataclass whose fields are its arrays (:func:`_array`; each
+    letter of a shape is a size of at least 1 that all arrays share, the first array's
+    first axis is the record count), its record the structured ``_DTYPE`` (whose size is
+    the record's), and what each record field holds :meth:`_fields`.
+    """
+
+    _DTYPE: np.dtype
+
+    def __post_init__(self) -> None:
+        arrays = [(f.name, f.metadata["dtype"], f.metadata["shape"]) for f in fields(self)]
+        for name, dt, _ in arrays:
+            object.__setattr__(self, name, _frozen(getattr(self, name), dt))
+        sizes: dict = {}
+        fits = True
+        for name, _, shape in arrays:
+            got = getattr(self, name).shape
+            fits = fits and len(got) == len(shape)
+            for want, n in zip(shape, got):
+                if isinstance(want, str):
+                    want = sizes.setdefault(want, n)
+                fits = fits and want == n
+        letters = [d for _, _, shape in arrays for d in shape if isinstance(d, str)]
+        if not fits or any(sizes.get(d, 0) < 1 for d in letters):
+            spec = ", ".join(f"{name} ({','.join(map(str, shape))}{',' if len(shape) == 1 else ''})"
+                             for name, _, shape in arrays)
+            got = ", ".join(str(getattr(self, name).shape) for name, _, _ in arrays)
+            raise ValueError(f"{type(self).__name__} arrays must be {spec} with {', '.join(dict.fromkeys(letters))} "
+                             f">= 1; got {got}")
+
+    def _fields(self) -> dict:
+        """Each field of ``_DTYPE`` that holds data, and its values for all records."""
+        raise NotImplementedError
+
+    @property
+    def n_records(self) -> int:
+        """Number of records."""
+        return int(getattr(self, fields(self)[0].name).shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the buffer of the records occupies in the simulated address space."""
+        return self.n_records * self._DTYPE.itemsize
+
+    def to_bytes(self) -> bytes:
+        """The records packed little-endian exactly as documented."""
+        return _pack(self._DTYPE, self.n_records, self._fields())
+
+
 @dataclass(frozen=True, eq=False)
-class Bvh2Layout:
+class Bvh2Layout(_Records):
     """Two-child-box node records, one per inner BVH node (64 bytes each).
 
     Record ``r`` (byte offset ``64 * r``): child 0 box lo xyz, hi xyz (24 B) |
@@ -269,29 +346,13 @@ class Bvh2Layout:
             ``depth + 1``.  Not part of the record: for per-depth statistics.
     """
 
-    NODE_BYTES = 64
+    NODE_BYTES = _BVH2_DTYPE.itemsize
+    _DTYPE = _BVH2_DTYPE
 
-    boxes: np.ndarray
-    refs: np.ndarray
-    counts: np.ndarray
-    depth: np.ndarray
-
-    def __post_init__(self) -> None:
-        for name, dt in (("boxes", np.float32), ("refs", np.int32), ("counts", np.int32), ("depth", np.int32)):
-            object.__setattr__(self, name, _frozen(getattr(self, name), dt))
-        r = self.refs.shape[0] if self.refs.ndim == 2 else -1
-        if (
-            r < 1
-            or self.boxes.shape != (r, 2, 2, 3)
-            or self.refs.shape != (r, 2)
-            or self.counts.shape != (r, 2)
-            or self.depth.shape != (r,)
-        ):
-            raise ValueError(
-                "Bvh2Layout arrays must be boxes (R,2,2,3), refs (R,2), counts (R,2), depth (R,) "
-                f"with R >= 1; got {self.boxes.shape}, {self.refs.shape}, "
-                f"{self.counts.shape}, {self.depth.shape}"
-            )
+    boxes: np.ndarray = _array(np.float32, "R", 2, 2, 3)
+    refs: np.ndarray = _array(np.int32, "R", 2)
+    counts: np.ndarray = _array(np.int32, "R", 2)
+    depth: np.ndarray = _array(np.int32, "R")
 
     @classmethod
     def from_bvh(cls, bvh: BVH) -> "Bvh2Layout":
@@ -326,23 +387,8 @@ class Bvh2Layout:
         counts = np.where(child_leaf, bvh.count[children], 0).astype(np.int32)
         return cls(boxes=boxes, refs=refs, counts=counts, depth=bvh.depth[inner])
 
-    @property
-    def n_records(self) -> int:
-        """Number of node records."""
-        return int(self.refs.shape[0])
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes the node buffer occupies in the simulated address space."""
-        return self.n_records * self.NODE_BYTES
-
-    def to_bytes(self) -> bytes:
-        """The records packed little-endian exactly as documented."""
-        rec = np.empty(self.n_records, dtype=_BVH2_DTYPE)
-        rec["boxes"] = self.boxes
-        rec["refs"] = self.refs
-        rec["counts"] = self.counts
-        return rec.tobytes()
+    def _fields(self) -> dict:
+        return {"boxes": self.boxes, "refs": self.refs, "counts": self.counts}
 
 
 _BVH4_DTYPE = np.dtype([("lo_hi", "<f4", (3, 2, 4)), ("refs", "<i4", (4,)), ("counts", "<i4", (4,))])
@@ -350,7 +396,7 @@ assert _BVH4_DTYPE.itemsize == 128
 
 
 @dataclass(frozen=True, eq=False)
-class Bvh4Layout:
+class Bvh4Layout(_Records):
     """Four-child-box node records collapsed from the binary tree (128 bytes each).
 
     Record ``r`` (byte offset ``128 * r``): per axis x, y, z the four slots' lo
@@ -367,24 +413,14 @@ class Bvh4Layout:
         source: (R,) int32 the binary node each record was collapsed from.
     """
 
-    NODE_BYTES = 128
+    NODE_BYTES = _BVH4_DTYPE.itemsize
+    _DTYPE = _BVH4_DTYPE
 
-    boxes: np.ndarray
-    refs: np.ndarray
-    counts: np.ndarray
-    depth: np.ndarray
-    source: np.ndarray
-
-    def __post_init__(self) -> None:
-        for name, dt in (("boxes", np.float32), ("refs", np.int32), ("counts", np.int32), ("depth", np.int32),
-                         ("source", np.int32)):
-            object.__setattr__(self, name, _frozen(getattr(self, name), dt))
-        r = self.refs.shape[0] if self.refs.ndim == 2 else -1
-        if (r < 1 or self.boxes.shape != (r, 4, 2, 3) or self.refs.shape != (r, 4) or self.counts.shape != (r, 4)
-                or self.depth.shape != (r,) or self.source.shape != (r,)):
-            raise ValueError("Bvh4Layout arrays must be boxes (R,4,2,3), refs (R,4), counts (R,4), depth (R,), "
-                             f"source (R,) with R >= 1; got {self.boxes.shape}, {self.refs.shape}, "
-                             f"{self.counts.shape}, {self.depth.shape}, {self.source.shape}")
+    boxes: np.ndarray = _array(np.float32, "R", 4, 2, 3)
+    refs: np.ndarray = _array(np.int32, "R", 4)
+    counts: np.ndarray = _array(np.int32, "R", 4)
+    depth: np.ndarray = _array(np.int32, "R")
+    source: np.ndarray = _array(np.int32, "R")
 
     @classmethod
     def from_bvh(cls, bvh: BVH) -> "Bvh4Layout":
@@ -429,31 +465,17 @@ class Bvh4Layout:
         return cls(boxes=boxes, refs=refs, counts=counts, depth=bvh.depth[source], source=source)
 
     @property
-    def n_records(self) -> int:
-        """Number of node records."""
-        return int(self.refs.shape[0])
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes the node buffer occupies in the simulated address space."""
-        return self.n_records * self.NODE_BYTES
-
-    @property
     def max_depth4(self) -> int:
         """Levels of 4-wide records below the root (the root's is 0)."""
         return int(self.depth.max(initial=0)) // 2
 
-    def to_bytes(self) -> bytes:
-        """The records packed little-endian exactly as documented."""
-        rec = np.empty(self.n_records, dtype=_BVH4_DTYPE)
-        rec["lo_hi"] = self.boxes.transpose(0, 3, 2, 1)  # [record, axis, lo/hi, slot]
-        rec["refs"] = self.refs
-        rec["counts"] = self.counts
-        return rec.tobytes()
+    def _fields(self) -> dict:
+        # [record, axis, lo/hi, slot]
+        return {"lo_hi": self.boxes.transpose(0, 3, 2, 1), "refs": self.refs, "counts": self.counts}
 
 
 @dataclass(frozen=True, eq=False)
-class SkipLayout:
+class SkipLayout(_Records):
     """Single-box node records with skip links, one per tree node (32 bytes each).
 
     Record ``i`` (byte offset ``32 * i``) is tree node ``i`` in depth-first
@@ -474,30 +496,14 @@ class SkipLayout:
         depth: (M,) int32 BVH depth of each node (not part of the record).
     """
 
-    NODE_BYTES = 32
+    NODE_BYTES = _SKIP_DTYPE.itemsize
+    _DTYPE = _SKIP_DTYPE
 
-    lo: np.ndarray
-    hi: np.ndarray
-    skip: np.ndarray
-    leaf: np.ndarray
-    depth: np.ndarray
-
-    def __post_init__(self) -> None:
-        for name, dt in (("lo", np.float32), ("hi", np.float32), ("skip", np.int32), ("leaf", np.int32),
-                         ("depth", np.int32)):
-            object.__setattr__(self, name, _frozen(getattr(self, name), dt))
-        m = self.skip.shape[0] if self.skip.ndim == 1 else -1
-        if (
-            m < 1
-            or self.lo.shape != (m, 3)
-            or self.hi.shape != (m, 3)
-            or self.leaf.shape != (m,)
-            or self.depth.shape != (m,)
-        ):
-            raise ValueError(
-                "SkipLayout arrays must be lo (M,3), hi (M,3), skip (M,), leaf (M,), depth (M,) with M >= 1; "
-                f"got {self.lo.shape}, {self.hi.shape}, {self.skip.shape}, {self.leaf.shape}, {self.depth.shape}"
-            )
+    lo: np.ndarray = _array(np.float32, "M", 3)
+    hi: np.ndarray = _array(np.float32, "M", 3)
+    skip: np.ndarray = _array(np.int32, "M")
+    leaf: np.ndarray = _array(np.int32, "M")
+    depth: np.ndarray = _array(np.int32, "M")
 
     @classmethod
     def from_bvh(cls, bvh: BVH) -> "SkipLayout":
@@ -531,28 +537,12 @@ class SkipLayout:
         word[leaf] = firsts * 16 + counts
         return cls(lo=bvh.lo, hi=bvh.hi, skip=bvh.skip, leaf=word.astype(np.int32), depth=bvh.depth)
 
-    @property
-    def n_records(self) -> int:
-        """Number of node records (the tree's node count)."""
-        return int(self.skip.shape[0])
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes the node buffer occupies in the simulated address space."""
-        return self.n_records * self.NODE_BYTES
-
-    def to_bytes(self) -> bytes:
-        """The records packed little-endian exactly as documented."""
-        rec = np.empty(self.n_records, dtype=_SKIP_DTYPE)
-        rec["lo"] = self.lo
-        rec["hi"] = self.hi
-        rec["skip"] = self.skip
-        rec["leaf"] = self.leaf
-        return rec.tobytes()
+    def _fields(self) -> dict:
+        return {"lo": self.lo, "hi": self.hi, "skip": self.skip, "leaf": self.leaf}
 
 
 @dataclass(frozen=True, eq=False)
-class TriangleLayout:
+class TriangleLayout(_Records):
     """Triangle records in leaf order (48 bytes each).
 
     Record ``k`` (byte offset ``48 * k``) is the triangle at leaf-order position
@@ -565,20 +555,11 @@ class TriangleLayout:
         ids: (N,) int32 input triangle id of each record.
     """
 
-    TRI_BYTES = 48
+    TRI_BYTES = _TRI_DTYPE.itemsize
+    _DTYPE = _TRI_DTYPE
 
-    verts: np.ndarray
-    ids: np.ndarray
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "verts", _frozen(self.verts, np.float32))
-        object.__setattr__(self, "ids", _frozen(self.ids, np.int32))
-        n = self.ids.shape[0] if self.ids.ndim == 1 else -1
-        if n < 1 or self.verts.shape != (n, 3, 3):
-            raise ValueError(
-                f"TriangleLayout arrays must be verts (N,3,3) and ids (N,) with N >= 1; "
-                f"got {self.verts.shape}, {self.ids.shape}"
-            )
+    verts: np.ndarray = _array(np.float32, "N", 3, 3)
+    ids: np.ndarray = _array(np.int32, "N")
 
     @classmethod
     def from_bvh(cls, bvh: BVH, triangles: np.ndarray) -> "TriangleLayout":
@@ -595,30 +576,11 @@ class TriangleLayout:
             ValueError: if ``bvh`` is not a :class:`BVH` or ``triangles`` does
                 not have the BVH's triangle count and shape (N, 3, 3).
         """
-        _require_bvh(bvh)
-        tris = np.asarray(triangles)
-        if tris.shape != (bvh.n_prims, 3, 3):
-            raise ValueError(f"triangles must have shape ({bvh.n_prims}, 3, 3) to match the BVH, got {tris.shape}")
+        tris = _triangles_of(bvh, triangles)
         return cls(verts=tris[bvh.prim_order].astype(np.float32), ids=bvh.prim_order)
 
-    @property
-    def n_records(self) -> int:
-        """Number of triangle records."""
-        return int(self.ids.shape[0])
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes the triangle buffer occupies in the simulated address space."""
-        return self.n_records * self.TRI_BYTES
-
-    def to_bytes(self) -> bytes:
-        """The records packed little-endian exactly as documented."""
-        rec = np.zeros(self.n_records, dtype=_TRI_DTYPE)
-        rec["v0"] = self.verts[:, 0]
-        rec["v1"] = self.verts[:, 1]
-        rec["v2"] = self.verts[:, 2]
-        rec["id"] = self.ids
-        return rec.tobytes()
+    def _fields(self) -> dict:
+        return {"v0": self.verts[:, 0], "v1": self.verts[:, 1], "v2": self.verts[:, 2], "id": self.ids}
 
 
 #: Child 0 record of a leaf in the inline layout (RadeonRays' ``INVALID_ADDR``, 0xffffffff).
@@ -632,7 +594,7 @@ assert _INLINE_DTYPE.itemsize == 64 and _FACE_DTYPE.itemsize == 20 and _VERTEX_D
 
 
 @dataclass(frozen=True, eq=False)
-class Bvh2InlineLayout:
+class Bvh2InlineLayout(_Records):
     """Two-child-box records with the triangle stored in the leaf, one per tree node (64 bytes each).
 
     Record ``i`` (byte offset ``64 * i``) is tree node ``i`` in depth-first
@@ -653,22 +615,13 @@ class Bvh2InlineLayout:
         depth: (M,) int32 BVH depth of each node (not part of the record).
     """
 
-    NODE_BYTES = 64
+    NODE_BYTES = _INLINE_DTYPE.itemsize
+    _DTYPE = _INLINE_DTYPE
 
-    boxes: np.ndarray
-    refs: np.ndarray
-    words: np.ndarray
-    depth: np.ndarray
-
-    def __post_init__(self) -> None:
-        for name, dt in (("boxes", np.float32), ("refs", np.int32), ("words", np.int32), ("depth", np.int32)):
-            object.__setattr__(self, name, _frozen(getattr(self, name), dt))
-        m = self.refs.shape[0] if self.refs.ndim == 2 else -1
-        if (m < 1 or self.boxes.shape != (m, 2, 2, 3) or self.refs.shape != (m, 2) or self.words.shape != (m, 2)
-                or self.depth.shape != (m,)):
-            raise ValueError(
-                "Bvh2InlineLayout arrays must be boxes (M,2,2,3), refs (M,2), words (M,2), depth (M,) with M >= 1; "
-                f"got {self.boxes.shape}, {self.refs.shape}, {self.words.shape}, {self.depth.shape}")
+    boxes: np.ndarray = _array(np.float32, "M", 2, 2, 3)
+    refs: np.ndarray = _array(np.int32, "M", 2)
+    words: np.ndarray = _array(np.int32, "M", 2)
+    depth: np.ndarray = _array(np.int32, "M")
 
     @classmethod
     def from_bvh(cls, bvh: BVH, triangles: np.ndarray) -> "Bvh2InlineLayout":
@@ -685,10 +638,7 @@ class Bvh2InlineLayout:
             ValueError: ``bvh`` is not a :class:`BVH`, ``triangles`` do not match it, or a
                 leaf holds more than one triangle (a record holds one).
         """
-        _require_bvh(bvh)
-        tris = np.asarray(triangles)
-        if tris.shape != (bvh.n_prims, 3, 3):
-            raise ValueError(f"triangles must have shape ({bvh.n_prims}, 3, 3) to match the BVH, got {tris.shape}")
+        tris = _triangles_of(bvh, triangles)
         leaf = bvh.left < 0
         if int(bvh.count[leaf].max()) > 1:
             raise ValueError(
@@ -711,24 +661,10 @@ class Bvh2InlineLayout:
         words[leaves, 1] = ids
         return cls(boxes=boxes, refs=refs, words=words, depth=bvh.depth)
 
-    @property
-    def n_records(self) -> int:
-        """Number of node records (the tree's node count)."""
-        return int(self.refs.shape[0])
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes the node buffer occupies in the simulated address space."""
-        return self.n_records * self.NODE_BYTES
-
-    def to_bytes(self) -> bytes:
-        """The records packed little-endian exactly as documented."""
-        rec = np.empty(self.n_records, dtype=_INLINE_DTYPE)
-        rec["lo0"], rec["hi0"] = self.boxes[:, 0, 0], self.boxes[:, 0, 1]
-        rec["lo1"], rec["hi1"] = self.boxes[:, 1, 0], self.boxes[:, 1, 1]
-        rec["ref0"], rec["ref1"] = self.refs[:, 0], self.refs[:, 1]
-        rec["w0"], rec["w1"] = self.words[:, 0], self.words[:, 1]
-        return rec.tobytes()
+    def _fields(self) -> dict:
+        return {"lo0": self.boxes[:, 0, 0], "hi0": self.boxes[:, 0, 1], "lo1": self.boxes[:, 1, 0],
+                "hi1": self.boxes[:, 1, 1], "ref0": self.refs[:, 0], "ref1": self.refs[:, 1],
+                "w0": self.words[:, 0], "w1": self.words[:, 1]}
 
 
 def distinct_vertices(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -754,7 +690,7 @@ def distinct_vertices(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass(frozen=True, eq=False)
-class IndexedTriangleLayout:
+class IndexedTriangleLayout(_Records):
     """Face records in leaf order that index a vertex buffer (20 + 16 bytes, RadeonRays' skip-link leaf data).
 
     Face ``k`` (byte offset ``20 * k`` of the face buffer) is the triangle at
@@ -769,23 +705,18 @@ class IndexedTriangleLayout:
         vertices: (V, 3) float32 distinct positions.
     """
 
-    FACE_BYTES = 20
-    VERTEX_BYTES = 16
+    FACE_BYTES = _FACE_DTYPE.itemsize
+    VERTEX_BYTES = _VERTEX_DTYPE.itemsize
+    _DTYPE = _FACE_DTYPE
 
-    faces: np.ndarray
-    ids: np.ndarray
-    vertices: np.ndarray
+    faces: np.ndarray = _array(np.int32, "N", 3)
+    ids: np.ndarray = _array(np.int32, "N")
+    vertices: np.ndarray = _array(np.float32, "V", 3)
 
     def __post_init__(self) -> None:
-        for name, dt in (("faces", np.int32), ("ids", np.int32), ("vertices", np.float32)):
-            object.__setattr__(self, name, _frozen(getattr(self, name), dt))
-        n = self.ids.shape[0] if self.ids.ndim == 1 else -1
-        v = self.vertices.shape[0] if self.vertices.ndim == 2 else -1
-        if n < 1 or v < 1 or self.faces.shape != (n, 3) or self.vertices.shape != (v, 3):
-            raise ValueError(f"IndexedTriangleLayout arrays must be faces (N,3), ids (N,), vertices (V,3) with N, "
-                             f"V >= 1; got {self.faces.shape}, {self.ids.shape}, {self.vertices.shape}")
-        if self.faces.min() < 0 or self.faces.max() >= v:
-            raise ValueError(f"IndexedTriangleLayout faces must index the {v} vertices")
+        super().__post_init__()
+        if self.faces.min() < 0 or self.faces.max() >= self.n_vertices:
+            raise ValueError(f"IndexedTriangleLayout faces must index the {self.n_vertices} vertices")
 
     @classmethod
     def from_bvh(cls, bvh: BVH, triangles: np.ndarray) -> "IndexedTriangleLayout":
@@ -794,17 +725,8 @@ class IndexedTriangleLayout:
         Raises:
             ValueError: ``bvh`` is not a :class:`BVH` or ``triangles`` do not match it.
         """
-        _require_bvh(bvh)
-        tris = np.asarray(triangles)
-        if tris.shape != (bvh.n_prims, 3, 3):
-            raise ValueError(f"triangles must have shape ({bvh.n_prims}, 3, 3) to match the BVH, got {tris.shape}")
-        vertices, faces = distinct_vertices(tris)
+        vertices, faces = distinct_vertices(_triangles_of(bvh, triangles))
         return cls(faces=faces[bvh.prim_order], ids=bvh.prim_order, vertices=vertices)
-
-    @property
-    def n_records(self) -> int:
-        """Number of face records (the triangle count)."""
-        return int(self.ids.shape[0])
 
     @property
     def n_vertices(self) -> int:
@@ -812,27 +734,16 @@ class IndexedTriangleLayout:
         return int(self.vertices.shape[0])
 
     @property
-    def nbytes(self) -> int:
-        """Bytes the face buffer occupies in the simulated address space."""
-        return self.n_records * self.FACE_BYTES
-
-    @property
     def vertex_nbytes(self) -> int:
         """Bytes the vertex buffer occupies in the simulated address space."""
         return self.n_vertices * self.VERTEX_BYTES
 
-    def to_bytes(self) -> bytes:
-        """The face records packed little-endian exactly as documented."""
-        rec = np.zeros(self.n_records, dtype=_FACE_DTYPE)
-        rec["idx"] = self.faces
-        rec["prim"] = self.ids
-        return rec.tobytes()
+    def _fields(self) -> dict:
+        return {"idx": self.faces, "prim": self.ids}  # shape id 0
 
     def vertex_bytes(self) -> bytes:
         """The vertex records packed little-endian exactly as documented."""
-        rec = np.zeros(self.n_vertices, dtype=_VERTEX_DTYPE)
-        rec["xyz"] = self.vertices
-        return rec.tobytes()
+        return _pack(_VERTEX_DTYPE, self.n_vertices, {"xyz": self.vertices})
 
 
 @dataclass(frozen=True, eq=False)
