@@ -189,3 +189,37 @@ def ray_triangle_at(p: RayPre, xyz: wp.array(dtype=wp.float32), tri: int, tmin: 
                        xyz[i + 3 + p.kx] - p.okx, xyz[i + 3 + p.ky] - p.oky, xyz[i + 3 + p.kz] - p.okz,
                        xyz[i + 6 + p.kx] - p.okx, xyz[i + 6 + p.ky] - p.oky, xyz[i + 6 + p.kz] - p.okz,
                        tmin, tmax)
+
+
+@wp.func
+def leaf_triangle(first0: int, n0: int, first1: int, k: int):
+    """Triangle ``k`` of the run over two leaves: ``n0`` from ``first0``, then those from ``first1``."""
+    return wp.where(k < n0, first0 + k, first1 + k - n0)
+
+
+@wp.func
+def intersect_leaves(p: RayPre, xyz: wp.array(dtype=wp.float32), first0: int, n0: int, first1: int, n1: int,
+                     tmin: float, tmax: float, any_hit: int):
+    """Test the triangles of up to two leaves as one run: ``n0`` from ``first0``, then ``n1`` from ``first1``.
+
+    A binary node's hit leaf children are tested this way, child 0's triangles first (a kernel
+    records the tested triangles, :func:`leaf_triangle` ``0 .. tested - 1``, after the call).
+
+    Returns:
+        ``(t, tri, tested)``: the nearest hit's distance (``tmax`` if no triangle is hit
+        nearer), its leaf-order triangle (-1: none) and the triangles tested: all of them,
+        or with ``any_hit`` those up to the first hit.
+    """
+    best = float(tmax)
+    found = int(-1)
+    tested = int(0)
+    for k in range(n0 + n1):
+        ti = leaf_triangle(first0, n0, first1, k)
+        tested += 1
+        t = ray_triangle_at(p, xyz, ti, tmin, best)
+        if t >= 0.0:
+            best = t
+            found = ti
+            if any_hit != 0:
+                break
+    return best, found, tested

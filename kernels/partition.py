@@ -66,9 +66,9 @@ import warp as wp
 from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, WaveLoop
 
 from .lane_record import LaneRec, begin, flush, record
-from .intersect import RayPre, precompute, ray_box, ray_triangle_at
+from .intersect import RayPre, intersect_leaves, precompute, ray_box
 from . import resources
-from .ray_streaming import LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, store_hits
+from .ray_streaming import LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, record_leaf_triangles, store_hits
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
 from .stack_traversal import Bvh2Arrays, Rays
 
@@ -360,20 +360,12 @@ def _make_kernel(traced: bool):
                             tmin = rays.tmin[r]
                             best = s.best_t[r]
                             if ray_box(pre, lo, hi_b, tmin, best) >= 0.0 and cnt_tri > 0:
-                                found = int(-1)
-                                f = -1 - ref
-                                for kk in range(cnt_tri):
-                                    ti = f + kk
-                                    out.tris[r] = out.tris[r] + 1
-                                    if wp.static(traced):
-                                        record(rb, j, FETCH_TRI,
-                                               p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
-                                    t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
-                                    if t >= 0.0:
-                                        best = t
-                                        found = ti
-                                        if p.any_hit != 0:
-                                            break
+                                best, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - ref, cnt_tri, 0, 0, tmin,
+                                                                       best, p.any_hit)
+                                out.tris[r] = out.tris[r] + tested
+                                if wp.static(traced):
+                                    record_leaf_triangles(rb, j, FETCH_TRI, p.tri_base, -1 - ref, cnt_tri, 0, tested,
+                                                          depth + 1)
                                 if found >= 0:
                                     s.best_t[r] = best
                                     s.best_tri[r] = found

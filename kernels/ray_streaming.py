@@ -86,7 +86,7 @@ import warp as wp
 from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, Sync, WaveLoop
 
 from .lane_record import LaneRec, begin, flush, record
-from .intersect import RayPre, precompute, ray_box, ray_triangle_at
+from .intersect import RayPre, intersect_leaves, leaf_triangle, precompute, ray_box
 from . import resources
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
 from .stack_traversal import Bvh2Arrays, Rays
@@ -316,6 +316,14 @@ def list_pc(p: StreamParams, i: int, pc_lds: int):
 
 
 @wp.func
+def record_leaf_triangles(rb: LaneRec, j: int, pc: int, tri_base: wp.uint64, first0: int, n0: int, first1: int,
+                          tested: int, depth: int):
+    """Record lane ``j``'s fetches of the ``tested`` triangles of a leaf run (kernels.intersect.intersect_leaves)."""
+    for k in range(tested):
+        record(rb, j, pc, tri_base + wp.uint64(leaf_triangle(first0, n0, first1, k)) * wp.uint64(TRI_BYTES), depth)
+
+
+@wp.func
 def prefers_child1(nd_lo0: wp.vec3, nd_hi0: wp.vec3, nd_lo1: wp.vec3, nd_hi1: wp.vec3, d: wp.vec3):
     """Whether a ray of direction ``d`` meets child 1 first: along the axis that separates
     the children's box centres most, ``d`` points from child 1 towards child 0."""
@@ -462,20 +470,12 @@ def _make_kernel(traced: bool):
                         n_leaf1 = wp.where(hit1 and ref1 < 0, nd.link[3], 0)
                         found = int(-1)
                         if n_leaf0 + n_leaf1 > 0:
-                            f0 = -1 - ref0
-                            f1 = -1 - ref1 - n_leaf0
-                            for kk in range(n_leaf0 + n_leaf1):
-                                ti = wp.where(kk < n_leaf0, f0 + kk, f1 + kk)
-                                out.tris[r] = out.tris[r] + 1
-                                if wp.static(traced):
-                                    record(rb, j, FETCH_TRI, p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
-                                           depth + 1)
-                                t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
-                                if t >= 0.0:
-                                    best = t
-                                    found = ti
-                                    if p.any_hit != 0:
-                                        break
+                            best, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - ref0, n_leaf0, -1 - ref1,
+                                                                   n_leaf1, tmin, best, p.any_hit)
+                            out.tris[r] = out.tris[r] + tested
+                            if wp.static(traced):
+                                record_leaf_triangles(rb, j, FETCH_TRI, p.tri_base, -1 - ref0, n_leaf0, -1 - ref1,
+                                                      tested, depth + 1)
                         if found >= 0:
                             if wp.static(traced):
                                 record(rb, j, HIT_UPDATE,

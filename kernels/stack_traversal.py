@@ -116,7 +116,7 @@ from cachemodel.program import Instr, Kind, Loop, If, Op, Program, Seq, Space
 
 from . import resources
 from .emitter import TraceBuffers, emit_fast
-from .intersect import precompute, ray_box, ray_triangle, ray_triangle_at
+from .intersect import intersect_leaves, leaf_triangle, precompute, ray_box, ray_triangle
 
 # Bytes of the records the kernel reads and writes in the simulated address space.
 RAY_BYTES = 32  #: origin xyz + tmin, direction xyz + tmax: two float4
@@ -549,23 +549,19 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                     n0 = wp.where(hit0 and r0 < 0, nd.link[2], 0)
                     n1 = wp.where(hit1 and r1 < 0, nd.link[3], 0)
                     if n0 + n1 > 0:
-                        f0 = -1 - r0
-                        f1 = -1 - r1 - n0
-                        for kk in range(n0 + n1):
-                            ti = wp.where(kk < n0, f0 + kk, f1 + kk)
-                            n_tris += 1
-                            if wp.static(traced):
+                        best_t, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - r0, n0, -1 - r1, n1, tmin,
+                                                                 best_t, any_hit)
+                        n_tris += tested
+                        if wp.static(traced):
+                            for kk in range(tested):
+                                ti = leaf_triangle(-1 - r0, n0, -1 - r1, kk)
                                 emit_fast(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
                                           depth + 1)
-                            t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best_t)
-                            if t >= 0.0:
-                                best_t = t
-                                best = ti
-                                if any_hit != 0:
-                                    break
-                        if any_hit != 0 and best >= 0:
-                            finished = True
-                            break
+                        if found >= 0:
+                            best = found
+                            if any_hit != 0:
+                                finished = True
+                                break
                     # Branches, not selects, pick the next node: a predicted branch lets the CPU
                     # fetch the next record before the box tests finish; with selects the fetch
                     # waits for them (measured 25-30% slower on Sponza, as were branch-free hits).
