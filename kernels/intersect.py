@@ -212,14 +212,14 @@ def intersect_leaves(p: RayPre, xyz: wp.array(dtype=wp.float32), first0: int, n0
     """
     best = float(tmax)
     found = int(-1)
-    tested = int(0)
+    tested = n0 + n1
     for k in range(n0 + n1):
         ti = leaf_triangle(first0, n0, first1, k)
-        tested += 1
         t = ray_triangle_at(p, xyz, ti, tmin, best)
         if t >= 0.0:
             best = t
             found = ti
             if any_hit != 0:
+                tested = k + 1
                 break
     return best, found, tested

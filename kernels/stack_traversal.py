@@ -568,59 +568,39 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                     in0 = hit0 and r0 >= 0
                     in1 = hit1 and r1 >= 0
                 if wp.static(treelets):
-                    # children of a later treelet are deferred, not visited
-                    if in0 and r0 >= tl_end:
-                        if wp.static(spill):
-                            if nb * cap + n_def >= gcap:
-                                status = STATUS_OVERFLOW
-                                finished = True
-                                break
-                            if wp.static(traced):
-                                emit_fast(tb, lane, DEFER, spill_addr(ap, lane, gcap - 1 - n_def), depth + 1)
-                                dstack[SPILL_STACK_ENTRIES - 1 - n_def] = depth + 1
-                            stack[SPILL_STACK_ENTRIES - 1 - n_def] = r0
-                            n_def += 1
-                            min_def = wp.min(min_def, r0)
-                            max_sp = wp.max(max_sp, nb * (cap - 1) + sp - 1 + n_def)
-                        else:
-                            if sp + n_def >= cap:
-                                status = STATUS_OVERFLOW
-                                finished = True
-                                break
-                            if wp.static(traced):
-                                emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
-                                dstack[cap - 1 - n_def] = depth + 1
-                            stack[cap - 1 - n_def] = r0
-                            n_def += 1
-                            min_def = wp.min(min_def, r0)
-                            max_sp = wp.max(max_sp, sp + n_def)
-                        in0 = False
-                    if in1 and r1 >= tl_end:
-                        if wp.static(spill):
-                            if nb * cap + n_def >= gcap:
-                                status = STATUS_OVERFLOW
-                                finished = True
-                                break
-                            if wp.static(traced):
-                                emit_fast(tb, lane, DEFER, spill_addr(ap, lane, gcap - 1 - n_def), depth + 1)
-                                dstack[SPILL_STACK_ENTRIES - 1 - n_def] = depth + 1
-                            stack[SPILL_STACK_ENTRIES - 1 - n_def] = r1
-                            n_def += 1
-                            min_def = wp.min(min_def, r1)
-                            max_sp = wp.max(max_sp, nb * (cap - 1) + sp - 1 + n_def)
-                        else:
-                            if sp + n_def >= cap:
-                                status = STATUS_OVERFLOW
-                                finished = True
-                                break
-                            if wp.static(traced):
-                                emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
-                                dstack[cap - 1 - n_def] = depth + 1
-                            stack[cap - 1 - n_def] = r1
-                            n_def += 1
-                            min_def = wp.min(min_def, r1)
-                            max_sp = wp.max(max_sp, sp + n_def)
-                        in1 = False
+                    # children of a later treelet are deferred, not visited (child 0 first)
+                    for c in range(2):
+                        rc = wp.where(c == 0, r0, r1)
+                        if wp.where(c == 0, in0, in1) and rc >= tl_end:
+                            if wp.static(spill):
+                                if nb * cap + n_def >= gcap:
+                                    status = STATUS_OVERFLOW
+                                    finished = True
+                                    break
+                                if wp.static(traced):
+                                    emit_fast(tb, lane, DEFER, spill_addr(ap, lane, gcap - 1 - n_def), depth + 1)
+                                    dstack[SPILL_STACK_ENTRIES - 1 - n_def] = depth + 1
+                                stack[SPILL_STACK_ENTRIES - 1 - n_def] = rc
+                                n_def += 1
+                                max_sp = wp.max(max_sp, nb * (cap - 1) + sp - 1 + n_def)
+                            else:
+                                if sp + n_def >= cap:
+                                    status = STATUS_OVERFLOW
+                                    finished = True
+                                    break
+                                if wp.static(traced):
+                                    emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
+                                    dstack[cap - 1 - n_def] = depth + 1
+                                stack[cap - 1 - n_def] = rc
+                                n_def += 1
+                                max_sp = wp.max(max_sp, sp + n_def)
+                            min_def = wp.min(min_def, rc)
+                            if c == 0:
+                                in0 = False
+                            else:
+                                in1 = False
+                    if finished:
+                        break  # the deferral overflowed
                 if in0 and in1:
                     if wp.static(spill):
                         if sp == cap:
@@ -666,6 +646,7 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                 else:
                     if wp.static(spill):
                         sp -= 1
+                        pop_pc = int(POP)  # or REFILL_POP, the pop of a refilled block's top
                         if sp == 0:
                             # the sentinel: refill the LDS part from the last global block, or stop
                             if wp.static(traced):
@@ -680,17 +661,12 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                                     emit_fast(tb, lane, REFILL_LOAD, spill_addr(ap, lane, nb * cap + s), d_s)
                                     emit_fast(tb, lane, REFILL_STORE, stack_addr(ap, lane, s), d_s)
                             sp = cap - 1
-                            lp = nb * (cap - 1) + sp - 1
-                            node = stack[lp]
-                            if wp.static(traced):
-                                depth = dstack[lp]
-                                emit_fast(tb, lane, REFILL_POP, stack_addr(ap, lane, sp), depth)
-                        else:
-                            lp = nb * (cap - 1) + sp - 1
-                            node = stack[lp]
-                            if wp.static(traced):
-                                depth = dstack[lp]
-                                emit_fast(tb, lane, POP, stack_addr(ap, lane, sp), depth)
+                            pop_pc = REFILL_POP
+                        lp = nb * (cap - 1) + sp - 1
+                        node = stack[lp]
+                        if wp.static(traced):
+                            depth = dstack[lp]
+                            emit_fast(tb, lane, pop_pc, stack_addr(ap, lane, sp), depth)
                     else:
                         if sp == 0:
                             break
