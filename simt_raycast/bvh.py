@@ -29,6 +29,7 @@ with ``A`` the surface area of an axis-aligned box, ``C_TRAV`` =
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -74,6 +75,14 @@ def _half_area(lo: wp.vec3, hi: wp.vec3):
 def _bin_of(c: float, cmin: float, scale: float, bins: int):
     b = int((c - cmin) * scale)
     return wp.clamp(b, 0, bins - 1)
+
+
+@wp.func
+def _swap(a: wp.array(dtype=Any), i: int, j: int):
+    """Exchange entries ``i`` and ``j`` of ``a``."""
+    tmp = a[i]
+    a[i] = a[j]
+    a[j] = tmp
 
 
 @wp.kernel
@@ -233,18 +242,10 @@ def _build_kernel(
                     if _bin_of(p_c[i][a], cmin[a], scale[a], bins) <= best_split:
                         i += 1
                     else:
-                        tmp_c = p_c[i]
-                        p_c[i] = p_c[j]
-                        p_c[j] = tmp_c
-                        tmp_lo = p_lo[i]
-                        p_lo[i] = p_lo[j]
-                        p_lo[j] = tmp_lo
-                        tmp_hi = p_hi[i]
-                        p_hi[i] = p_hi[j]
-                        p_hi[j] = tmp_hi
-                        tmp_o = order[i]
-                        order[i] = order[j]
-                        order[j] = tmp_o
+                        _swap(p_c, i, j)
+                        _swap(p_lo, i, j)
+                        _swap(p_hi, i, j)
+                        _swap(order, i, j)
                         j -= 1
                 n_left_count = i - first
             if n_left_count <= 0 or n_left_count >= count:
