@@ -252,9 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sensitivity", action="store_true",
                    help="re-estimate with each uncertain constant at 0.5x and 2x: range of Mrays/s and, for "
                         "several traces, whether their order changes")
-    g = p.add_argument_group("output")
-    g.add_argument("--json", metavar="OUT", help="also write the statistics as JSON")
-    g.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
+    _add_statistics_output(p, "the statistics")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("run", formatter_class=fmt,
@@ -265,9 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--variants", default="all", help="comma-separated variants or measurement names, or 'all'")
     _add_variant_params(g, lists=True)
     _add_hw_args(p)
-    g = p.add_argument_group("output")
-    g.add_argument("--json", metavar="OUT", help="also write every run's statistics as JSON")
-    g.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
+    _add_statistics_output(p, "every run's statistics")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("calibrate", formatter_class=fmt,
@@ -301,6 +297,13 @@ def build_parser() -> argparse.ArgumentParser:
         if cmd.description is None and action.help:
             cmd.description = action.help[0].upper() + action.help[1:] + "."
     return parser
+
+
+def _add_statistics_output(p: argparse.ArgumentParser, what: str) -> None:
+    """The output options of a command that prints statistics: ``--json`` (``what`` as JSON) and ``--no-progress``."""
+    g = p.add_argument_group("output")
+    g.add_argument("--json", metavar="OUT", help=f"also write {what} as JSON")
+    g.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
 
 
 def _add_hw_args(p: argparse.ArgumentParser) -> None:
