@@ -378,9 +378,18 @@ def run_one(variant, kind: str, accel, rays, ref_hits: Hits, *, gpu: GpuConfig =
                sim=sim.result(), stats=streamed.stats)
 
 
-def as_names(names) -> tuple:
-    """Names given as one string (``"primary"``) or as a sequence of them, as a tuple."""
-    return (names,) if isinstance(names, str) else tuple(names)
+def as_names(names, what: str = "names", one: str = "a name") -> tuple:
+    """Names given as one string (``"primary"``) or as a sequence of them, as a tuple.
+
+    Raises:
+        TypeError: ``names`` is neither, saying that ``what`` must be ``one`` or a sequence of them.
+    """
+    if isinstance(names, str):
+        return (names,)
+    try:
+        return tuple(names)
+    except TypeError:
+        raise TypeError(f"{what} must be {one} or a sequence of them, got {type(names).__name__} {names!r}") from None
 
 
 def as_resolution(resolution) -> tuple:
@@ -390,13 +399,7 @@ def as_resolution(resolution) -> tuple:
 
 def check_kinds(kinds) -> tuple:
     """Ray types given as one name or a sequence of them, checked: a non-empty tuple of known names, each once."""
-    if not isinstance(kinds, str):
-        try:
-            kinds = tuple(kinds)
-        except TypeError:
-            raise TypeError(f"kinds must be a ray type or a sequence of them, got {type(kinds).__name__} "
-                            f"{kinds!r}") from None
-    kinds = as_names(kinds)
+    kinds = as_names(kinds, "kinds", "a ray type")
     if not kinds:
         raise ValueError("kinds names no ray type; choose from " + ", ".join(RAY_KINDS))
     for k in kinds:
@@ -409,13 +412,7 @@ def check_variant_names(variants) -> list:
     """Variant names or measurement names (one as a string; None: every variant), as registry names, each once."""
     if variants is None:
         return list(VARIANTS)
-    if not isinstance(variants, str):
-        try:
-            variants = tuple(variants)
-        except TypeError:
-            raise TypeError(f"variants must be a variant name or a sequence of them, got "
-                            f"{type(variants).__name__} {variants!r}") from None
-    names = list(dict.fromkeys(get_variant(v).name for v in as_names(variants)))
+    names = list(dict.fromkeys(get_variant(v).name for v in as_names(variants, "variants", "a variant name")))
     if not names:
         raise ValueError("variants names no variant")
     return names
