@@ -79,8 +79,9 @@ class ListOverflowError(StackOverflowError):
 
 
 @dataclass(frozen=True)
-class RayStreamParams(Params):
-    """Parameters of the ray-streaming family (``stream-*``)."""
+class WorkgroupParams(Params):
+    """The workgroup, its LDS and its list arena: the parameters of every cooperative family, all of them
+    for ray streaming (``stream-*``), ``mbvh-stream`` and ``drst`` (a ray a lane)."""
 
     workgroup_size: int = param(DEFAULT_WORKGROUP_SIZE, "lanes per workgroup (one to four waves), one ray per lane",
                                 choices=WORKGROUP_SIZES)
@@ -91,27 +92,11 @@ class RayStreamParams(Params):
 
 
 @dataclass(frozen=True)
-class StreamOnlyParams(Params):
-    """Parameters of ``mbvh-stream`` and ``drst``: the workgroup, its LDS, its list arena (a ray a lane)."""
-
-    workgroup_size: int = param(DEFAULT_WORKGROUP_SIZE, "lanes per workgroup (one to four waves), one ray per lane",
-                                choices=WORKGROUP_SIZES)
-    lds_budget: int = param(DEFAULT_LDS_BUDGET, "LDS bytes a workgroup may allocate for its node stack, counters "
-                            "and ray lists (the rest of the lists go to global memory)", at_least=1)
-    list_entries: int | None = param(None, "ray-list arena capacity per workgroup, in entries", at_least=1,
-                                     none="the worst case of the tree's depth")
-
-
-@dataclass(frozen=True)
-class PartitionParams(Params):
-    """Parameters of the partitioning family (``partition-*``)."""
+class PartitionParams(WorkgroupParams):
+    """Parameters of the partitioning family (``partition-*``): a packet may hold several rays a lane."""
 
     workgroup_size: int = param(DEFAULT_WORKGROUP_SIZE, "lanes per workgroup (one to four waves)",
                                 choices=WORKGROUP_SIZES)
-    lds_budget: int = param(DEFAULT_LDS_BUDGET, "LDS bytes a workgroup may allocate for its node stack, counters "
-                            "and ray lists (the rest of the lists go to global memory)", at_least=1)
-    list_entries: int | None = param(None, "ray-list arena capacity per workgroup, in entries", at_least=1,
-                                     none="the worst case of the tree's depth")
     packet_size: int | None = param(None, "rays per packet, a multiple of the workgroup size (more than the "
                                     "workgroup: the partition's block loop runs several blocks; traced whole only, "
                                     "not by the streaming pipeline)", at_least=1, at_most=kp.MAX_PACKET,
@@ -253,6 +238,11 @@ class CooperativeFamily(Family):
     def node_bytes(self, accel) -> int:
         """Bytes of the node buffer in the simulated address space."""
         return len(accel.nodes.refs) * st.NODE_BYTES
+
+    @staticmethod
+    def waves(run_params: dict) -> int:
+        """Waves of one workgroup of a run."""
+        return -(-int(run_params["workgroup_size"]) // WAVE)
 
     def configure(self, variant: Variant, accel, params) -> dict:
         plan = memory_plan(variant, accel, params)
@@ -452,7 +442,7 @@ class RayStreamFamily(CooperativeFamily):
     """Ray streaming (:mod:`kernels.ray_streaming`): per node, each lane takes a ray (or a ray and a child)."""
 
     name = "stream"
-    Params = RayStreamParams
+    Params = WorkgroupParams
     kernel_module = "kernels/ray_streaming.py"
     streaming = True
     module = ks
@@ -474,9 +464,8 @@ class RayStreamFamily(CooperativeFamily):
         return s
 
     def program(self, variant: Variant, run_params: dict):
-        waves = -(-int(run_params["workgroup_size"]) // WAVE)
         return ks.program(variant.name, _PER[variant.per], variant.inplace, int(run_params["lds_bytes_per_workgroup"]),
-                          waves, res=resources.of(variant))
+                          self.waves(run_params), res=resources.of(variant))
 
 
 class PartitionFamily(CooperativeFamily):
@@ -506,55 +495,64 @@ class PartitionFamily(CooperativeFamily):
     def program(self, variant: Variant, run_params: dict):
         group, packet = int(run_params["workgroup_size"]), int(run_params["packet_size"])
         return kp.program(variant.name, variant.inplace, int(run_params["lds_bytes_per_workgroup"]),
-                          -(-group // WAVE), packet > group, res=resources.of(variant))
+                          self.waves(run_params), packet > group, res=resources.of(variant))
 
 
-class DrstFamily(CooperativeFamily):
+class RayStackFamily(CooperativeFamily):
+    """The families whose kernels keep a packet's rays in stacks of ray ranges, :attr:`stacks` of them,
+    and a task stack of (node, ray stack, range): ``drst`` and ``mbvh-stream``. Their kernel
+    modules give ``capacity(group, depth)``, ``make_scratch`` and ``program`` alike; a family
+    gives the depth of its tree (:meth:`tree_depth`)."""
+
+    Params = WorkgroupParams
+    streaming = True
+    #: ray stacks a workgroup keeps
+    stacks: int
+
+    def tree_depth(self, accel) -> int:
+        """The depth the kernel's memory is bounded by (:func:`memory_plan`)."""
+        raise NotImplementedError
+
+    def capacity(self, variant, accel, group, packet):
+        stack, lists = self.module.capacity(group, self.tree_depth(accel))
+        return stack, lists, ks.STACK_ENTRY_BYTES, 2 * ks.COUNTER_BYTES, self.stacks * group
+
+    def scratch(self, plan, n_wg, chunk, device):
+        return self.module.make_scratch(n_wg, plan.list_entries, plan.stack_entries, chunk, device)
+
+    def program(self, variant: Variant, run_params: dict):
+        return self.module.program(variant.name, int(run_params["lds_bytes_per_workgroup"]), self.waves(run_params),
+                                   res=resources.of(variant))
+
+
+class DrstFamily(RayStackFamily):
     """Dynamic ray stream traversal (:mod:`kernels.drst`): a bucket per traversal order, on the binary tree."""
 
     name = "drst"
-    Params = StreamOnlyParams
     kernel_module = "kernels/drst.py"
-    streaming = True
     module = kd
+    stacks = kd.BUCKETS
 
-    def capacity(self, variant, accel, group, packet):
-        stack, lists = kd.capacity(group, int(accel.nodes.depth.max(initial=0)))
-        return stack, lists, ks.STACK_ENTRY_BYTES, 2 * ks.COUNTER_BYTES, kd.BUCKETS * group
-
-    def scratch(self, plan, n_wg, chunk, device):
-        return kd.make_scratch(n_wg, plan.list_entries, plan.stack_entries, chunk, device)
-
-    def program(self, variant: Variant, run_params: dict):
-        waves = -(-int(run_params["workgroup_size"]) // WAVE)
-        return kd.program(variant.name, int(run_params["lds_bytes_per_workgroup"]), waves, res=resources.of(variant))
+    def tree_depth(self, accel) -> int:
+        return int(accel.nodes.depth.max(initial=0))
 
 
-class MbvhStreamFamily(CooperativeFamily):
+class MbvhStreamFamily(RayStackFamily):
     """MBVH ray streaming (:mod:`kernels.mbvh_stream`): a 4-wide tree, a ray stack per child slot."""
 
     name = "mbvh"
-    Params = StreamOnlyParams
     kernel_module = "kernels/mbvh_stream.py"
-    streaming = True
     module = km
+    stacks = km.SLOTS
 
-    def capacity(self, variant, accel, group, packet):
-        stack, lists = km.capacity(group, accel.bvh4.max_depth4)
-        return stack, lists, ks.STACK_ENTRY_BYTES, 2 * ks.COUNTER_BYTES, km.SLOTS * group
-
-    def scratch(self, plan, n_wg, chunk, device):
-        return km.make_scratch(n_wg, plan.list_entries, plan.stack_entries, chunk, device)
+    def tree_depth(self, accel) -> int:
+        return accel.bvh4.max_depth4
 
     def arrays(self, accel):
         return accel.bvh4_warp_arrays()
 
     def node_bytes(self, accel) -> int:
         return accel.bvh4.nbytes
-
-    def program(self, variant: Variant, run_params: dict):
-        waves = -(-int(run_params["workgroup_size"]) // WAVE)
-        return km.program(variant.name, int(run_params["lds_bytes_per_workgroup"]), waves, res=resources.of(variant))
 
 
 STREAM = RayStreamFamily()
