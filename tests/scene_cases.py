@@ -4,6 +4,8 @@ import pytest
 
 from simt_raycast.catalogue import load_scene, scene_dir
 from simt_raycast.accel import build_accel
+from simt_raycast.rays import make_rays
+from simt_raycast.reference import compare_hits, reference_for
 from simt_raycast.variants import EARLIER_CONFIGURATIONS
 
 #: Every catalogued file scene the traversal tests use; conference has 53,627 degenerate
@@ -37,6 +39,40 @@ def kw_for(variant, **params) -> dict:
 
     mine = {f.name for f in get_variant(variant).param_fields()}
     return {k: v for k, v in params.items() if k in mine}
+
+
+#: The ray types the hit tests cover.
+KINDS = ("primary", "ao", "bounce1", "bounce2", "bounce3")
+
+
+def embree_ray_sets(acc, width: int, height: int):
+    """``(kind, rays, Embree's hits)`` for each ray type of ``acc``'s scene that has rays at ``width`` x ``height``
+    (tile order, seed 7, two AO samples)."""
+    ref = reference_for(acc.scene)
+    for kind in KINDS:
+        rays = make_rays(acc.scene, kind, width, height, order="tile8", seed=7, ao_samples=2, reference=ref)
+        if len(rays):
+            yield kind, rays, ref.intersect(rays)
+
+
+class EmbreeTally:
+    """Variant runs' hits checked against Embree's: ties on shared edges (verified in float64 by
+    :func:`compare_hits`) are the only disagreement the watertight test may have, and they are rare."""
+
+    def __init__(self):
+        self.total = self.ties = 0
+
+    def check(self, res, expect, rays, triangles, what: str):
+        """Check one run's hits (``what`` names it in the failure)."""
+        cmp = compare_hits(res.hits, expect, rays, triangles)
+        self.total += cmp.n
+        self.ties += cmp.ties
+        assert cmp.n_unexplained == 0, f"{what}: {cmp.summary()}"
+
+    def finish(self):
+        """Some hits were checked, and ties are at most one in a thousand."""
+        assert self.total > 0
+        assert self.ties <= max(1, self.total // 1000)
 
 
 #: The single-ray variants' configurations before RadeonRays' kernels became their defaults (issue 13);

@@ -31,6 +31,41 @@ def _boxes_containing(tris: np.ndarray, p: np.ndarray) -> set:
     return set(np.flatnonzero(np.all((lo <= p) & (p <= hi), axis=1)).tolist())
 
 
+def _record_words(raw: bytes, words: int) -> tuple[np.ndarray, np.ndarray]:
+    """Packed records of ``words`` 4-byte words as float32 and as int32, a row a record."""
+    return np.frombuffer(raw, dtype="<f4").reshape(-1, words), np.frombuffer(raw, dtype="<i4").reshape(-1, words)
+
+
+def _one_leaf_of_three():
+    """Three nested triangles and their BVH: they share a centroid, so leaf_size 8 makes one leaf of 3."""
+    base = np.array([[-1, -1, -1], [1, -1, -1], [-1, 1, 1]], dtype=np.float32)
+    tris = base[None] * np.array([1, 2, 3], dtype=np.float32)[:, None, None]
+    return tris, build_bvh(tris, leaf_size=8)
+
+
+def _leaf_hits(tl: TriangleLayout, first: int, count: int, p: np.ndarray) -> set:
+    """Input ids of the triangles ``first .. first + count - 1`` whose boxes hold ``p``."""
+    v = tl.verts[first:first + count]
+    return set(tl.ids[first:first + count][np.all((v.min(axis=1) <= p) & (p <= v.max(axis=1)), axis=1)].tolist())
+
+
+def _stack_walk_hits(lay, tl: TriangleLayout, p: np.ndarray) -> set:
+    """Input ids of the triangles whose boxes hold ``p``, found by a stack walk over the child boxes, refs
+    and counts of ``lay``'s records (a Bvh2Layout or a Bvh4Layout) and the leaves' triangle records."""
+    found, stack = set(), [0]
+    while stack:
+        r = stack.pop()
+        for c in range(lay.boxes.shape[1]):
+            lo, hi = lay.boxes[r, c]
+            if not np.all((lo <= p) & (p <= hi)):
+                continue
+            ref, cnt = int(lay.refs[r, c]), int(lay.counts[r, c])
+            if cnt == 0:
+                stack.append(ref)
+            found |= _leaf_hits(tl, ~ref, cnt, p)
+    return found
+
+
 @pytest.fixture(scope="module", params=[1, 4])
 def scene(request):
     tris = _soup(600, seed=request.param)
@@ -44,8 +79,7 @@ def test_bvh2_packing_round_trip(scene):
     raw = lay.to_bytes()
     assert Bvh2Layout.NODE_BYTES == 64
     assert len(raw) == lay.nbytes == 64 * bvh.n_inner == 64 * lay.n_records
-    f = np.frombuffer(raw, dtype="<f4").reshape(-1, 16)
-    i = np.frombuffer(raw, dtype="<i4").reshape(-1, 16)
+    f, i = _record_words(raw, 16)
     np.testing.assert_array_equal(f[:, 0:3], lay.boxes[:, 0, 0])
     np.testing.assert_array_equal(f[:, 3:6], lay.boxes[:, 0, 1])
     np.testing.assert_array_equal(f[:, 6:9], lay.boxes[:, 1, 0])
@@ -77,36 +111,20 @@ def test_bvh2_refs_match_bvh(scene):
     assert np.all(reached == 1)
 
 
-def test_bvh2_stack_traversal_finds_every_box(scene):
-    # Point queries through the two-box records and the triangle records agree
+@pytest.mark.parametrize("layout, seed", [(Bvh2Layout, 5), (Bvh4Layout, 6)], ids=["bvh2", "bvh4"])
+def test_stack_traversal_finds_every_box(scene, layout, seed):
+    # Point queries through the child-box records and the triangle records agree
     # with brute force: the refs, counts and leaf ranges are consistent.
     tris, bvh = scene
-    lay = Bvh2Layout.from_bvh(bvh)
+    lay = layout.from_bvh(bvh)
     tl = TriangleLayout.from_bvh(bvh, tris)
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     for p in rng.random((40, 3)).astype(np.float32) * 10.0:
-        found, stack = set(), [0]
-        while stack:
-            r = stack.pop()
-            for c in range(2):
-                lo, hi = lay.boxes[r, c]
-                if not np.all((lo <= p) & (p <= hi)):
-                    continue
-                ref, cnt = int(lay.refs[r, c]), int(lay.counts[r, c])
-                if cnt == 0:
-                    stack.append(ref)
-                for k in range(~ref, ~ref + cnt):
-                    v = tl.verts[k]
-                    if np.all((v.min(axis=0) <= p) & (p <= v.max(axis=0))):
-                        found.add(int(tl.ids[k]))
-        assert found == _boxes_containing(tris, p)
+        assert _stack_walk_hits(lay, tl, p) == _boxes_containing(tris, p)
 
 
 def test_bvh2_single_leaf():
-    # Nested triangles share a centroid, so leaf_size 8 makes one leaf of 3.
-    base = np.array([[-1, -1, -1], [1, -1, -1], [-1, 1, 1]], dtype=np.float32)
-    tris = base[None] * np.array([1, 2, 3], dtype=np.float32)[:, None, None]
-    bvh = build_bvh(tris, leaf_size=8)
+    _, bvh = _one_leaf_of_three()
     assert bvh.n_nodes == 1 and bvh.count[0] == 3
     lay = Bvh2Layout.from_bvh(bvh)
     assert lay.n_records == 1 and lay.nbytes == 64
@@ -140,8 +158,7 @@ def test_bvh4_packing_round_trip(scene):
     lay = Bvh4Layout.from_bvh(bvh)
     raw = lay.to_bytes()
     assert Bvh4Layout.NODE_BYTES == 128 and len(raw) == lay.nbytes == 128 * lay.n_records
-    f = np.frombuffer(raw, dtype="<f4").reshape(-1, 32)
-    i = np.frombuffer(raw, dtype="<i4").reshape(-1, 32)
+    f, i = _record_words(raw, 32)
     for ax in range(3):
         np.testing.assert_array_equal(f[:, 8 * ax:8 * ax + 4], lay.boxes[:, :, 0, ax])  # lo of axis ax
         np.testing.assert_array_equal(f[:, 8 * ax + 4:8 * ax + 8], lay.boxes[:, :, 1, ax])  # hi
@@ -183,33 +200,8 @@ def test_bvh4_collapse_takes_the_grandchildren(scene):
     np.testing.assert_array_equal(leaves_seen, (~inner).astype(int))
 
 
-def test_bvh4_traversal_finds_every_box(scene):
-    tris, bvh = scene
-    lay = Bvh4Layout.from_bvh(bvh)
-    tl = TriangleLayout.from_bvh(bvh, tris)
-    rng = np.random.default_rng(6)
-    for p in rng.random((40, 3)).astype(np.float32) * 10.0:
-        found, stack = set(), [0]
-        while stack:
-            r = stack.pop()
-            for c in range(4):
-                lo, hi = lay.boxes[r, c]
-                if not np.all((lo <= p) & (p <= hi)):
-                    continue
-                ref, cnt = int(lay.refs[r, c]), int(lay.counts[r, c])
-                if cnt == 0:
-                    stack.append(ref)
-                for k in range(~ref, ~ref + cnt):
-                    v = tl.verts[k]
-                    if np.all((v.min(axis=0) <= p) & (p <= v.max(axis=0))):
-                        found.add(int(tl.ids[k]))
-        assert found == _boxes_containing(tris, p)
-
-
 def test_bvh4_single_leaf():
-    base = np.array([[-1, -1, -1], [1, -1, -1], [-1, 1, 1]], dtype=np.float32)
-    tris = base[None] * np.array([1, 2, 3], dtype=np.float32)[:, None, None]
-    bvh = build_bvh(tris, leaf_size=8)
+    _, bvh = _one_leaf_of_three()
     lay = Bvh4Layout.from_bvh(bvh)
     assert lay.n_records == 1 and lay.refs[0].tolist() == [~0, -1, -1, -1]
     assert lay.counts[0].tolist() == [3, 0, 0, 0] and np.all(lay.boxes[0, 1:] == np.inf)
@@ -229,8 +221,7 @@ def test_skip_layout_round_trip_and_encoding(scene):
     raw = lay.to_bytes()
     assert SkipLayout.NODE_BYTES == 32
     assert len(raw) == lay.nbytes == 32 * bvh.n_nodes
-    f = np.frombuffer(raw, dtype="<f4").reshape(-1, 8)
-    i = np.frombuffer(raw, dtype="<i4").reshape(-1, 8)
+    f, i = _record_words(raw, 8)
     np.testing.assert_array_equal(f[:, 0:3], bvh.lo)
     np.testing.assert_array_equal(f[:, 3:6], bvh.hi)
     np.testing.assert_array_equal(i[:, 6], bvh.skip)
@@ -257,10 +248,7 @@ def test_skip_stackless_traversal_finds_every_box(scene):
             if word < 0:
                 i += 1
                 continue
-            for k in range(word >> 4, (word >> 4) + (word & 15)):
-                v = tl.verts[k]
-                if np.all((v.min(axis=0) <= p) & (p <= v.max(axis=0))):
-                    found.add(int(tl.ids[k]))
+            found |= _leaf_hits(tl, word >> 4, word & 15, p)
             i = int(lay.skip[i])
         assert found == _boxes_containing(tris, p)
 
@@ -287,8 +275,7 @@ def test_triangle_layout_round_trip(scene):
     assert len(raw) == tl.nbytes == 48 * len(tris)
     np.testing.assert_array_equal(tl.verts, tris[bvh.prim_order])
     np.testing.assert_array_equal(tl.ids, bvh.prim_order)
-    f = np.frombuffer(raw, dtype="<f4").reshape(-1, 12)
-    i = np.frombuffer(raw, dtype="<i4").reshape(-1, 12)
+    f, i = _record_words(raw, 12)
     np.testing.assert_array_equal(f[:, 0:3], tl.verts[:, 0])
     np.testing.assert_array_equal(f[:, 4:7], tl.verts[:, 1])
     np.testing.assert_array_equal(f[:, 8:11], tl.verts[:, 2])
@@ -326,8 +313,7 @@ def test_inline_packing_round_trip(single):
     raw = lay.to_bytes()
     assert Bvh2InlineLayout.NODE_BYTES == 64
     assert len(raw) == lay.nbytes == 64 * bvh.n_nodes == 64 * lay.n_records
-    f = np.frombuffer(raw, dtype="<f4").reshape(-1, 16)
-    i = np.frombuffer(raw, dtype="<i4").reshape(-1, 16)
+    f, i = _record_words(raw, 16)
     # RadeonRays' bvh_node: four float4 whose .w words hold child 0, mesh id, child 1, primitive id
     np.testing.assert_array_equal(f[:, 0:3], lay.boxes[:, 0, 0])
     np.testing.assert_array_equal(f[:, 4:7], lay.boxes[:, 0, 1])

@@ -9,13 +9,13 @@ import dataclasses
 
 import numpy as np
 import pytest
+from event_cases import events_of
 
 from cachemodel.calibrate import fit_latency_scale
 from cachemodel.hardware import FURY_X, CacheConfig
 from cachemodel.program import If, Kind, Loop, Op, Program, Seq, Space, instrs
 from cachemodel.simulate import simulate as _simulate
 from cachemodel.timing import Calibration, estimate
-from cachemodel.trace import Events
 
 WAVE = 64
 
@@ -40,25 +40,12 @@ def program(space=Space.GLOBAL, kind=Kind.LOAD, vgprs=64):
                    Seq(Loop(Seq(Op(0), Op(1)))), vgprs_per_lane=vgprs)
 
 
-def events_from(per_lane):
-    """Events from a list (one entry per lane) of lists of (pc, addr)."""
-    lane, pc, addr = [], [], []
-    for l, evs in enumerate(per_lane):
-        for p, a in evs:
-            lane.append(l)
-            pc.append(p)
-            addr.append(a)
-    n = len(lane)
-    return Events(lane=np.array(lane, np.uint32), pc=np.array(pc, np.uint16), addr=np.array(addr, np.uint64),
-                  depth=np.zeros(n, np.uint8), n_lanes=len(per_lane))
-
-
 def uniform_waves(addr_lists):
     """Waves whose 64 lanes all load the same address sequence (one list per wave)."""
     lanes = []
     for seq in addr_lists:
         lanes += [[e for a in seq for e in ((0, a), (1, 0))]] * WAVE
-    return events_from(lanes)
+    return events_of(lanes)
 
 
 def test_round_robin_interleaving_of_resident_waves_drives_the_l1():
@@ -93,7 +80,7 @@ def test_waves_are_dispatched_round_robin_over_cus():
 def test_divergent_lanes_make_one_request_per_line_and_the_slowest_lane_sets_latency():
     # One wave, one load: lane i reads 64 * (i % 4): 4 distinct lines, all cold.
     lanes = [[(0, 0x10000 + 64 * (i % 4)), (1, 0)] for i in range(WAVE)]
-    res = simulate(program(), events_from(lanes), tiny_gpu(l1_sets=4), calibration=Calibration())
+    res = simulate(program(), events_of(lanes), tiny_gpu(l1_sets=4), calibration=Calibration())
     assert res.memory.requests == 4 and res.lines_per_request == 4.0
     # issue: (1 + 0) x 4 cycles for the load, (1 + 3) x 4 for the ALU marker = 20 cycles.
     # latency: the load misses L1 and L2: DRAM latency (FURY_X's) + 20 cycles of issue.
@@ -105,7 +92,7 @@ def test_stores_write_through_the_l1_without_allocating():
     x = 0x10000
     st = Program("s", instrs((0, "ST", Kind.STORE, Space.GLOBAL, 4), (1, "LD", Kind.LOAD, Space.GLOBAL, 4)),
                  Seq(Op(0), Op(1)))
-    ev = events_from([[(0, x), (1, x)]] * WAVE)
+    ev = events_of([[(0, x), (1, x)]] * WAVE)
     res = simulate(st, ev, tiny_gpu(), calibration=Calibration())
     l1, l2 = res.memory.l1, res.memory.l2
     # the store misses and does not allocate, so the load misses too
@@ -131,7 +118,7 @@ def test_scalar_loads_use_the_scalar_cache_and_lds_never_reaches_a_cache():
 
 def test_divergent_branch_halves_simd_efficiency():
     p = Program("b", instrs((0, "A", Kind.MARKER), (1, "B", Kind.MARKER)), If(Op(0), Op(1)))
-    ev = events_from([[(0, 0)]] * 32 + [[(1, 0)]] * 32)
+    ev = events_of([[(0, 0)]] * 32 + [[(1, 0)]] * 32)
     res = simulate(p, ev, tiny_gpu(), calibration=Calibration())
     assert res.wave_instructions == 2
     assert res.simd_efficiency == pytest.approx(0.5)
@@ -143,7 +130,7 @@ def random_trace(n_lanes, seed=3):
     for _ in range(n_lanes):
         trips = int(rng.integers(1, 6))
         lanes.append([e for _ in range(trips) for e in ((0, int(rng.integers(0, 1 << 16)) * 4), (1, 0))])
-    return events_from(lanes)
+    return events_of(lanes)
 
 
 def test_chunked_simulation_equals_a_whole_run():
@@ -199,9 +186,9 @@ def test_a_kernel_that_fits_no_cu_is_rejected():
 def test_an_undeclared_pc_is_reported_with_its_lane():
     from cachemodel.replay import ReplayError
 
-    ev = events_from([[(0, 0x10000), (5, 0)]] + [[(0, 0x10000), (1, 0)]] * 63)
+    ev = events_of([[(0, 0x10000), (5, 0)]] + [[(0, 0x10000), (1, 0)]] * 63)
     with pytest.raises(ReplayError, match="undeclared pc 5"):
         simulate(program(), ev, tiny_gpu())
-    ev = events_from([[(0, 0x10000), (200, 0)]] * 64)
+    ev = events_of([[(0, 0x10000), (200, 0)]] * 64)
     with pytest.raises(ValueError, match="pc 200, which program p does not declare"):
         simulate(program(), ev, tiny_gpu())

@@ -6,12 +6,12 @@ trace and the replay rules of cachemodel.replay.
 
 import numpy as np
 import pytest
+from event_cases import events_of
 
 from cachemodel.coalescer import coalesce, coalesce_reference
 from cachemodel.lds import lds_conflicts
 from cachemodel.program import Instr, Kind, Op, Prefix, Program, Seq, Space, Sync, WaveLoop
 from cachemodel.replay import ReplayError, replay
-from cachemodel.trace import Events
 
 HEAD, SYNC, WORK, TAIL, BAR = range(5)
 
@@ -23,17 +23,6 @@ def _program(**kw):
               Instr(TAIL, "TAIL", Kind.LOAD, Space.LDS, 4, uniform=True),
               Instr(BAR, "BAR", Kind.BARRIER, uniform=True))
     return Program("coop", instrs, WaveLoop(Seq(Op(HEAD), Sync(SYNC, Op(WORK)), Op(TAIL), Op(BAR))), **kw)
-
-
-def _events(per_lane, n_lanes):
-    lane, pc, addr = [], [], []
-    for ln, evs in enumerate(per_lane):
-        for p, a in evs:
-            lane.append(ln)
-            pc.append(p)
-            addr.append(a)
-    return Events(lane=np.array(lane, np.uint32), pc=np.array(pc, np.uint16), addr=np.array(addr, np.uint64),
-                  depth=np.zeros(len(lane), np.uint8), n_lanes=n_lanes)
 
 
 def _iteration(lead_work_addr=None, stamp=0):
@@ -51,7 +40,7 @@ def test_wave_loop_aligns_each_lanes_work_with_its_iteration():
              [(SYNC, 1), (WORK, 104)],
              [(SYNC, 0), (WORK, 108), (SYNC, 2), (WORK, 208)],
              [(SYNC, 2), (WORK, 212)]]
-    ev = _events(lanes, 4)
+    ev = events_of(lanes, 4)
     rep = replay(_program(), ev, wave_size=4)
     full = 0b1111
     expected = [(HEAD, full), (SYNC, 0b0101), (WORK, 0b0101), (TAIL, full), (BAR, full),
@@ -84,7 +73,7 @@ def test_the_stamp_not_the_order_places_a_lanes_work():
              [(SYNC, 0), (WORK, 104)],
              [(SYNC, 0), (WORK, 108), (SYNC, 2), (WORK, 208)],
              [(SYNC, 2), (WORK, 212)]]
-    rep = replay(_program(), _events(lanes, 4), wave_size=4)
+    rep = replay(_program(), events_of(lanes, 4), wave_size=4)
     syncs = rep.winstr_mask[rep.winstr_pc == SYNC].tolist()
     assert syncs == [0b0111, 0b1101]
     assert rep.winstr_pc.tolist().count(HEAD) == 3
@@ -93,20 +82,20 @@ def test_the_stamp_not_the_order_places_a_lanes_work():
 def test_a_stamp_no_iteration_reaches_is_reported():
     lanes = [_iteration(None, 0) + _iteration(None, 1), [(SYNC, 5), (WORK, 104)]]
     with pytest.raises(ReplayError, match="lane 1"):
-        replay(_program(), _events(lanes, 2), wave_size=2)
+        replay(_program(), events_of(lanes, 2), wave_size=2)
 
 
 def test_uniform_instruction_needs_the_leaders_event():
     lanes = [[(SYNC, 0), (WORK, 100)], [(HEAD, 0)]]  # the head on lane 1 instead of the leader
     with pytest.raises(ReplayError):
-        replay(_program(), _events(lanes, 2), wave_size=2)
+        replay(_program(), events_of(lanes, 2), wave_size=2)
 
 
 def test_two_waves_each_issue_their_barrier_every_iteration():
     # 8 lanes, waves of 4: each wave's first lane (0 and 4) leads; 2 iterations
     lead = _iteration(None, 0) + _iteration(None, 1)
     lanes = [lead, [(SYNC, 1), (WORK, 4)], [], [], lead, [], [(SYNC, 0), (WORK, 8)], []]
-    rep = replay(_program(waves_per_workgroup=2), _events(lanes, 8), wave_size=4)
+    rep = replay(_program(waves_per_workgroup=2), events_of(lanes, 8), wave_size=4)
     for w, own in ((0, 0b0011), (1, 0b0101)):  # lanes with events at entry: 0,1 and 4,6
         sel = rep.winstr_wave == w
         bars = rep.winstr_mask[sel][rep.winstr_pc[sel] == BAR]
@@ -117,7 +106,7 @@ def test_uniform_scalar_and_lds_costs():
     # a full 64-lane wave whose leader records one scalar load and one LDS read
     lanes = [_iteration(None, 0)] + [[] for _ in range(63)]
     lanes[5] = [(SYNC, 0), (WORK, 1000)]
-    ev = _events(lanes, 64)
+    ev = events_of(lanes, 64)
     prog = _program()
     rep = replay(prog, ev)
     # lanes without events start inactive: EXEC = lanes 0 and 5
@@ -140,7 +129,7 @@ def _lds_program(kind):
 def test_lds_atomics_to_one_word_serialise(kind, cycles):
     # 64 lanes all access LDS word 0: a load is a broadcast (1 cycle per half-wave), an atomic
     # a read-modify-write per lane (32 cycles per half-wave, 31 of them beyond the ideal 1)
-    ev = _events([[(0, 0)] for _ in range(64)], 64)
+    ev = events_of([[(0, 0)] for _ in range(64)], 64)
     prog = _lds_program(kind)
     res = lds_conflicts(prog, ev, replay(prog, ev))
     assert res.total_cycles == cycles
@@ -148,7 +137,7 @@ def test_lds_atomics_to_one_word_serialise(kind, cycles):
 
 
 def test_lds_atomics_to_distinct_banks_do_not_conflict():
-    ev = _events([[(0, 4 * i)] for i in range(64)], 64)
+    ev = events_of([[(0, 4 * i)] for i in range(64)], 64)
     prog = _lds_program(Kind.ATOMIC)
     res = lds_conflicts(prog, ev, replay(prog, ev))
     assert res.total_cycles == 2 and res.total_conflict_cycles == 0
@@ -180,9 +169,9 @@ def test_prefix_runs_the_first_n_lanes_without_their_own_marker():
              [(WORK, 8)], [(WORK, 12)],
              [(WORK, 16)]]  # lane 3 is past both counts: its event is left over
     with pytest.raises(ReplayError, match="lane 3"):
-        replay(prog, _events(lanes, 4), wave_size=4)
+        replay(prog, events_of(lanes, 4), wave_size=4)
     lanes[3] = []
-    rep = replay(prog, _events(lanes, 4), wave_size=4)
+    rep = replay(prog, events_of(lanes, 4), wave_size=4)
     # lanes with events at entry: 0, 1, 2 (EXEC 0b0111)
     assert [(int(p), int(m)) for p, m in zip(rep.winstr_pc, rep.winstr_mask)] == [
         (HEAD, 0b0111), (guard, 0b0111), (WORK, 0b0111), (HEAD, 0b0111), (guard, 0b0111), (WORK, 0b0001)]

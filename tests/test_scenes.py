@@ -122,10 +122,18 @@ def test_missing_file(tmp_path):
         load_mesh(tmp_path / "absent.ply")
 
 
-def test_garbage_ply(tmp_path):
-    p = tmp_path / "garbage.ply"
-    p.write_text("this is not a ply header\nend\n")
-    with pytest.raises(SceneError, match="garbage.ply: not a PLY mesh: it does not start with the 'ply' line"):
+@pytest.mark.parametrize("name, text, message", [
+    ("garbage.ply", "this is not a ply header\nend\n",
+     "garbage.ply: not a PLY mesh: it does not start with the 'ply' line"),
+    ("mesh.xyz", "0 0 0\n", "unsupported mesh file extension '.xyz'"),
+    ("points.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "contains no triangles"),
+    ("nan.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv nan 0 0\nf 1 2 3\nf 1 2 4\n",
+     "1 triangles have non-finite vertices .first is triangle 1"),
+], ids=["garbage-ply", "unknown-extension", "no-triangles", "nan-vertices"])
+def test_refused_mesh_file(tmp_path, name, text, message):
+    p = tmp_path / name
+    p.write_text(text)
+    with pytest.raises(SceneError, match=message):
         load_mesh(p)
 
 
@@ -136,27 +144,6 @@ def test_truncated_binary_ply(tmp_path):
     assert load_mesh(p).n_triangles == 320
     p.write_bytes(data[: len(data) - 200])
     with pytest.raises(SceneError, match="box.ply: not a PLY mesh, or a damaged one"):
-        load_mesh(p)
-
-
-def test_unknown_extension(tmp_path):
-    p = tmp_path / "mesh.xyz"
-    p.write_text("0 0 0\n")
-    with pytest.raises(SceneError, match="unsupported mesh file extension '.xyz'"):
-        load_mesh(p)
-
-
-def test_mesh_without_triangles(tmp_path):
-    p = tmp_path / "points.obj"
-    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    with pytest.raises(SceneError, match="contains no triangles"):
-        load_mesh(p)
-
-
-def test_nan_vertices(tmp_path):
-    p = tmp_path / "nan.obj"
-    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv nan 0 0\nf 1 2 3\nf 1 2 4\n")
-    with pytest.raises(SceneError, match="1 triangles have non-finite vertices .first is triangle 1"):
         load_mesh(p)
 
 

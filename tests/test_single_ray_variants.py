@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from scene_cases import EARLIER, accel_of, configurations, kw_for, scene_params
+from scene_cases import EARLIER, EmbreeTally, accel_of, configurations, embree_ray_sets, kw_for, scene_params
 
 from cachemodel.replay import replay
 from cachemodel.simulate import simulate
@@ -15,43 +15,28 @@ from simt_raycast.catalogue import load_scene, scene_dir
 from simt_raycast.cli import main
 from simt_raycast.layout import default_treelet_nodes, treelet_record_ends
 from simt_raycast.rays import make_rays
-from simt_raycast.reference import EmbreeReference, compare_hits, reference_for
+from simt_raycast.reference import EmbreeReference, compare_hits
 from simt_raycast.tracefile import load_trace
 from simt_raycast.variants import VARIANTS, run, variant_stats
 
-KINDS = ("primary", "ao", "bounce1", "bounce2", "bounce3")
 FILE_SCENES = ("teapot", "bunny", "sponza", "conference")
 NEW = ("stackless", "implicit", "implicit-stack-lds")
 SINGLE_RAY = ("stack-lds", "stack-global", "stack-scratch") + NEW
 
 
-
-
-
 @pytest.mark.parametrize("scene", scene_params(FILE_SCENES))
 def test_every_hit_agrees_with_embree(scene):
     acc = accel_of(scene)
-    sc = acc.scene
-    ref = reference_for(sc)
     # the measurements' treelets, and small ones so that rays cross many treelet boundaries
     small = max(acc.bvh.n_nodes // 37, 1)
-    total = explained = 0
-    for kind in KINDS:
-        rays = make_rays(sc, kind, 40, 30, order="tile8", seed=7, ao_samples=2, reference=ref)
-        if len(rays) == 0:
-            continue
-        expect = ref.intersect(rays)
+    tally = EmbreeTally()
+    for kind, rays, expect in embree_ray_sets(acc, 40, 30):
         for variant, tn in (("stackless", None), ("implicit", None), ("implicit", small),
                             ("implicit-stack-lds", None), ("implicit-stack-lds", small)):
             for name, params in configurations(variant):
                 res = run(variant, acc, rays, traced=False, **params, **kw_for(variant, treelet_nodes=tn))
-                cmp = compare_hits(res.hits, expect, rays, sc.triangles)
-                total += cmp.n
-                explained += cmp.ties
-                # ties on shared edges (verified in float64 by compare_hits) are the only allowed difference
-                assert cmp.n_unexplained == 0, f"{variant} {name} {tn} {kind}: {cmp.summary()}"
-    assert total > 0
-    assert explained <= max(1, total // 1000)
+                tally.check(res, expect, rays, acc.scene.triangles, f"{variant} {name} {tn} {kind}")
+    tally.finish()
 
 
 def test_implicit_visits_exactly_the_stackless_nodes():
@@ -65,6 +50,27 @@ def test_implicit_visits_exactly_the_stackless_nodes():
         np.testing.assert_array_equal(pa.addr[pa.pc == pc], pb.addr[pb.pc == pc])
     np.testing.assert_array_equal(a.hits.tri, b.hits.tri)
     np.testing.assert_array_equal(a.nodes, b.nodes)
+
+
+def _resume_scan(follows: list, top: int) -> tuple[int, list]:
+    """Check what one scan of the deferred list did, from the top: ``follows[j]`` is what became of the j-th
+    entry, None (it became the node or stayed where it was) or the ``(pc, slot)`` of its RESUME_PUSH or
+    DEFER_KEEP. The entries before the first taken one stay, the first taken one becomes the node, and
+    after it the entries of later treelets move down, packed from slot ``top``.
+
+    Returns:
+        The deferred entries kept, and the slots of the pushes in order.
+    """
+    quiet = follows.count(None)
+    assert quiet >= 1 and all(f is None for f in follows[:quiet]), "the first taken entry ends it"
+    kept, pushed = quiet - 1, []
+    for f_pc, f_slot in follows[quiet:]:
+        if f_pc == st.DEFER_KEEP:
+            assert f_slot == top - kept
+            kept += 1
+        else:
+            pushed.append(f_slot)
+    return kept, pushed
 
 
 def _regions(res):
@@ -188,17 +194,10 @@ def test_implicit_stack_lds_trace_invariants(entry_bytes):
                         i += 1
                     else:
                         follows.append(None)
-                quiet = follows.count(None)
-                assert quiet >= 1 and all(f is None for f in follows[:quiet]), "the first taken entry ends it"
-                kept = quiet - 1
-                for f_pc, f_slot in follows[quiet:]:
-                    if f_pc == st.DEFER_KEEP:
-                        assert f_slot == top - kept
-                        kept += 1
-                    else:
-                        assert f_slot == sp
-                        sp += 1
-                n_def = kept
+                n_def, pushed = _resume_scan(follows, top)
+                for slot in pushed:
+                    assert slot == sp
+                    sp += 1
                 continue
             elif pc == st.FETCH_NODE:
                 r = (int(addrs[i]) - amap.base("nodes")) // st.NODE_BYTES
@@ -283,15 +282,8 @@ def test_implicit_stack_lds_with_a_spilling_stack():
                         i += 1
                     else:
                         follows.append(None)
-                quiet = follows.count(None)
-                assert quiet >= 1 and all(f is None for f in follows[:quiet]), "the first taken entry ends it"
-                kept = quiet - 1
-                for f in follows[quiet:]:
-                    seen.add(f[0])
-                    if f[0] == st.DEFER_KEEP:
-                        assert f[1] == G - 1 - kept
-                        kept += 1
-                n_def = kept
+                n_def, _ = _resume_scan(follows, G - 1)
+                seen.update(f[0] for f in follows if f is not None)
                 continue
             elif pc in (st.SPILL_STORE, st.RESUME_SPILL_STORE):
                 assert gslot[i] // E == nb and 1 <= gslot[i] % E < E

@@ -106,37 +106,14 @@ def test_foreign_files(tmp_path):
         read_trace(tmp_path / "missing.npz")
 
 
-def test_future_version(tmp_path):
-    path = write_trace(tmp_path / "a.npz", make_trace())
-    with np.load(path) as z:
-        members = {k: z[k] for k in z.files}
-    meta = json.loads(bytes(members["meta"]).decode())
-    meta["schema_version"] = 99
-    members["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    np.savez(tmp_path / "future.npz", **members)
-    with pytest.raises(TraceFormatError, match="schema version 99, newer"):
-        read_trace(tmp_path / "future.npz")
-
-
-def test_member_shape_mismatch_is_reported(tmp_path):
-    path = write_trace(tmp_path / "a.npz", make_trace())
-    with np.load(path) as z:
-        members = {k: z[k] for k in z.files}
-    members["chunk000000_addr"] = members["chunk000000_addr"][:-5]
-    np.savez(tmp_path / "short.npz", **members)
-    with pytest.raises(TraceFormatError, match="chunk000000_addr"):
-        read_trace(tmp_path / "short.npz")
-
-
-# --- chunked files (schema 2), version 1 files, validation at the door --------------------
-
-
 def _members(path):
+    """Every member of a trace file, by name."""
     with np.load(path) as z:
         return {k: z[k] for k in z.files}
 
 
 def _rewrite(path, out, members=None, **meta_changes):
+    """Write ``members`` (default: those of ``path``) to ``out`` with ``meta_changes`` in the metadata."""
     members = members or _members(path)
     meta = json.loads(bytes(members["meta"]).decode())
     for k, v in meta_changes.items():
@@ -144,6 +121,23 @@ def _rewrite(path, out, members=None, **meta_changes):
     members["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     np.savez(out, **members)
     return out
+
+
+def test_future_version(tmp_path):
+    path = write_trace(tmp_path / "a.npz", make_trace())
+    with pytest.raises(TraceFormatError, match="schema version 99, newer"):
+        read_trace(_rewrite(path, tmp_path / "future.npz", schema_version=99))
+
+
+def test_member_shape_mismatch_is_reported(tmp_path):
+    path = write_trace(tmp_path / "a.npz", make_trace())
+    members = _members(path)
+    members["chunk000000_addr"] = members["chunk000000_addr"][:-5]
+    with pytest.raises(TraceFormatError, match="chunk000000_addr"):
+        read_trace(_rewrite(path, tmp_path / "short.npz", members))
+
+
+# --- chunked files (schema 2), version 1 files, validation at the door --------------------
 
 
 def test_chunked_round_trip_and_rechunked_reading(tmp_path):

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from scene_cases import EARLIER, accel_of, configurations, kw_for, scene_params
+from scene_cases import EARLIER, EmbreeTally, accel_of, configurations, embree_ray_sets, kw_for, scene_params
 
 from cachemodel.replay import replay
 from kernels import stack_traversal as st
@@ -12,33 +12,17 @@ from simt_raycast.reference import compare_hits, reference_for
 from simt_raycast.accel import build_accel
 from simt_raycast.variants import VARIANTS, StackOverflowError, get_variant, run
 
-KINDS = ("primary", "ao", "bounce1", "bounce2", "bounce3")
-
-
-
-
 
 @pytest.mark.parametrize("scene", scene_params())
 def test_every_hit_agrees_with_embree(scene):
     acc = accel_of(scene)
-    sc = acc.scene
-    ref = reference_for(sc)
-    total = explained = 0
-    for kind in KINDS:
-        rays = make_rays(sc, kind, 64, 48, order="tile8", seed=7, ao_samples=2, reference=ref)
-        if len(rays) == 0:
-            continue
-        expect = ref.intersect(rays)
+    tally = EmbreeTally()
+    for kind, rays, expect in embree_ray_sets(acc, 64, 48):
         by_layout = {}
         for variant in ("stack-lds", "stack-global", "stack-scratch"):
             for name, params in configurations(variant):
                 res = run(variant, acc, rays, traced=False, **params)
-                cmp = compare_hits(res.hits, expect, rays, sc.triangles)
-                total += cmp.n
-                explained += cmp.ties
-                # Ties (a ray through an edge shared by two triangles, both hit at the same distance, verified
-                # in float64 by compare_hits) are the only disagreement the watertight test may have with Embree.
-                assert cmp.n_unexplained == 0, f"{variant} {name} {kind}: {cmp.summary()}"
+                tally.check(res, expect, rays, acc.scene.triangles, f"{variant} {name} {kind}")
                 # within one node layout the visiting order is the same whatever the placement and whether the
                 # stack spills: the hits and the nodes fetched are identical
                 layout = res.params["node_layout"]
@@ -50,8 +34,7 @@ def test_every_hit_agrees_with_embree(scene):
                 else:
                     by_layout[layout] = res
         assert set(by_layout) == {"bvh2-64", "bvh2-inline-64"}
-    assert total > 0
-    assert explained <= max(1, total // 1000)
+    tally.finish()
 
 
 def _every_configuration():
