@@ -72,7 +72,7 @@ from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, 
 
 from . import resources
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
-from .lane_record import LaneRec, begin, flush, record
+from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
 from .ray_streaming import (COUNTER_BYTES, LIST_ENTRY_BYTES, MAX_GROUP, STACK_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW,
                             StreamOut, StreamParams, list_addr, list_pc, store_hits)
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES, Bvh2Arrays, Rays
@@ -254,9 +254,8 @@ def _make_kernel(traced: bool):
                 visit += 1
                 cbase = p.count_off + par * COUNTER_BYTES
                 if wp.static(traced):
-                    for w in range(nw):
-                        record(rb, w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        record(rb, w * 64, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                    record_waves(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    record_waves(rb, nw, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
                 wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
                 wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
                 nd = bvh.nodes[node]
@@ -266,8 +265,7 @@ def _make_kernel(traced: bool):
                 fits = wp.max(wp.max(top0, top1), top2) + cnt <= cb_cap
                 m = wp.where(fits, cnt, 0)
                 if wp.static(traced):
-                    for w in range(nw):  # lanes 0 .. m-1 have an entry
-                        record(rb, w * 64, PREFIX_A, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                    record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
                 # every lane's entry and ray are read before any lane tests (one wave instruction each)
                 for j in range(m):
                     e = b * cb_cap + first + j
@@ -342,10 +340,8 @@ def _make_kernel(traced: bool):
                         if wp.static(traced):
                             record(rb, j, ATOM_B2, wp.uint64(cbase + 8), depth)
                 if wp.static(traced):
-                    for w in range(nw):
-                        if p.barriers != 0:
-                            record(rb, w * 64, BAR_A, wp.uint64(0), depth)
-                        record(rb, w * 64, COUNT_READ, wp.uint64(cbase), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_A, depth)
+                    record_waves(rb, nw, COUNT_READ, wp.uint64(cbase), depth)
                 # the new ranges, at each bucket's top (written over the range just read, if it is its bucket)
                 for j in range(m):
                     rid = s.l_rid[LB + j]
@@ -395,9 +391,7 @@ def _make_kernel(traced: bool):
                     top2 += n2
                     max_used = wp.max(max_used, top0 + top1 + top2)
                 if wp.static(traced):
-                    if p.barriers != 0:
-                        for w in range(nw):
-                            record(rb, w * 64, BAR_B, wp.uint64(0), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_B, depth)
                 if status != STATUS_OK:
                     break
             out.wg_arena[tid] = max_used
@@ -405,8 +399,6 @@ def _make_kernel(traced: bool):
                        max_sp)
             if wp.static(traced):
                 cursor = flush(rb, nl, lane0, cursor)
-        if wp.static(traced):
-            rb.total[0] = cursor
 
     return drst_traverse
 

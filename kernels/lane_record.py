@@ -83,10 +83,34 @@ def record(rb: LaneRec, j: int, pc: int, addr: wp.uint64, depth: int):
 
 
 @wp.func
+def record_waves(rb: LaneRec, n_waves: int, pc: int, addr: wp.uint64, depth: int):
+    """Record a wave-uniform instruction once for each of ``n_waves`` waves, by the wave's first lane."""
+    for w in range(n_waves):
+        record(rb, w * 64, pc, addr, depth)
+
+
+@wp.func
+def record_guard(rb: LaneRec, n_waves: int, pc: int, n_lanes: int, depth: int):
+    """Record the wave-uniform guard ``if (lane < n_lanes)`` of each wave: its marker carries the
+    wave's count of lanes with work (lanes 0 .. n_lanes - 1 of the workgroup have it)."""
+    for w in range(n_waves):
+        record(rb, w * 64, pc, wp.uint64(wp.clamp(n_lanes - w * 64, 0, 64)), depth)
+
+
+@wp.func
+def record_barrier(rb: LaneRec, barriers: int, n_waves: int, pc: int, depth: int):
+    """Record a barrier in every wave, when the workgroup has barriers (``barriers`` non-zero: several
+    waves; a one-wave workgroup's barrier compiles to nothing, kernels.ray_streaming.BARRIER_NOTE)."""
+    if barriers != 0:
+        record_waves(rb, n_waves, pc, wp.uint64(0), depth)
+
+
+@wp.func
 def flush(rb: LaneRec, n_lanes: int, lane0: int, cursor: wp.int64):
     """Copy lane slots ``1 .. n_lanes - 1`` to the destination after slot 0's events (already
     in place) as lanes ``lane0 + j``; empty the buckets. Returns the cursor after the
-    workgroup's events (counted even when nothing fits)."""
+    workgroup's events (counted even when nothing fits), which is also the launch's event
+    count so far (``total``)."""
     fits = bool(True)
     n = wp.int64(0)
     for j in range(n_lanes):
@@ -113,6 +137,7 @@ def flush(rb: LaneRec, n_lanes: int, lane0: int, cursor: wp.int64):
                 o += 1
                 w += 1
         rb.pos[j] = b
+    rb.total[0] = cursor + n
     return cursor + n
 
 

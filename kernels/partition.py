@@ -65,7 +65,7 @@ import warp as wp
 
 from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, WaveLoop
 
-from .lane_record import LaneRec, begin, flush, record
+from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
 from .intersect import RayPre, intersect_leaves, precompute, ray_box
 from . import resources
 from .ray_streaming import LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, record_leaf_triangles, store_hits
@@ -317,9 +317,8 @@ def _make_kernel(traced: bool):
                 par = items % 2
                 items += 1
                 if wp.static(traced):
-                    for w in range(nw):
-                        record(rb, w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        record(rb, w * 64, FETCH_NODE, p.node_base + wp.uint64(rec) * wp.uint64(NODE_BYTES), depth)
+                    record_waves(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    record_waves(rb, nw, FETCH_NODE, p.node_base + wp.uint64(rec) * wp.uint64(NODE_BYTES), depth)
                     if p.inplace == 0:
                         # zero the next item's counter: this item's own was zeroed by the last one
                         record(rb, 0, CNT_RESET, wp.uint64(p.count_off + (1 - par) * 4), depth)
@@ -339,12 +338,10 @@ def _make_kernel(traced: bool):
                     for stv in range(nst):
                         if wp.static(traced):
                             if p.strided != 0:
-                                for w in range(nw):
-                                    record(rb, w * 64, LSTRIDE, wp.uint64(0), depth)
+                                record_waves(rb, nw, LSTRIDE, wp.uint64(0), depth)
                         m = wp.min(p.group, size - stv * p.group)
                         if wp.static(traced):
-                            for w in range(nw):  # lanes 0 .. m-1 have an entry
-                                record(rb, w * 64, LPREFIX, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                            record_guard(rb, nw, LPREFIX, m, depth)  # lanes 0 .. m-1 have an entry
                         for j in range(m):
                             e = LB + stv * p.group + j
                             rid = s.arena[A + e]
@@ -381,8 +378,7 @@ def _make_kernel(traced: bool):
                     if wp.static(traced):
                         if p.strided == 0:
                             # the leaf pass's guard, issued with no lane: the uniform branch past it
-                            for w in range(nw):
-                                record(rb, w * 64, LPREFIX, wp.uint64(0), depth)
+                            record_waves(rb, nw, LPREFIX, wp.uint64(0), depth)
                     nk = int(0)
                     hi = size
                     pos = int(0)
@@ -391,9 +387,8 @@ def _make_kernel(traced: bool):
                         m = wp.min(p.group, wp.where(p.inplace != 0, hi - nk, size - pos))
                         a = int(0)
                         if wp.static(traced):
-                            for w in range(nw):
-                                record(rb, w * 64, BLOCK, wp.uint64(0), depth)
-                                record(rb, w * 64, BPREFIX, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                            record_waves(rb, nw, BLOCK, wp.uint64(0), depth)
+                            record_guard(rb, nw, BPREFIX, m, depth)
                         for j in range(m):
                             e = start + j
                             rid = s.arena[A + e]
@@ -419,10 +414,8 @@ def _make_kernel(traced: bool):
                                 record(rb, jw, CNT_ATOMIC, wp.uint64(cnt_addr), depth)
                                 jw += 64
                             if p.inplace != 0:
-                                for w in range(nw):
-                                    if p.barriers != 0:
-                                        record(rb, w * 64, BAR_1, wp.uint64(0), depth)
-                                    record(rb, w * 64, CNT_READ, wp.uint64(p.count_off), depth)
+                                record_barrier(rb, p.barriers, nw, BAR_1, depth)
+                                record_waves(rb, nw, CNT_READ, wp.uint64(p.count_off), depth)
                         if p.inplace != 0:
                             u = hi - nk - m
                             sv = wp.min(rj, u)
@@ -432,9 +425,7 @@ def _make_kernel(traced: bool):
                                 if wp.static(traced):
                                     record(rb, j, list_pc(p, e, SAVE_READ_L), list_addr(p, wg, e), depth)
                             if wp.static(traced):
-                                if p.barriers != 0:
-                                    for w in range(nw):
-                                        record(rb, w * 64, BAR_2, wp.uint64(0), depth)
+                                record_barrier(rb, p.barriers, nw, BAR_2, depth)
                             ka = int(0)
                             for j in range(m):
                                 e = int(0)
@@ -456,9 +447,7 @@ def _make_kernel(traced: bool):
                             hi -= rj
                             if wp.static(traced):
                                 record(rb, 0, CNT_RESET, wp.uint64(p.count_off), depth)
-                                if p.barriers != 0:
-                                    for w in range(nw):
-                                        record(rb, w * 64, BAR_3, wp.uint64(0), depth)
+                                record_barrier(rb, p.barriers, nw, BAR_3, depth)
                         else:
                             # the kept entries to the next level's list, from its front: nothing else moves
                             ka = int(0)
@@ -474,10 +463,8 @@ def _make_kernel(traced: bool):
                     if p.inplace == 0:
                         max_arena = wp.max(max_arena, LB + p.packet + nk)
                         if wp.static(traced):
-                            for w in range(nw):
-                                if p.barriers != 0:
-                                    record(rb, w * 64, BAR_1, wp.uint64(0), depth)
-                                record(rb, w * 64, CNT_READ, wp.uint64(p.count_off + par * 4), depth)
+                            record_barrier(rb, p.barriers, nw, BAR_1, depth)
+                            record_waves(rb, nw, CNT_READ, wp.uint64(p.count_off + par * 4), depth)
                     kept = nk
                 if kept > 0:
                     if sp + 2 > p.stack_cap:
@@ -492,9 +479,7 @@ def _make_kernel(traced: bool):
                         sp += 2
                         max_sp = wp.max(max_sp, sp)
                 if wp.static(traced):
-                    if p.barriers != 0:
-                        for w in range(nw):
-                            record(rb, w * 64, BAR_ITEM, wp.uint64(0), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_ITEM, depth)
                 if status != STATUS_OK:
                     break
             out.wg_arena[tid] = max_arena
@@ -502,8 +487,6 @@ def _make_kernel(traced: bool):
                        max_sp)
             if wp.static(traced):
                 cursor = flush(rb, nl, lane0, cursor)
-        if wp.static(traced):
-            rb.total[0] = cursor
 
     return partition_traverse
 

@@ -85,7 +85,7 @@ import warp as wp
 
 from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, Sync, WaveLoop
 
-from .lane_record import LaneRec, begin, flush, record
+from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
 from .intersect import RayPre, intersect_leaves, leaf_triangle, precompute, ray_box
 from . import resources
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
@@ -396,9 +396,8 @@ def _make_kernel(traced: bool):
                 clock += 1
                 cbase = p.count_off + par * COUNTER_BYTES
                 if wp.static(traced):
-                    for w in range(nw):
-                        record(rb, w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        record(rb, w * 64, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                    record_waves(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    record_waves(rb, nw, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
                 wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
                 wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
                 nd = bvh.nodes[node]
@@ -419,18 +418,15 @@ def _make_kernel(traced: bool):
                     if wp.static(traced):
                         if not child:
                             # the guard of the lanes' work, issued with no lane: the packet overflowed
-                            for w in range(nw):
-                                record(rb, w * 64, PREFIX_A, wp.uint64(0), depth)
+                            record_waves(rb, nw, PREFIX_A, wp.uint64(0), depth)
                 for st in range(nstride):
                     if child:
                         clock += 1
                         if wp.static(traced):
-                            for w in range(nw):
-                                record(rb, w * 64, STRIDE_A, wp.uint64(0), depth)
+                            record_waves(rb, nw, STRIDE_A, wp.uint64(0), depth)
                     m = wp.min(nl, npairs - st * nl)
                     if wp.static(traced):
-                        for w in range(nw):  # lanes 0 .. m-1 have an entry
-                            record(rb, w * 64, PREFIX_A, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                        record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
                     # every lane's entry and ray record are read before any lane of the stride tests
                     for j in range(m):
                         q = st * nl + j
@@ -522,10 +518,8 @@ def _make_kernel(traced: bool):
                                            depth)
                             n1 += 1
                 if wp.static(traced):
-                    for w in range(nw):
-                        if p.barriers != 0:
-                            record(rb, w * 64, BAR_A, wp.uint64(0), depth)
-                        record(rb, w * 64, COUNT_READ, wp.uint64(cbase), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_A, depth)
+                    record_waves(rb, nw, COUNT_READ, wp.uint64(cbase), depth)
                 near = wp.where(2 * votes > cnt, 1, 0)
                 n_near = wp.where(near == 1, n1, n0)
                 n_far = wp.where(near == 1, n0, n1)
@@ -549,8 +543,7 @@ def _make_kernel(traced: bool):
                             if child:
                                 clock += 1
                                 if wp.static(traced):
-                                    for w in range(nw):
-                                        record(rb, w * 64, STRIDE_B, wp.uint64(0), depth)
+                                    record_waves(rb, nw, STRIDE_B, wp.uint64(0), depth)
                             m = wp.min(nl, npairs - st * nl)
                             for j in range(m):
                                 q = st * nl + j
@@ -570,9 +563,7 @@ def _make_kernel(traced: bool):
                                         record(rb, j, list_pc(p, b1 + ps1, wp.where(child, W0_L, W1_L)),
                                                list_addr(p, wg, b1 + ps1), depth)
                     if wp.static(traced):
-                        if p.barriers != 0:
-                            for w in range(nw):
-                                record(rb, w * 64, BAR_W, wp.uint64(0), depth)
+                        record_barrier(rb, p.barriers, nw, BAR_W, depth)
                 else:
                     near_off = wp.where(near == 1, base1, base0)
                     far_off = wp.where(near == 1, base0, base1)
@@ -609,9 +600,7 @@ def _make_kernel(traced: bool):
                         sp += 1
                     max_sp = wp.max(max_sp, sp)
                 if wp.static(traced):
-                    if p.barriers != 0:
-                        for w in range(nw):
-                            record(rb, w * 64, BAR_B, wp.uint64(0), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_B, depth)
                 if status != STATUS_OK:
                     break
             out.wg_arena[tid] = max_arena
@@ -619,8 +608,6 @@ def _make_kernel(traced: bool):
                        max_sp)
             if wp.static(traced):
                 cursor = flush(rb, nl, lane0, cursor)
-        if wp.static(traced):
-            rb.total[0] = cursor
 
     return stream_traverse
 
