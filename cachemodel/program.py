@@ -274,21 +274,14 @@ def _check(node: Node | None, follow: frozenset, pcs: set, where: str) -> None:
         _check(node.then, follow, pcs, f"{where}.then")
         _check(node.orelse, follow, pcs, f"{where}.else")
         return
-    if isinstance(node, Loop):
+    if isinstance(node, (Loop, WaveLoop)):
+        kind = type(node).__name__
+        head = "a uniform head instruction" if isinstance(node, WaveLoop) else "a head instruction"
         fb, nb = first_set(node.body)
         if nb:
-            raise ValueError(f"{where}: a Loop body can be empty; give it a head instruction")
+            raise ValueError(f"{where}: a {kind} body can be empty; give it {head}")
         if fb & follow:
-            raise ValueError(f"{where}: a Loop body starts with pc {sorted(fb & follow)}, "
-                             "which can also follow the loop")
-        _check(node.body, follow | fb, pcs, f"{where}.body")
-        return
-    if isinstance(node, WaveLoop):
-        fb, nb = first_set(node.body)
-        if nb:
-            raise ValueError(f"{where}: a WaveLoop body can be empty; give it a uniform head instruction")
-        if fb & follow:
-            raise ValueError(f"{where}: a WaveLoop body starts with pc {sorted(fb & follow)}, "
+            raise ValueError(f"{where}: a {kind} body starts with pc {sorted(fb & follow)}, "
                              "which can also follow the loop")
         _check(node.body, follow | fb, pcs, f"{where}.body")
         return
