@@ -36,6 +36,13 @@ def _record_words(raw: bytes, words: int) -> tuple[np.ndarray, np.ndarray]:
     return np.frombuffer(raw, dtype="<f4").reshape(-1, words), np.frombuffer(raw, dtype="<i4").reshape(-1, words)
 
 
+def _assert_child_boxes(f: np.ndarray, lay, starts) -> None:
+    """The two child boxes of each binary record: child 0's lo, child 0's hi, child 1's lo, child 1's hi are
+    the three float words from each of ``starts`` of ``f`` (a row a record)."""
+    for s, (c, side) in zip(starts, ((0, 0), (0, 1), (1, 0), (1, 1)), strict=True):
+        np.testing.assert_array_equal(f[:, s:s + 3], lay.boxes[:, c, side])
+
+
 def _one_leaf_of_three():
     """Three nested triangles and their BVH: they share a centroid, so leaf_size 8 makes one leaf of 3."""
     base = np.array([[-1, -1, -1], [1, -1, -1], [-1, 1, 1]], dtype=np.float32)
@@ -80,10 +87,7 @@ def test_bvh2_packing_round_trip(scene):
     assert Bvh2Layout.NODE_BYTES == 64
     assert len(raw) == lay.nbytes == 64 * bvh.n_inner == 64 * lay.n_records
     f, i = _record_words(raw, 16)
-    np.testing.assert_array_equal(f[:, 0:3], lay.boxes[:, 0, 0])
-    np.testing.assert_array_equal(f[:, 3:6], lay.boxes[:, 0, 1])
-    np.testing.assert_array_equal(f[:, 6:9], lay.boxes[:, 1, 0])
-    np.testing.assert_array_equal(f[:, 9:12], lay.boxes[:, 1, 1])
+    _assert_child_boxes(f, lay, (0, 3, 6, 9))
     np.testing.assert_array_equal(i[:, 12:14], lay.refs)
     np.testing.assert_array_equal(i[:, 14:16], lay.counts)
 
@@ -315,10 +319,7 @@ def test_inline_packing_round_trip(single):
     assert len(raw) == lay.nbytes == 64 * bvh.n_nodes == 64 * lay.n_records
     f, i = _record_words(raw, 16)
     # RadeonRays' bvh_node: four float4 whose .w words hold child 0, mesh id, child 1, primitive id
-    np.testing.assert_array_equal(f[:, 0:3], lay.boxes[:, 0, 0])
-    np.testing.assert_array_equal(f[:, 4:7], lay.boxes[:, 0, 1])
-    np.testing.assert_array_equal(f[:, 8:11], lay.boxes[:, 1, 0])
-    np.testing.assert_array_equal(f[:, 12:15], lay.boxes[:, 1, 1])
+    _assert_child_boxes(f, lay, (0, 4, 8, 12))
     np.testing.assert_array_equal(i[:, [3, 11]], lay.refs)
     np.testing.assert_array_equal(i[:, [7, 15]], lay.words)
 
