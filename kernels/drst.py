@@ -75,7 +75,7 @@ from .intersect import RayPre, precompute, ray_box, ray_triangle_at
 from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
 from .ray_streaming import (COUNTER_BYTES, LIST_ENTRY_BYTES, MAX_GROUP, STACK_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW,
                             StreamOut, StreamParams, list_addr, list_pc, store_hits)
-from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES, Bvh2Arrays, Rays
+from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES, Bvh2Arrays, Rays, hit_children
 
 #: Buckets: one a traversal order (module docstring).
 BUCKETS = 3
@@ -291,10 +291,7 @@ def _make_kernel(traced: bool):
                     best = s.best_t[r]
                     e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
                     e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
-                    hit0 = e0 >= 0.0 and (ref0 >= 0 or nd.link[2] > 0)
-                    hit1 = e1 >= 0.0 and (ref1 >= 0 or nd.link[3] > 0)
-                    n_leaf0 = wp.where(hit0 and ref0 < 0, nd.link[2], 0)
-                    n_leaf1 = wp.where(hit1 and ref1 < 0, nd.link[3], 0)
+                    hit0, hit1, n_leaf0, n_leaf1 = hit_children(nd, e0, e1)
                     found = int(-1)
                     if n_leaf0 + n_leaf1 > 0:
                         f0 = -1 - ref0
@@ -361,30 +358,17 @@ def _make_kernel(traced: bool):
                     record(rb, 0, RESET, wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
                 if pushes > 0:
                     # (left, 2), (right, 1), (left, 0): popped in the reverse order
-                    if n2 > 0:
-                        if wp.static(traced):
-                            record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        s.st_node[SB + sp] = ref0
-                        s.st_bucket[SB + sp] = 2
-                        s.st_first[SB + sp] = top2
-                        s.st_cnt[SB + sp] = n2
-                        sp += 1
-                    if n1 > 0:
-                        if wp.static(traced):
-                            record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        s.st_node[SB + sp] = ref1
-                        s.st_bucket[SB + sp] = 1
-                        s.st_first[SB + sp] = top1
-                        s.st_cnt[SB + sp] = n1
-                        sp += 1
-                    if n0 > 0:
-                        if wp.static(traced):
-                            record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        s.st_node[SB + sp] = ref0
-                        s.st_bucket[SB + sp] = 0
-                        s.st_first[SB + sp] = top0
-                        s.st_cnt[SB + sp] = n0
-                        sp += 1
+                    for k in range(3):
+                        b = 2 - k
+                        n_b = wp.where(b == 2, n2, wp.where(b == 1, n1, n0))
+                        if n_b > 0:
+                            if wp.static(traced):
+                                record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                            s.st_node[SB + sp] = wp.where(b == 1, ref1, ref0)
+                            s.st_bucket[SB + sp] = b
+                            s.st_first[SB + sp] = wp.where(b == 2, top2, wp.where(b == 1, top1, top0))
+                            s.st_cnt[SB + sp] = n_b
+                            sp += 1
                     max_sp = wp.max(max_sp, sp)
                     top0 += n0
                     top1 += n1

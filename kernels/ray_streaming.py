@@ -89,7 +89,7 @@ from .lane_record import LaneRec, begin, flush, record, record_barrier, record_g
 from .intersect import RayPre, intersect_leaves, leaf_triangle, precompute, ray_box
 from . import resources
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
-from .stack_traversal import Bvh2Arrays, Rays
+from .stack_traversal import Bvh2Arrays, Rays, hit_children
 
 # --- kernel resources ---------------------------------------------------------------------
 # VGPRs per lane and the VALU work of the box and triangle tests come from the compiled
@@ -460,10 +460,7 @@ def _make_kernel(traced: bool):
                             e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
                         if k != 0:
                             e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
-                        hit0 = e0 >= 0.0 and (ref0 >= 0 or nd.link[2] > 0)
-                        hit1 = e1 >= 0.0 and (ref1 >= 0 or nd.link[3] > 0)
-                        n_leaf0 = wp.where(hit0 and ref0 < 0, nd.link[2], 0)
-                        n_leaf1 = wp.where(hit1 and ref1 < 0, nd.link[3], 0)
+                        hit0, hit1, n_leaf0, n_leaf1 = hit_children(nd, e0, e1)
                         found = int(-1)
                         if n_leaf0 + n_leaf1 > 0:
                             best, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - ref0, n_leaf0, -1 - ref1,

@@ -279,6 +279,22 @@ class Node:
     link: wp.vec4i  # child 0 ref, child 1 ref, child 0 count, child 1 count
 
 
+@wp.func
+def hit_children(nd: Node, t0: float, t1: float):
+    """The children of ``nd`` a ray enters, given its entry distances ``t0`` and ``t1`` into their boxes
+    (negative: missed; an empty child, ref -1 and count 0, is never entered).
+
+    Returns:
+        Whether it enters child 0 and child 1, and the triangle counts of the entered leaf children
+        (0 for an inner or missed child).
+    """
+    hit0 = t0 >= 0.0 and (nd.link[0] >= 0 or nd.link[2] > 0)
+    hit1 = t1 >= 0.0 and (nd.link[1] >= 0 or nd.link[3] > 0)
+    n0 = wp.where(hit0 and nd.link[0] < 0, nd.link[2], 0)
+    n1 = wp.where(hit1 and nd.link[1] < 0, nd.link[3], 0)
+    return hit0, hit1, n0, n1
+
+
 @wp.struct
 class InlineNode:
     """One 64-byte record of simt_raycast.layout.Bvh2InlineLayout, read with one load.
@@ -542,12 +558,8 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                     r1 = nd.link[1]
                     t0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best_t)
                     t1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best_t)
-                    # an empty child (ref -1, count 0) is never hit
-                    hit0 = t0 >= 0.0 and (r0 >= 0 or nd.link[2] > 0)
-                    hit1 = t1 >= 0.0 and (r1 >= 0 or nd.link[3] > 0)
                     # triangles of the hit leaf children, child 0's first, as one run
-                    n0 = wp.where(hit0 and r0 < 0, nd.link[2], 0)
-                    n1 = wp.where(hit1 and r1 < 0, nd.link[3], 0)
+                    hit0, hit1, n0, n1 = hit_children(nd, t0, t1)
                     if n0 + n1 > 0:
                         best_t, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - r0, n0, -1 - r1, n1, tmin,
                                                                  best_t, any_hit)
