@@ -166,19 +166,15 @@ def compile_program(program: Program) -> Bytecode:
         if isinstance(node, Op):
             emit(OP_UEXEC if program.instr(node.pc).uniform else OP_EXEC, node.pc)
             return depth
-        if isinstance(node, Sync):
-            i_sync = emit(OP_SYNC, 0, 1 << node.pc)
+        if isinstance(node, (Sync, Prefix)):
+            i_guard = emit(OP_SYNC if isinstance(node, Sync) else OP_PREFIX, 0, 1 << node.pc)
             deepest = walk(node.then, depth + 2)
-            code[i_sync][1] = emit(OP_END_IF)
+            code[i_guard][1] = emit(OP_END_IF)
             return deepest
-        if isinstance(node, Prefix):
-            i_pre = emit(OP_PREFIX, 0, 1 << node.pc)
-            deepest = walk(node.then, depth + 2)
-            code[i_pre][1] = emit(OP_END_IF)
-            return deepest
-        if isinstance(node, WaveLoop):
+        if isinstance(node, (Loop, WaveLoop)):
             emit(OP_LOOP_BEGIN)
-            i_test = emit(OP_WLOOP_TEST, 0, _pc_mask(first_set(node.body)[0]))
+            i_test = emit(OP_WLOOP_TEST if isinstance(node, WaveLoop) else OP_LOOP_TEST, 0,
+                          _pc_mask(first_set(node.body)[0]))
             deepest = walk(node.body, depth + 1)
             emit(OP_LOOP_BACK, i_test)
             code[i_test][1] = emit(OP_LOOP_END)
@@ -197,13 +193,6 @@ def compile_program(program: Program) -> Bytecode:
             else:
                 i_end = emit(OP_END_IF)
                 code[i_if][1] = i_end
-            return deepest
-        if isinstance(node, Loop):
-            emit(OP_LOOP_BEGIN)
-            i_test = emit(OP_LOOP_TEST, 0, _pc_mask(first_set(node.body)[0]))
-            deepest = walk(node.body, depth + 1)
-            emit(OP_LOOP_BACK, i_test)
-            code[i_test][1] = emit(OP_LOOP_END)
             return deepest
         raise TypeError(f"not a program node: {node!r}")
 
