@@ -318,6 +318,9 @@ def _replay_kernel(
             issue = wp.uint64(0)
             take = wp.uint64(0)
             pc = arg
+            # a two-way branch (Sync, Prefix, If) sets branch and the lanes that enter its body
+            branch = int(0)
+            enter = wp.uint64(0)
             if op == OP_EXEC:
                 ip = ip + 1
                 if exec_mask != wp.uint64(0):
@@ -349,15 +352,9 @@ def _replay_kernel(
                     if wp.int64(ev_addr[cur[i]]) == clock - wp.int64(1):
                         take = take | low
                     m = m ^ low
-                stack[sp] = exec_mask
-                stack[sp + 1] = exec_mask & ~take
-                sp = sp + 2
-                if take != wp.uint64(0):
-                    exec_mask = take
-                    issue = take
-                    ip = ip + 1
-                else:
-                    ip = arg
+                issue = take
+                branch = 1
+                enter = take
             elif op == OP_PREFIX:
                 # the leader's event gives n: the body runs with the lanes of EXEC among the wave's first n
                 pc = wp.bit_count(code_mask[ip] - wp.uint64(1))
@@ -375,14 +372,8 @@ def _replay_kernel(
                     inner = exec_mask & first
                     issue = exec_mask
                     take = low
-                stack[sp] = exec_mask
-                stack[sp + 1] = exec_mask & ~inner
-                sp = sp + 2
-                if inner != wp.uint64(0):
-                    exec_mask = inner
-                    ip = ip + 1
-                else:
-                    ip = arg
+                branch = 1
+                enter = inner
             elif op == OP_IF or op == OP_LOOP_TEST or op == OP_WLOOP_TEST:
                 # The lanes whose next pc is in the row's FIRST set.
                 taking = wp.uint64(0)
@@ -392,15 +383,8 @@ def _replay_kernel(
                     taking = taking | at[wp.bit_count(low - wp.uint64(1))]
                     pcs = pcs ^ low
                 if op == OP_IF:
-                    m_then = exec_mask & taking
-                    stack[sp] = exec_mask
-                    stack[sp + 1] = exec_mask & ~m_then
-                    sp = sp + 2
-                    if m_then != wp.uint64(0):
-                        exec_mask = m_then
-                        ip = ip + 1
-                    else:
-                        ip = arg
+                    branch = 1
+                    enter = exec_mask & taking
                 elif op == OP_LOOP_TEST:
                     exec_mask = stack[sp - 1] & taking
                     if exec_mask != wp.uint64(0):
@@ -440,6 +424,17 @@ def _replay_kernel(
                 exec_mask = stack[sp - 1]
                 sp = sp - 1
                 ip = ip + 1
+            if branch != 0:
+                # push EXEC and the lanes that do not enter; run the body with those that do, or skip
+                # it (to its end, arg) when none does
+                stack[sp] = exec_mask
+                stack[sp + 1] = exec_mask & ~enter
+                sp = sp + 2
+                if enter != wp.uint64(0):
+                    exec_mask = enter
+                    ip = ip + 1
+                else:
+                    ip = arg
             if issue != wp.uint64(0):
                 # issue the instruction; each lane of take consumes its next event, in lane order,
                 # and is filed under the pc of the event after it
