@@ -72,10 +72,10 @@ from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, 
 
 from . import resources
 from .intersect import RayPre, precompute, ray_box, ray_triangle_at
-from .lane_record import LaneRec, begin, flush, record
+from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
 from .ray_streaming import (COUNTER_BYTES, LIST_ENTRY_BYTES, MAX_GROUP, STACK_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW,
                             StreamOut, StreamParams, list_addr, list_pc, store_hits)
-from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES, Bvh2Arrays, Rays
+from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES, Bvh2Arrays, Rays, hit_children
 
 #: Buckets: one a traversal order (module docstring).
 BUCKETS = 3
@@ -254,9 +254,8 @@ def _make_kernel(traced: bool):
                 visit += 1
                 cbase = p.count_off + par * COUNTER_BYTES
                 if wp.static(traced):
-                    for w in range(nw):
-                        record(rb, w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        record(rb, w * 64, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                    record_waves(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    record_waves(rb, nw, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
                 wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
                 wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
                 nd = bvh.nodes[node]
@@ -266,8 +265,7 @@ def _make_kernel(traced: bool):
                 fits = wp.max(wp.max(top0, top1), top2) + cnt <= cb_cap
                 m = wp.where(fits, cnt, 0)
                 if wp.static(traced):
-                    for w in range(nw):  # lanes 0 .. m-1 have an entry
-                        record(rb, w * 64, PREFIX_A, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                    record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
                 # every lane's entry and ray are read before any lane tests (one wave instruction each)
                 for j in range(m):
                     e = b * cb_cap + first + j
@@ -293,10 +291,7 @@ def _make_kernel(traced: bool):
                     best = s.best_t[r]
                     e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
                     e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
-                    hit0 = e0 >= 0.0 and (ref0 >= 0 or nd.link[2] > 0)
-                    hit1 = e1 >= 0.0 and (ref1 >= 0 or nd.link[3] > 0)
-                    n_leaf0 = wp.where(hit0 and ref0 < 0, nd.link[2], 0)
-                    n_leaf1 = wp.where(hit1 and ref1 < 0, nd.link[3], 0)
+                    hit0, hit1, n_leaf0, n_leaf1 = hit_children(nd, e0, e1)
                     found = int(-1)
                     if n_leaf0 + n_leaf1 > 0:
                         f0 = -1 - ref0
@@ -342,10 +337,8 @@ def _make_kernel(traced: bool):
                         if wp.static(traced):
                             record(rb, j, ATOM_B2, wp.uint64(cbase + 8), depth)
                 if wp.static(traced):
-                    for w in range(nw):
-                        if p.barriers != 0:
-                            record(rb, w * 64, BAR_A, wp.uint64(0), depth)
-                        record(rb, w * 64, COUNT_READ, wp.uint64(cbase), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_A, depth)
+                    record_waves(rb, nw, COUNT_READ, wp.uint64(cbase), depth)
                 # the new ranges, at each bucket's top (written over the range just read, if it is its bucket)
                 for j in range(m):
                     rid = s.l_rid[LB + j]
@@ -365,39 +358,24 @@ def _make_kernel(traced: bool):
                     record(rb, 0, RESET, wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
                 if pushes > 0:
                     # (left, 2), (right, 1), (left, 0): popped in the reverse order
-                    if n2 > 0:
-                        if wp.static(traced):
-                            record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        s.st_node[SB + sp] = ref0
-                        s.st_bucket[SB + sp] = 2
-                        s.st_first[SB + sp] = top2
-                        s.st_cnt[SB + sp] = n2
-                        sp += 1
-                    if n1 > 0:
-                        if wp.static(traced):
-                            record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        s.st_node[SB + sp] = ref1
-                        s.st_bucket[SB + sp] = 1
-                        s.st_first[SB + sp] = top1
-                        s.st_cnt[SB + sp] = n1
-                        sp += 1
-                    if n0 > 0:
-                        if wp.static(traced):
-                            record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        s.st_node[SB + sp] = ref0
-                        s.st_bucket[SB + sp] = 0
-                        s.st_first[SB + sp] = top0
-                        s.st_cnt[SB + sp] = n0
-                        sp += 1
+                    for k in range(3):
+                        b = 2 - k
+                        n_b = wp.where(b == 2, n2, wp.where(b == 1, n1, n0))
+                        if n_b > 0:
+                            if wp.static(traced):
+                                record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                            s.st_node[SB + sp] = wp.where(b == 1, ref1, ref0)
+                            s.st_bucket[SB + sp] = b
+                            s.st_first[SB + sp] = wp.where(b == 2, top2, wp.where(b == 1, top1, top0))
+                            s.st_cnt[SB + sp] = n_b
+                            sp += 1
                     max_sp = wp.max(max_sp, sp)
                     top0 += n0
                     top1 += n1
                     top2 += n2
                     max_used = wp.max(max_used, top0 + top1 + top2)
                 if wp.static(traced):
-                    if p.barriers != 0:
-                        for w in range(nw):
-                            record(rb, w * 64, BAR_B, wp.uint64(0), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_B, depth)
                 if status != STATUS_OK:
                     break
             out.wg_arena[tid] = max_used
@@ -405,8 +383,6 @@ def _make_kernel(traced: bool):
                        max_sp)
             if wp.static(traced):
                 cursor = flush(rb, nl, lane0, cursor)
-        if wp.static(traced):
-            rb.total[0] = cursor
 
     return drst_traverse
 

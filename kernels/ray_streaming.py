@@ -85,11 +85,11 @@ import warp as wp
 
 from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, Sync, WaveLoop
 
-from .lane_record import LaneRec, begin, flush, record
-from .intersect import RayPre, precompute, ray_box, ray_triangle_at
+from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
+from .intersect import RayPre, intersect_leaves, leaf_triangle, precompute, ray_box
 from . import resources
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
-from .stack_traversal import Bvh2Arrays, Rays
+from .stack_traversal import Bvh2Arrays, Rays, hit_children
 
 # --- kernel resources ---------------------------------------------------------------------
 # VGPRs per lane and the VALU work of the box and triangle tests come from the compiled
@@ -316,6 +316,14 @@ def list_pc(p: StreamParams, i: int, pc_lds: int):
 
 
 @wp.func
+def record_leaf_triangles(rb: LaneRec, j: int, pc: int, tri_base: wp.uint64, first0: int, n0: int, first1: int,
+                          tested: int, depth: int):
+    """Record lane ``j``'s fetches of the ``tested`` triangles of a leaf run (kernels.intersect.intersect_leaves)."""
+    for k in range(tested):
+        record(rb, j, pc, tri_base + wp.uint64(leaf_triangle(first0, n0, first1, k)) * wp.uint64(TRI_BYTES), depth)
+
+
+@wp.func
 def prefers_child1(nd_lo0: wp.vec3, nd_hi0: wp.vec3, nd_lo1: wp.vec3, nd_hi1: wp.vec3, d: wp.vec3):
     """Whether a ray of direction ``d`` meets child 1 first: along the axis that separates
     the children's box centres most, ``d`` points from child 1 towards child 0."""
@@ -388,9 +396,8 @@ def _make_kernel(traced: bool):
                 clock += 1
                 cbase = p.count_off + par * COUNTER_BYTES
                 if wp.static(traced):
-                    for w in range(nw):
-                        record(rb, w * 64, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        record(rb, w * 64, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                    record_waves(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+                    record_waves(rb, nw, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
                 wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
                 wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
                 nd = bvh.nodes[node]
@@ -411,18 +418,15 @@ def _make_kernel(traced: bool):
                     if wp.static(traced):
                         if not child:
                             # the guard of the lanes' work, issued with no lane: the packet overflowed
-                            for w in range(nw):
-                                record(rb, w * 64, PREFIX_A, wp.uint64(0), depth)
+                            record_waves(rb, nw, PREFIX_A, wp.uint64(0), depth)
                 for st in range(nstride):
                     if child:
                         clock += 1
                         if wp.static(traced):
-                            for w in range(nw):
-                                record(rb, w * 64, STRIDE_A, wp.uint64(0), depth)
+                            record_waves(rb, nw, STRIDE_A, wp.uint64(0), depth)
                     m = wp.min(nl, npairs - st * nl)
                     if wp.static(traced):
-                        for w in range(nw):  # lanes 0 .. m-1 have an entry
-                            record(rb, w * 64, PREFIX_A, wp.uint64(wp.clamp(m - w * 64, 0, 64)), depth)
+                        record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
                     # every lane's entry and ray record are read before any lane of the stride tests
                     for j in range(m):
                         q = st * nl + j
@@ -456,26 +460,15 @@ def _make_kernel(traced: bool):
                             e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
                         if k != 0:
                             e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
-                        hit0 = e0 >= 0.0 and (ref0 >= 0 or nd.link[2] > 0)
-                        hit1 = e1 >= 0.0 and (ref1 >= 0 or nd.link[3] > 0)
-                        n_leaf0 = wp.where(hit0 and ref0 < 0, nd.link[2], 0)
-                        n_leaf1 = wp.where(hit1 and ref1 < 0, nd.link[3], 0)
+                        hit0, hit1, n_leaf0, n_leaf1 = hit_children(nd, e0, e1)
                         found = int(-1)
                         if n_leaf0 + n_leaf1 > 0:
-                            f0 = -1 - ref0
-                            f1 = -1 - ref1 - n_leaf0
-                            for kk in range(n_leaf0 + n_leaf1):
-                                ti = wp.where(kk < n_leaf0, f0 + kk, f1 + kk)
-                                out.tris[r] = out.tris[r] + 1
-                                if wp.static(traced):
-                                    record(rb, j, FETCH_TRI, p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
-                                           depth + 1)
-                                t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
-                                if t >= 0.0:
-                                    best = t
-                                    found = ti
-                                    if p.any_hit != 0:
-                                        break
+                            best, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - ref0, n_leaf0, -1 - ref1,
+                                                                   n_leaf1, tmin, best, p.any_hit)
+                            out.tris[r] = out.tris[r] + tested
+                            if wp.static(traced):
+                                record_leaf_triangles(rb, j, FETCH_TRI, p.tri_base, -1 - ref0, n_leaf0, -1 - ref1,
+                                                      tested, depth + 1)
                         if found >= 0:
                             if wp.static(traced):
                                 record(rb, j, HIT_UPDATE,
@@ -522,10 +515,8 @@ def _make_kernel(traced: bool):
                                            depth)
                             n1 += 1
                 if wp.static(traced):
-                    for w in range(nw):
-                        if p.barriers != 0:
-                            record(rb, w * 64, BAR_A, wp.uint64(0), depth)
-                        record(rb, w * 64, COUNT_READ, wp.uint64(cbase), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_A, depth)
+                    record_waves(rb, nw, COUNT_READ, wp.uint64(cbase), depth)
                 near = wp.where(2 * votes > cnt, 1, 0)
                 n_near = wp.where(near == 1, n1, n0)
                 n_far = wp.where(near == 1, n0, n1)
@@ -549,8 +540,7 @@ def _make_kernel(traced: bool):
                             if child:
                                 clock += 1
                                 if wp.static(traced):
-                                    for w in range(nw):
-                                        record(rb, w * 64, STRIDE_B, wp.uint64(0), depth)
+                                    record_waves(rb, nw, STRIDE_B, wp.uint64(0), depth)
                             m = wp.min(nl, npairs - st * nl)
                             for j in range(m):
                                 q = st * nl + j
@@ -570,9 +560,7 @@ def _make_kernel(traced: bool):
                                         record(rb, j, list_pc(p, b1 + ps1, wp.where(child, W0_L, W1_L)),
                                                list_addr(p, wg, b1 + ps1), depth)
                     if wp.static(traced):
-                        if p.barriers != 0:
-                            for w in range(nw):
-                                record(rb, w * 64, BAR_W, wp.uint64(0), depth)
+                        record_barrier(rb, p.barriers, nw, BAR_W, depth)
                 else:
                     near_off = wp.where(near == 1, base1, base0)
                     far_off = wp.where(near == 1, base0, base1)
@@ -609,9 +597,7 @@ def _make_kernel(traced: bool):
                         sp += 1
                     max_sp = wp.max(max_sp, sp)
                 if wp.static(traced):
-                    if p.barriers != 0:
-                        for w in range(nw):
-                            record(rb, w * 64, BAR_B, wp.uint64(0), depth)
+                    record_barrier(rb, p.barriers, nw, BAR_B, depth)
                 if status != STATUS_OK:
                     break
             out.wg_arena[tid] = max_arena
@@ -619,8 +605,6 @@ def _make_kernel(traced: bool):
                        max_sp)
             if wp.static(traced):
                 cursor = flush(rb, nl, lane0, cursor)
-        if wp.static(traced):
-            rb.total[0] = cursor
 
     return stream_traverse
 

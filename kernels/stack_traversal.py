@@ -116,7 +116,7 @@ from cachemodel.program import Instr, Kind, Loop, If, Op, Program, Seq, Space
 
 from . import resources
 from .emitter import TraceBuffers, emit_fast
-from .intersect import precompute, ray_box, ray_triangle, ray_triangle_at
+from .intersect import intersect_leaves, leaf_triangle, precompute, ray_box, ray_triangle
 
 # Bytes of the records the kernel reads and writes in the simulated address space.
 RAY_BYTES = 32  #: origin xyz + tmin, direction xyz + tmax: two float4
@@ -277,6 +277,22 @@ class Node:
     lo1: wp.vec3
     hi1: wp.vec3
     link: wp.vec4i  # child 0 ref, child 1 ref, child 0 count, child 1 count
+
+
+@wp.func
+def hit_children(nd: Node, t0: float, t1: float):
+    """The children of ``nd`` a ray enters, given its entry distances ``t0`` and ``t1`` into their boxes
+    (negative: missed; an empty child, ref -1 and count 0, is never entered).
+
+    Returns:
+        Whether it enters child 0 and child 1, and the triangle counts of the entered leaf children
+        (0 for an inner or missed child).
+    """
+    hit0 = t0 >= 0.0 and (nd.link[0] >= 0 or nd.link[2] > 0)
+    hit1 = t1 >= 0.0 and (nd.link[1] >= 0 or nd.link[3] > 0)
+    n0 = wp.where(hit0 and nd.link[0] < 0, nd.link[2], 0)
+    n1 = wp.where(hit1 and nd.link[1] < 0, nd.link[3], 0)
+    return hit0, hit1, n0, n1
 
 
 @wp.struct
@@ -542,89 +558,61 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                     r1 = nd.link[1]
                     t0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best_t)
                     t1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best_t)
-                    # an empty child (ref -1, count 0) is never hit
-                    hit0 = t0 >= 0.0 and (r0 >= 0 or nd.link[2] > 0)
-                    hit1 = t1 >= 0.0 and (r1 >= 0 or nd.link[3] > 0)
                     # triangles of the hit leaf children, child 0's first, as one run
-                    n0 = wp.where(hit0 and r0 < 0, nd.link[2], 0)
-                    n1 = wp.where(hit1 and r1 < 0, nd.link[3], 0)
+                    hit0, hit1, n0, n1 = hit_children(nd, t0, t1)
                     if n0 + n1 > 0:
-                        f0 = -1 - r0
-                        f1 = -1 - r1 - n0
-                        for kk in range(n0 + n1):
-                            ti = wp.where(kk < n0, f0 + kk, f1 + kk)
-                            n_tris += 1
-                            if wp.static(traced):
+                        best_t, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - r0, n0, -1 - r1, n1, tmin,
+                                                                 best_t, any_hit)
+                        n_tris += tested
+                        if wp.static(traced):
+                            for kk in range(tested):
+                                ti = leaf_triangle(-1 - r0, n0, -1 - r1, kk)
                                 emit_fast(tb, lane, FETCH_TRI, ap.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
                                           depth + 1)
-                            t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best_t)
-                            if t >= 0.0:
-                                best_t = t
-                                best = ti
-                                if any_hit != 0:
-                                    break
-                        if any_hit != 0 and best >= 0:
-                            finished = True
-                            break
+                        if found >= 0:
+                            best = found
+                            if any_hit != 0:
+                                finished = True
+                                break
                     # Branches, not selects, pick the next node: a predicted branch lets the CPU
                     # fetch the next record before the box tests finish; with selects the fetch
                     # waits for them (measured 25-30% slower on Sponza, as were branch-free hits).
                     in0 = hit0 and r0 >= 0
                     in1 = hit1 and r1 >= 0
                 if wp.static(treelets):
-                    # children of a later treelet are deferred, not visited
-                    if in0 and r0 >= tl_end:
-                        if wp.static(spill):
-                            if nb * cap + n_def >= gcap:
-                                status = STATUS_OVERFLOW
-                                finished = True
-                                break
-                            if wp.static(traced):
-                                emit_fast(tb, lane, DEFER, spill_addr(ap, lane, gcap - 1 - n_def), depth + 1)
-                                dstack[SPILL_STACK_ENTRIES - 1 - n_def] = depth + 1
-                            stack[SPILL_STACK_ENTRIES - 1 - n_def] = r0
-                            n_def += 1
-                            min_def = wp.min(min_def, r0)
-                            max_sp = wp.max(max_sp, nb * (cap - 1) + sp - 1 + n_def)
-                        else:
-                            if sp + n_def >= cap:
-                                status = STATUS_OVERFLOW
-                                finished = True
-                                break
-                            if wp.static(traced):
-                                emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
-                                dstack[cap - 1 - n_def] = depth + 1
-                            stack[cap - 1 - n_def] = r0
-                            n_def += 1
-                            min_def = wp.min(min_def, r0)
-                            max_sp = wp.max(max_sp, sp + n_def)
-                        in0 = False
-                    if in1 and r1 >= tl_end:
-                        if wp.static(spill):
-                            if nb * cap + n_def >= gcap:
-                                status = STATUS_OVERFLOW
-                                finished = True
-                                break
-                            if wp.static(traced):
-                                emit_fast(tb, lane, DEFER, spill_addr(ap, lane, gcap - 1 - n_def), depth + 1)
-                                dstack[SPILL_STACK_ENTRIES - 1 - n_def] = depth + 1
-                            stack[SPILL_STACK_ENTRIES - 1 - n_def] = r1
-                            n_def += 1
-                            min_def = wp.min(min_def, r1)
-                            max_sp = wp.max(max_sp, nb * (cap - 1) + sp - 1 + n_def)
-                        else:
-                            if sp + n_def >= cap:
-                                status = STATUS_OVERFLOW
-                                finished = True
-                                break
-                            if wp.static(traced):
-                                emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
-                                dstack[cap - 1 - n_def] = depth + 1
-                            stack[cap - 1 - n_def] = r1
-                            n_def += 1
-                            min_def = wp.min(min_def, r1)
-                            max_sp = wp.max(max_sp, sp + n_def)
-                        in1 = False
+                    # children of a later treelet are deferred, not visited (child 0 first)
+                    for c in range(2):
+                        rc = wp.where(c == 0, r0, r1)
+                        if wp.where(c == 0, in0, in1) and rc >= tl_end:
+                            if wp.static(spill):
+                                if nb * cap + n_def >= gcap:
+                                    status = STATUS_OVERFLOW
+                                    finished = True
+                                    break
+                                if wp.static(traced):
+                                    emit_fast(tb, lane, DEFER, spill_addr(ap, lane, gcap - 1 - n_def), depth + 1)
+                                    dstack[SPILL_STACK_ENTRIES - 1 - n_def] = depth + 1
+                                stack[SPILL_STACK_ENTRIES - 1 - n_def] = rc
+                                n_def += 1
+                                max_sp = wp.max(max_sp, nb * (cap - 1) + sp - 1 + n_def)
+                            else:
+                                if sp + n_def >= cap:
+                                    status = STATUS_OVERFLOW
+                                    finished = True
+                                    break
+                                if wp.static(traced):
+                                    emit_fast(tb, lane, DEFER, stack_addr(ap, lane, cap - 1 - n_def), depth + 1)
+                                    dstack[cap - 1 - n_def] = depth + 1
+                                stack[cap - 1 - n_def] = rc
+                                n_def += 1
+                                max_sp = wp.max(max_sp, sp + n_def)
+                            min_def = wp.min(min_def, rc)
+                            if c == 0:
+                                in0 = False
+                            else:
+                                in1 = False
+                    if finished:
+                        break  # the deferral overflowed
                 if in0 and in1:
                     if wp.static(spill):
                         if sp == cap:
@@ -670,6 +658,7 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                 else:
                     if wp.static(spill):
                         sp -= 1
+                        pop_pc = int(POP)  # or REFILL_POP, the pop of a refilled block's top
                         if sp == 0:
                             # the sentinel: refill the LDS part from the last global block, or stop
                             if wp.static(traced):
@@ -684,17 +673,12 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                                     emit_fast(tb, lane, REFILL_LOAD, spill_addr(ap, lane, nb * cap + s), d_s)
                                     emit_fast(tb, lane, REFILL_STORE, stack_addr(ap, lane, s), d_s)
                             sp = cap - 1
-                            lp = nb * (cap - 1) + sp - 1
-                            node = stack[lp]
-                            if wp.static(traced):
-                                depth = dstack[lp]
-                                emit_fast(tb, lane, REFILL_POP, stack_addr(ap, lane, sp), depth)
-                        else:
-                            lp = nb * (cap - 1) + sp - 1
-                            node = stack[lp]
-                            if wp.static(traced):
-                                depth = dstack[lp]
-                                emit_fast(tb, lane, POP, stack_addr(ap, lane, sp), depth)
+                            pop_pc = REFILL_POP
+                        lp = nb * (cap - 1) + sp - 1
+                        node = stack[lp]
+                        if wp.static(traced):
+                            depth = dstack[lp]
+                            emit_fast(tb, lane, pop_pc, stack_addr(ap, lane, sp), depth)
                     else:
                         if sp == 0:
                             break
