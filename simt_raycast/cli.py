@@ -272,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "issue rates, the compiled instruction counts at 0.8x and 1.25x, the overhead hypothesis) "
                         "and trace it again in each configuration alternative (stack size and layout, workgroup "
                         "size), and print per ray type which orderings of the variants hold under all of them")
+    _add_workers_arg(p.add_argument_group("where the runs run"))
     g = p.add_argument_group("output")
     g.add_argument("--json", metavar="OUT", help="also write every run's statistics as JSON")
     g.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
@@ -392,6 +393,35 @@ def _progress(total, desc: str, disable: bool, unit: str = "ray"):
     from . import progress
 
     return progress.Progress(total, desc, unit=unit, disable=disable)
+
+
+class _RunCount:
+    """Counts finished runs (cells) into a progress display's words: ``table, 12 of 60 runs``.
+
+    For a display counted in runs (``table``) it is also the display's count.
+    """
+
+    def __init__(self, bar, what: str, total: int):
+        self.bar, self.what, self.total, self.n = bar, what, int(total), 0
+
+    def __call__(self, n: int = 1) -> None:
+        self.n += int(n)
+        self.bar.describe(f"{self.what}, {self.n} of {self.total} runs")
+        if self.bar.unit == "run":
+            self.bar.update(n)
+
+
+def _workers_arg(text: str):
+    """``--workers``: a count >= 1, or ``auto``."""
+    if text == "auto":
+        return None
+    return _int_at_least(1)(text)
+
+
+def _add_workers_arg(g) -> None:
+    g.add_argument("--workers", type=_workers_arg, default=None, metavar="N",
+                   help="worker processes running the runs concurrently (1: one after the other in this process; "
+                        "default: one a core, as many as fit in memory)")
 
 
 def _ray_bound(kind: str, w: int, h: int, ao_samples: int) -> int:
@@ -651,12 +681,14 @@ def cmd_run(args) -> int:
         print(f"sensitivity: every run simulated under each constant's variation and traced again in {n_cfg} "
               "configuration alternatives", file=sys.stderr)
     else:
-        with _progress(n_var * sum(bound.values()), "trace + simulate", args.no_progress) as bar:
+        n_runs = n_var * len(kinds)
+        with _progress(n_var * sum(bound.values()), f"trace + simulate, 0 of {n_runs} runs", args.no_progress) as bar:
+            runs = _RunCount(bar, "trace + simulate", n_runs)
             cmp = compare(args.scene, variants=variants, kinds=kinds, resolution=(w, h), order=args.order,
                           seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size, gpu=gpu,
                           calibration=cal, chunk_lanes=args.chunk_lanes, keep_per_ray=False, progress=bar.update,
-                          on_ray_set=lambda kind, n: bar.add_total(n_var * (n - bound[kind])),
-                          **_variant_params(args))
+                          on_run=lambda _run: runs(), workers=args.workers,
+                          on_ray_set=lambda kind, n: bar.add_total(n_var * (n - bound[kind])), **_variant_params(args))
     sc = cmp.accel.scene
     print(f"{sc.name}: {sc.n_triangles:,} triangles, BVH {cmp.accel.bvh.n_nodes:,} nodes; {gpu.name} model, "
           f"{w}x{h} pixels in {args.order} order, {n_var} variant{'' if n_var == 1 else 's'}")
@@ -743,6 +775,7 @@ def _add_study_parsers(sub, fmt) -> None:
     g = p.add_argument_group("traversal")
     _add_variant_params(g, lists=True)
     _add_hw_args(p)
+    _add_workers_arg(p.add_argument_group("where the runs run"))
     g = p.add_argument_group("output")
     g.add_argument("--metric", default=None,
                    help=f"comma-separated metrics from {', '.join(METRICS)}, or 'all' (default: mrays_per_s for "
@@ -818,12 +851,13 @@ def cmd_table(args) -> int:
     if metrics is not None:
         check_metrics(metrics)
     split_params(variants, _variant_params(args))  # a parameter none of the variants uses: refused before work
-    with _progress(len(scenes) * len(kinds) * len(variants), "table", args.no_progress, unit="run") as bar:
+    n_runs = len(scenes) * len(kinds) * len(variants)
+    with _progress(n_runs, f"table, 0 of {n_runs} runs", args.no_progress, unit="run") as bar:
         # resolution None: each scene's own (512x384 for a real scene, 256x192 for a built-in one)
         table = measure(scenes, variants=variants, kinds=kinds, resolution=args.resolution, gpu=gpu,
-                        calibration=cal, progress=bar.update, order=args.order, seed=args.seed,
-                        ao_samples=args.ao_samples, leaf_size=args.leaf_size, chunk_lanes=args.chunk_lanes,
-                        **_variant_params(args))
+                        calibration=cal, progress=_RunCount(bar, "table", n_runs), order=args.order,
+                        seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size,
+                        chunk_lanes=args.chunk_lanes, workers=args.workers, **_variant_params(args))
     text = table.format(args.format, metrics)
     _warn(table.underfill_warning())
     if out is not None:

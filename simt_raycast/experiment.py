@@ -6,7 +6,9 @@ This is what the ``simt-raycast run`` command and the notebooks call::
     table = compare("bumpy", kinds=("primary", "ao", "bounce1"), resolution=(128, 96))
     print(table.text())
 
-Everything streams: each variant traces its ray set one slice of whole
+Each (ray type, variant) is an independent cell (:mod:`simt_raycast.cells`), and
+the cells run concurrently on worker processes, one a core by default, with the
+numbers of a serial run. Everything streams: each variant traces its ray set one slice of whole
 dispatch rounds at a time (:func:`simt_raycast.pipeline.stream_run`), each
 slice's events go straight into a :class:`cachemodel.simulate.Simulator` and
 its hits are checked against Embree, and the events are dropped. Peak memory
@@ -34,9 +36,9 @@ from cachemodel.timing import Calibration
 from .accel import Accel, build_accel
 from .catalogue import as_scene, check_scene_arg
 from .pipeline import DEFAULT_CHUNK_LANES, HitCheckSink, SimulatorSink, head_of, stream_run
-from .rays import DEFAULT_ORDER, DEFAULT_RESOLUTION, ORDERS, RAY_KINDS, Hits, make_rays, parse_resolution
+from .rays import DEFAULT_ORDER, DEFAULT_RESOLUTION, ORDERS, RAY_KINDS, Hits, parse_resolution
 from .rayset import check_seed
-from .reference import HitComparison, reference_for, reference_hits
+from .reference import HitComparison
 from .variants import VARIANTS, TraversalResult, get_variant, param_grid, split_params
 
 #: Ray types of :func:`compare` and ``simt-raycast run`` unless asked otherwise.
@@ -281,59 +283,41 @@ def check_memory(width: int, height: int, kinds=DEFAULT_KINDS, *, ao_samples: in
     return need
 
 
-def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=None,
-            order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, leaf_size: int = 1,
-            gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, timing: str = "event",
-            chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None, on_run=None,
-            on_ray_set=None, **params) -> Comparison:
-    """Trace and simulate every variant on every ray type of a scene, streaming.
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """The cells of a comparison, checked and ready to run (see :func:`plan_cells`).
 
-    Args:
-        scene: a scene name or path (see :func:`simt_raycast.catalogue.load_scene`) or a Scene.
-        variants: variant names or measurement names, or one as a string (default: all).
-        kinds: ray types, from primary, ao, bounce1, bounce2, bounce3 (or one, as a string).
-        resolution: primary ray resolution (width, height), or ``"WxH"``; None: the scene's
-            :func:`default_resolution` (512x384 for a real scene, 256x192 for a built-in one).
-        order, seed, ao_samples: how rays are made (see :func:`simt_raycast.rays.make_rays`).
-        leaf_size: BVH leaf size.
-        gpu, calibration, timing: the GPU model: a GpuConfig or a preset name (``"fury-x"``) or
-            hardware TOML file; a Calibration or a calibration file (default: the shipped fit);
-            ``"event"`` or ``"bound"``.
-        chunk_lanes: lanes traced and simulated at once (rounded to whole
-            dispatch rounds): the bound on event memory.
-        keep_per_ray: keep each run's hits and per-ray counters in ``Run.traversal``
-            (24 bytes a ray a run); False keeps only the statistics.
-        progress: called with the number of rays finished after each slice.
-        on_run: called with each :class:`Run` as soon as it is finished (e.g. to count runs).
-        on_ray_set: called with ``(kind, n_rays)`` when a ray type's set is made, before any
-            variant traces it (a progress display corrects its total with it: AO and bounce
-            sets hold fewer rays than pixels where rays miss).
-        params: the variants' parameters (``stack_entries``, ``treelet_nodes``, ...; see
-            ``simt-raycast run --help``): each goes to the variants that use it. A list of
-            values (``workgroup_size=[64, 128]``) runs each variant that uses it once per
-            value (per combination for several lists), each run labelled with its
-            ``Run.setting`` (see :func:`simt_raycast.variants.param_grid`).
-
-    Returns:
-        A :class:`Comparison`; every hit is checked against Embree (``Run.check``).
-
-    Raises:
-        TypeError: a parameter no variant has, or an argument of the wrong type (named).
-        ValueError: an unknown ray type or variant, a parameter none of the variants
-            uses or a bad value, or a request whose estimated memory
-            (:func:`memory_estimate`) exceeds the machine's. Every argument is
-            checked before the scene is loaded.
+    Attributes:
+        scene: the Scene.
+        accel: its tree (built to check every parameter against it).
+        cells: one :class:`~simt_raycast.cells.CellSpec` per (ray type, variant and setting), in that order.
+        resolution: primary ray resolution (width, height).
+        gpu: the hardware simulated.
     """
+
+    scene: object
+    accel: Accel
+    cells: list
+    resolution: tuple
+    gpu: GpuConfig
+
+
+def plan_cells(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=None,
+               order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, leaf_size: int = 1,
+               gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, timing: str = "event",
+               chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, **params) -> Plan:
+    """Check the arguments of :func:`compare` and lay out its cells, before any work.
+
+    Takes the arguments of :func:`compare` that say what is computed and raises as it does.
+    """
+    from .cells import CellSpec
+
     # every argument is checked here, before the scene is loaded: a mistake costs no work
     check_scene_arg(scene)
     kinds = check_kinds(kinds)
     chunk_lanes = check_count(chunk_lanes, "chunk_lanes")
-    check_progress(progress)
     if not isinstance(keep_per_ray, (bool, np.bool_)):
         raise TypeError(f"keep_per_ray must be True or False, got {keep_per_ray!r}")
-    for name, f in (("on_run", on_run), ("on_ray_set", on_ray_set)):
-        if f is not None and not callable(f):
-            raise TypeError(f"{name} must be a callable or None, got {type(f).__name__} {f!r}")
     if timing not in TIMING_MODELS:
         raise ValueError(f"unknown timing model {timing!r}; choose from {', '.join(TIMING_MODELS)}")
     gpu = as_gpu(gpu)
@@ -350,32 +334,95 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=Non
     accel = build_accel(sc, leaf_size=leaf_size)
     for n, p, _ in rows:  # every parameter checked against the tree before any work
         head_of(n, accel, 0, **p)
-    ref = reference_for(sc)
-    result = Comparison(scene=sc.name, accel=accel, gpu=gpu, resolution=(int(w), int(h)))
-    for kind in kinds:
-        rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=ref)
-        ref_hits = reference_hits(ref, rays, chunk_lanes)
-        if on_ray_set is not None:
-            on_ray_set(kind, len(rays))
-        for name, p, label in rows:
-            one = run_one(name, kind, accel, rays, ref_hits, gpu=gpu, calibration=calibration, timing=timing,
-                          chunk_lanes=chunk_lanes, keep_per_ray=keep_per_ray, progress=progress, **p)
-            result.runs.append(dataclasses.replace(one, setting=label) if label else one)
-            if on_run is not None:
-                on_run(result.runs[-1])
-        del rays, ref_hits
-    return result
+    source = sc
+    cells = [CellSpec(scene=source, scene_sha256=sc.sha256, kind=kind, variant=name, params=dict(p),
+                      resolution=(int(w), int(h)), order=order, seed=int(seed), ao_samples=int(ao_samples),
+                      leaf_size=int(leaf_size), gpu=gpu, calibration=calibration, timing=timing,
+                      chunk_lanes=chunk_lanes, keep_per_ray=bool(keep_per_ray), setting=label)
+             for kind in kinds for name, p, label in rows]
+    return Plan(scene=sc, accel=accel, cells=cells, resolution=(int(w), int(h)), gpu=gpu)
+
+
+def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=None,
+            order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, leaf_size: int = 1,
+            gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, timing: str = "event",
+            chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None, on_run=None,
+            on_ray_set=None, workers: int | None = None, **params) -> Comparison:
+    """Trace and simulate every variant on every ray type of a scene, streaming.
+
+    Each (ray type, variant and setting) is a cell (:mod:`simt_raycast.cells`): the cells run
+    concurrently on worker processes, one a core by default, and give exactly (bit for bit)
+    the numbers of a serial run (``workers=1``).
+
+    Args:
+        scene: a scene name or path (see :func:`simt_raycast.catalogue.load_scene`) or a Scene.
+        variants: variant names or measurement names, or one as a string (default: all).
+        kinds: ray types, from primary, ao, bounce1, bounce2, bounce3 (or one, as a string).
+        resolution: primary ray resolution (width, height), or ``"WxH"``; None: the scene's
+            :func:`default_resolution` (512x384 for a real scene, 256x192 for a built-in one).
+        order, seed, ao_samples: how rays are made (see :func:`simt_raycast.rays.make_rays`).
+        leaf_size: BVH leaf size.
+        gpu, calibration, timing: the GPU model: a GpuConfig or a preset name (``"fury-x"``) or
+            hardware TOML file; a Calibration or a calibration file (default: the shipped fit);
+            ``"event"`` or ``"bound"``.
+        chunk_lanes: lanes traced and simulated at once (rounded to whole
+            dispatch rounds): the bound on event memory.
+        keep_per_ray: keep each run's hits and per-ray counters in ``Run.traversal``
+            (24 bytes a ray a run); False keeps only the statistics.
+        progress: called with the number of rays finished after each slice (of any cell).
+        on_run: called with each :class:`Run` as soon as it is finished (e.g. to count runs), in
+            the order the runs finish.
+        on_ray_set: called with ``(kind, n_rays)`` when a ray type's set is first made, before any
+            variant traces it (a progress display corrects its total with it: AO and bounce
+            sets hold fewer rays than pixels where rays miss).
+        workers: worker processes (1: serially in this process; default: one a core, as many as
+            fit in memory, see :func:`simt_raycast.cells.plan_workers`; a comparison too small
+            to gain from them runs serially).
+        params: the variants' parameters (``stack_entries``, ``treelet_nodes``, ...; see
+            ``simt-raycast run --help``): each goes to the variants that use it. A list of
+            values (``workgroup_size=[64, 128]``) runs each variant that uses it once per
+            value (per combination for several lists), each run labelled with its
+            ``Run.setting`` (see :func:`simt_raycast.variants.param_grid`).
+
+    Returns:
+        A :class:`Comparison` of the runs in (ray type, variant) order; every hit is checked
+        against Embree (``Run.check``).
+
+    Raises:
+        TypeError: a parameter no variant has, or an argument of the wrong type (named).
+        ValueError: an unknown ray type or variant, a parameter none of the variants
+            uses or a bad value, or a request whose estimated memory
+            (:func:`memory_estimate`) exceeds the machine's. Every argument is
+            checked before the scene is loaded.
+        KeyboardInterrupt: interrupted (the workers are stopped).
+    """
+    from .cells import Workspace, run_cells
+
+    check_progress(progress)
+    for name, f in (("on_run", on_run), ("on_ray_set", on_ray_set)):
+        if f is not None and not callable(f):
+            raise TypeError(f"{name} must be a callable or None, got {type(f).__name__} {f!r}")
+    plan = plan_cells(scene, variants=variants, kinds=kinds, resolution=resolution, order=order, seed=seed,
+                      ao_samples=ao_samples, leaf_size=leaf_size, gpu=gpu, calibration=calibration, timing=timing,
+                      chunk_lanes=chunk_lanes, keep_per_ray=keep_per_ray, **params)
+    runs = run_cells(plan.cells, workers=workers, progress=progress, on_ray_set=on_ray_set,
+                     workspace=Workspace(plan.accel, leaf_size),
+                     on_result=None if on_run is None else (lambda _i, r: on_run(r)))
+    return Comparison(scene=plan.scene.name, accel=plan.accel, gpu=plan.gpu, runs=runs, resolution=plan.resolution)
 
 
 def run_one(variant, kind: str, accel, rays, ref_hits: Hits, *, gpu: GpuConfig = FURY_X,
             calibration: Calibration | None = None, timing: str = "event", chunk_lanes: int = DEFAULT_CHUNK_LANES,
-            keep_per_ray: bool = True, progress=None, **params) -> Run:
-    """One variant over one ray set, streamed into a simulator and checked against ``ref_hits``."""
+            keep_per_ray: bool = True, progress=None, threads: int = 2, **params) -> Run:
+    """One variant over one ray set, streamed into a simulator and checked against ``ref_hits``.
+
+    ``threads`` (1 or 2) launch the traversal; they never change a result.
+    """
     head = head_of(variant, accel, len(rays), **params)
     sim = Simulator(head.program, gpu, calibration=calibration, timing=timing)
     check = HitCheckSink(ref_hits, rays, accel.scene.triangles)
     streamed = stream_run(head.variant, accel, rays, (SimulatorSink(sim), check), chunk_lanes=chunk_lanes,
-                          keep_per_ray=keep_per_ray, progress=progress, head=head)
+                          keep_per_ray=keep_per_ray, progress=progress, head=head, threads=threads)
     return Run(kind=kind, variant=head.variant.name, traversal=streamed.traversal, check=check.check,
                sim=sim.result(), stats=streamed.stats)
 

@@ -161,7 +161,8 @@ def slice_lanes(events_per_lane: float, budget_events: float, multiple: int, mos
 
 
 def stream_run(variant, accel, rays: RaySet, sinks=(), *, chunk_lanes: int = DEFAULT_CHUNK_LANES,
-               keep_per_ray: bool = True, progress=None, head: RunHead | None = None, **params) -> StreamedRun:
+               keep_per_ray: bool = True, progress=None, head: RunHead | None = None, threads: int = 2,
+               **params) -> StreamedRun:
     """Trace ``rays`` with ``variant`` a slice at a time, handing every slice to each of ``sinks``.
 
     Args:
@@ -173,6 +174,7 @@ def stream_run(variant, accel, rays: RaySet, sinks=(), *, chunk_lanes: int = DEF
             (24 bytes a ray); False keeps only the statistics.
         progress: called with the rays finished after each slice.
         head: the run's :class:`RunHead` when the caller made it already (``params`` are then its).
+        threads: Python threads launching the traversal (1 or 2; never changes a result).
         params: the variant's parameters.
 
     Raises:
@@ -203,7 +205,7 @@ def stream_run(variant, accel, rays: RaySet, sinks=(), *, chunk_lanes: int = DEF
     lo = 0
     while lo < n:
         hi = min(lo + step, n)
-        tr = run(v, accel, rays, lanes=(lo, hi), **{k: given[k] for k in _given_names(v)})
+        tr = run(v, accel, rays, lanes=(lo, hi), threads=threads, **{k: given[k] for k in _given_names(v)})
         step = slice_lanes(tr.n_events / max(hi - lo, 1), budget, multiple, full)
         for s in sinks:
             s.add(lo, hi, tr)

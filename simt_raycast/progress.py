@@ -100,6 +100,12 @@ class Progress:
             self._bar.total = self.total
             self._bar.refresh()
 
+    def describe(self, desc: str) -> None:
+        """Change the words before the count (e.g. to say how many of the runs have finished)."""
+        self.desc = str(desc)
+        if self._bar is not None:
+            self._bar.set_description_str(self.desc)
+
     def text(self) -> str:
         """The progress so far as one plain line."""
         elapsed = self.clock() - self._start

@@ -213,23 +213,27 @@ class VariantTable:
 
     def add_runs(self, scene, runs, resolution: tuple = ()) -> None:
         """Add runs of ``scene`` (a Scene), traced at ``resolution``, to its block (made on first use)."""
+        for r in runs:
+            # a row a variant, or a variant and setting when a parameter was given several values
+            self.add_cell(scene, getattr(r, "label", r.variant), r.kind, Cell.of_run(r), resolution)
+
+    def add_cell(self, scene, row: str, kind: str, cell: "Cell", resolution: tuple = ()) -> None:
+        """Add the cell of row ``row`` (a variant, or a variant and setting) on ``kind`` rays of ``scene``
+        (a Scene), traced at ``resolution``, to its block (made on first use)."""
+        from .experiment import no_rays_note
+
         block = next((b for b in self.blocks if b.scene == scene.name), None)
         if block is None:
             block = SceneBlock(scene=scene.name, triangles=scene.n_triangles, variants=[], kinds=[],
                                resolution=tuple(resolution))
             self.blocks.append(block)
-        from .experiment import no_rays_note
-
-        for r in runs:
-            # a row a variant, or a variant and setting when a parameter was given several values
-            row = getattr(r, "label", r.variant)
-            block.cells[(row, r.kind)] = Cell.of_run(r)
-            if not r.sim.n_lanes:
-                block.notes[r.kind] = no_rays_note(r.kind, scene)
-            if r.kind not in block.kinds:
-                block.kinds.append(r.kind)
-            if row not in block.variants:
-                block.variants.append(row)
+        block.cells[(row, kind)] = cell
+        if not cell.rays:
+            block.notes[kind] = no_rays_note(kind, scene)
+        if kind not in block.kinds:
+            block.kinds.append(kind)
+        if row not in block.variants:
+            block.variants.append(row)
         block.variants = _registry_order(block.variants)
 
     def value(self, scene: str, variant: str, kind: str, metric: str):
@@ -393,11 +397,13 @@ class VariantTable:
 
 
 def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce2", "bounce3"),
-            resolution=None, gpu=None, calibration=None, progress=None, **params) -> VariantTable:
+            resolution=None, gpu=None, calibration=None, progress=None, workers=None, ray_progress=None,
+            on_ray_set=None, **params) -> VariantTable:
     """Trace and simulate every variant on every ray type of each scene, and lay the results out.
 
-    Each (scene, ray type) is one :func:`~simt_raycast.experiment.compare` call, whose runs
-    are reduced to table cells at once, so memory holds one ray type's runs at a time.
+    Every (scene, ray type, variant) is a cell (:mod:`simt_raycast.cells`); all the
+    table's cells run concurrently on worker processes (one a core by default) and
+    each run is reduced to its table cell as it finishes.
 
     Args:
         scenes: scene names, paths or Scenes (or one of them).
@@ -408,6 +414,10 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
             for a built-in one).
         gpu, calibration: the GPU model (default: Fury X, shipped calibration).
         progress: called with 1 after each run finished (the grid has scenes x kinds x variants runs).
+        workers: worker processes (1: serially in this process; default: see
+            :func:`simt_raycast.cells.run_cells`).
+        ray_progress: called with the rays finished after each slice of any run.
+        on_ray_set: called with ``(kind, n_rays)`` when each scene's ray set of a kind is first made.
         **params: passed to :func:`~simt_raycast.experiment.compare` (order, seed, ao_samples,
             stack_entries, leaf_size, kernel parameters).
 
@@ -417,9 +427,10 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     from cachemodel.hardware import FURY_X, as_gpu
     from cachemodel.simulate import as_calibration, check_progress
 
-    from .catalogue import as_scene, check_scene_arg
-    from .experiment import (as_resolution, check_kinds, check_variant_names, compare, default_resolution,
-                             dispatch_fill)
+    from .catalogue import check_scene_arg
+    from .cells import Workspace, run_cells
+    from .experiment import (as_resolution, check_kinds, check_variant_names, default_resolution, dispatch_fill,
+                             plan_cells)
     from .variants import split_params
 
     # every argument checked before the first scene is loaded
@@ -435,21 +446,32 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     kinds = list(check_kinds(kinds))
     split_params(check_variant_names(variants), {k: v for k, v in params.items() if k not in _COMPARE_ARGS})
     check_progress(progress)
+    check_progress(ray_progress)
     # resolution None: each scene's own (512x384 for a real scene, 256x192 for a built-in one)
     each = [tuple(resolution) if resolution is not None else tuple(default_resolution(s)) for s in scenes]
     common = set(each)
     table = VariantTable(hardware=gpu.name, resolution=common.pop() if len(common) == 1 else ())
-    # one tick a finished run (compare's own progress counts slices, several a run on large frames)
-    tick = None if progress is None else (lambda _run: progress(1))
-    for s, res in zip(scenes, each):
-        sc = as_scene(s)
-        for kind in kinds:
-            # a cell needs a run's statistics and Embree check only: its per-ray arrays are not kept
-            cmp = compare(sc, variants=variants, kinds=(kind,), resolution=res, gpu=gpu,
-                          calibration=calibration, on_run=tick, **{"keep_per_ray": False, **params})
-            table.add_runs(sc, cmp.runs, resolution=res)
-            table.dispatches += [(f"{sc.name} {r.variant} {r.kind}", dispatch_fill(r.sim)) for r in cmp.runs]
-            del cmp
+    # a cell needs a run's statistics and Embree check only: its per-ray arrays are not kept
+    plans = [plan_cells(s, variants=variants, kinds=kinds, resolution=res, gpu=gpu, calibration=calibration,
+                        **{"keep_per_ray": False, **params}) for s, res in zip(scenes, each)]
+    specs = [c for p in plans for c in p.cells]
+    owner = [(p, res) for p, res in zip(plans, each) for _ in p.cells]
+    done: dict = {}
+
+    def reduce(i, run):  # each run becomes its table cell at once; the run is not kept
+        done[i] = (run.label, run.kind, Cell.of_run(run), dispatch_fill(run.sim))
+        if progress is not None:
+            progress(1)
+
+    ws = Workspace()
+    for p in plans:
+        ws.add(p.accel, p.cells[0].leaf_size if p.cells else 1)
+    run_cells(specs, workers=workers, progress=ray_progress, on_result=reduce, on_ray_set=on_ray_set, keep=False,
+              workspace=ws)
+    for i, (p, res) in enumerate(owner):  # in the order of the plans, whatever the order the cells finished in
+        row, kind, cell, fill = done[i]
+        table.add_cell(p.scene, row, kind, cell, resolution=res)
+        table.dispatches.append((f"{p.scene.name} {row} {kind}", fill))
     return table
 
 

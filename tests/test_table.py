@@ -203,17 +203,19 @@ def test_every_metric_of_a_cell_is_the_run_row_of_the_same_configuration(cmp, ta
 
 
 def test_measure_keeps_no_per_ray_arrays(monkeypatch):
-    from simt_raycast import experiment
+    from simt_raycast import cells
 
     seen = []
-    real = experiment.compare
+    real = cells.Workspace.run
 
-    def spy(*a, **k):
-        seen.append(k.get("keep_per_ray"))
-        return real(*a, **k)
+    def spy(self, spec, **k):
+        seen.append(spec.keep_per_ray)
+        run = real(self, spec, **k)
+        assert run.traversal is None
+        return run
 
-    monkeypatch.setattr(experiment, "compare", spy)
-    t = measure(["bumpy"], variants=["stack-lds"], kinds=("primary",), resolution=(8, 8))
+    monkeypatch.setattr(cells.Workspace, "run", spy)
+    t = measure(["bumpy"], variants=["stack-lds"], kinds=("primary",), resolution=(8, 8), workers=1)
     assert seen == [False] and t.value("bumpy", "stack-lds", "primary", "mrays_per_s") > 0
 
 
@@ -229,13 +231,13 @@ def test_each_scene_takes_its_own_resolution_and_underfill_is_told(monkeypatch, 
     mesh = Scene(name="mesh", triangles=bumpy.triangles, source="/x/mesh.ply", camera=bumpy.camera,
                  ao_length=bumpy.ao_length)
     seen = {}
-    real = experiment.compare
+    real = experiment.plan_cells
 
     def small(sc, **k):  # record the resolution asked for, trace a small one
         seen[sc.name] = k["resolution"]
         return real(sc, **{**k, "resolution": (16, 16)})
 
-    monkeypatch.setattr(experiment, "compare", small)
+    monkeypatch.setattr(experiment, "plan_cells", small)
     t = measure([bumpy, mesh], variants=["stack-lds"], kinds=("primary",))
     assert seen == {"bumpy": (256, 192), "mesh": (512, 384)}
     assert t.resolution == () and [b.resolution for b in t.blocks] == [(256, 192), (512, 384)]
@@ -244,7 +246,7 @@ def test_each_scene_takes_its_own_resolution_and_underfill_is_told(monkeypatch, 
     assert line.startswith("2 of 2 dispatches underfill the fury-x model") and "4 waves for 1,024 slots" in line
     data = t.to_dict()
     assert data["warnings"] == [line] and data["scenes"][1]["resolution"] == [512, 384]
-    monkeypatch.setattr(experiment, "compare", real)
+    monkeypatch.setattr(experiment, "plan_cells", real)
     assert main(["table", "--scenes", "bumpy", "--variants", "stack-lds", "--rays", "primary", "--resolution",
                  "16x16", "--no-progress"]) == 0
     err = capsys.readouterr().err.splitlines()
