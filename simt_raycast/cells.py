@@ -30,6 +30,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import time
 import traceback
 from dataclasses import dataclass
 
@@ -42,8 +43,9 @@ class CellSpec:
     """What one cell computes; everything a worker needs, picklable.
 
     Attributes:
-        scene: the scene: a name or mesh path (loaded by the worker, then checked against
-            ``scene_sha256``) or a :class:`~simt_raycast.scenes.Scene`.
+        scene: the scene: a name or mesh path (loaded where the cell runs, unless the scene was
+            handed to its worker already, and checked against ``scene_sha256``) or a
+            :class:`~simt_raycast.scenes.Scene`.
         scene_sha256: the scene's triangles' SHA-256.
         kind: the ray type.
         variant: the variant's registry name.
@@ -105,8 +107,17 @@ class Workspace:
 
     def add(self, accel, leaf_size: int = 1) -> None:
         """Keep ``accel`` (built with ``leaf_size``) and its scene for the cells of that scene."""
-        self._scenes[accel.scene.sha256] = accel.scene
+        self.add_scene(accel.scene)
         self._accels[(accel.scene.sha256, int(leaf_size))] = accel
+
+    def add_scene(self, scene) -> None:
+        """Keep a loaded scene for the cells of that scene (by its SHA-256)."""
+        self._scenes[scene.sha256] = scene
+
+    @property
+    def scenes(self) -> dict:
+        """SHA-256 -> the scenes this workspace holds."""
+        return dict(self._scenes)
 
     def scene(self, spec: CellSpec):
         """The cell's scene, loaded once; raises ValueError if it is not the one the cell was planned with."""
@@ -245,7 +256,7 @@ def plan_workers(specs, workers: int | None = None, memory: int | None = None) -
 
 
 def run_cells(specs, *, workers: int | None = None, progress=None, on_result=None, on_ray_set=None,
-              workspace=None, keep: bool = True) -> list:
+              workspace=None, keep: bool = True, timings: dict | None = None) -> list:
     """Run cells and return their :class:`~simt_raycast.experiment.Run` objects in the order of ``specs``.
 
     Args:
@@ -255,9 +266,11 @@ def run_cells(specs, *, workers: int | None = None, progress=None, on_result=Non
         progress: called with the rays finished, as slices finish in any worker.
         on_result: called with ``(index, run)`` as each cell finishes (in the order they finish).
         on_ray_set: called with ``(kind, n_rays)`` the first time each ray set is made.
-        workspace: the :class:`Workspace` a serial run uses (default: a new one).
+        workspace: the :class:`Workspace` a serial run uses (default: a new one); worker
+            processes get its scenes.
         keep: return the runs; False returns Nones (a caller that reduces each run in
             ``on_result`` then holds no run longer than that).
+        timings: filled with ``index -> (CPU seconds, wall seconds)`` of each cell.
 
     Raises:
         KeyboardInterrupt: interrupted; the workers are stopped.
@@ -280,14 +293,18 @@ def run_cells(specs, *, workers: int | None = None, progress=None, on_result=Non
         ws = workspace or Workspace()
         out = []
         for i, s in enumerate(specs):
+            t0, c0 = time.perf_counter(), time.process_time()
             run = ws.run(s, progress=progress, on_ray_set=ray_set(s))
+            if timings is not None:
+                timings[i] = (time.process_time() - c0, time.perf_counter() - t0)
             out.append(run if keep else None)
             if on_result is not None:
                 on_result(i, run)
             del run
         return out
     with CellPool(n) as pool:
-        return pool.map(specs, progress=progress, on_result=on_result, keep=keep,
+        return pool.map(specs, progress=progress, on_result=on_result, keep=keep, timings=timings,
+                        scenes=workspace.scenes if workspace is not None else None,
                         on_ray_set=lambda i, kind, n_rays: ray_set(specs[i])(kind, n_rays))
 
 
@@ -312,9 +329,11 @@ def _worker_entry(fd: int, threads: int) -> None:  # pragma: no cover - runs in 
             return
         if item is None:
             return
-        idx, spec, variant = item
+        idx, spec, variant, scene = item
         if spec.variant not in VARIANTS:  # registered at run time in the parent (its code importable here)
             register_variant(variant)
+        if scene is not None:  # the parent's loaded scene, sent once
+            ws.add_scene(scene)
 
         def progress(n, idx=idx):
             conn.send(("progress", idx, int(n)))
@@ -322,12 +341,13 @@ def _worker_entry(fd: int, threads: int) -> None:  # pragma: no cover - runs in 
         def ray_set(kind, n, idx=idx):
             conn.send(("rays", idx, kind, int(n)))
 
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             run = ws.run(spec, progress=progress, threads=threads, on_ray_set=ray_set)
         except BaseException as exc:  # reported to the parent, which raises it
             conn.send(("error", idx, _picklable(exc), traceback.format_exc()))
             continue
-        conn.send(("done", idx, run))
+        conn.send(("done", idx, run, (time.process_time() - c0, time.perf_counter() - t0)))
 
 
 def _picklable(exc: BaseException) -> BaseException:
@@ -350,6 +370,7 @@ class _Worker:
     conn: object
     busy: int | None = None  # index of its cell
     rayset: tuple | None = None
+    scenes: set = None  # SHA-256 of the scenes sent to it
 
 
 class CellPool:
@@ -422,8 +443,14 @@ class CellPool:
             w.conn.close()
         self.workers = []
 
-    def map(self, specs, *, progress=None, on_result=None, on_ray_set=None, keep: bool = True) -> list:
-        """Run ``specs`` on the workers; their runs in the order of ``specs`` (see :func:`run_cells`)."""
+    def map(self, specs, *, progress=None, on_result=None, on_ray_set=None, keep: bool = True,
+            timings: dict | None = None, scenes: dict | None = None) -> list:
+        """Run ``specs`` on the workers; their runs in the order of ``specs`` (see :func:`run_cells`).
+
+        ``scenes`` (SHA-256 -> Scene) are sent to each worker once, with its first cell of the
+        scene, instead of being loaded there from the cells' sources.
+        """
+        scenes = scenes or {}
         from multiprocessing.connection import wait
 
         from .variants import get_variant
@@ -440,8 +467,12 @@ class CellPool:
                         i = _pick(pending, specs, costs, w.rayset)
                         pending.remove(i)
                         w.busy, w.rayset = i, specs[i].rayset_key
+                        sha = specs[i].scene_sha256
+                        w.scenes = w.scenes or set()
+                        scene = None if sha in w.scenes else scenes.get(sha)
+                        w.scenes.add(sha)
                         try:
-                            w.conn.send((i, specs[i], get_variant(specs[i].variant)))
+                            w.conn.send((i, specs[i], get_variant(specs[i].variant), scene))
                         except OSError:  # its end is closed: the worker is gone
                             self._died(w, specs)
                 by_conn = {w.conn: w for w in self.workers}
@@ -466,6 +497,8 @@ class CellPool:
                             print(msg[3], file=sys.stderr)
                         raise msg[2]
                     out[idx] = msg[2] if keep else None
+                    if timings is not None:
+                        timings[idx] = msg[3]
                     left -= 1
                     if on_result is not None:
                         on_result(idx, msg[2])

@@ -398,7 +398,7 @@ def _progress(total, desc: str, disable: bool, unit: str = "ray"):
 class _RunCount:
     """Counts finished runs (cells) into a progress display's words: ``table, 12 of 60 runs``.
 
-    For a display counted in runs (``table``) it is also the display's count.
+    For a display counted in runs it is also the display's count.
     """
 
     def __init__(self, bar, what: str, total: int):
@@ -421,7 +421,15 @@ def _workers_arg(text: str):
 def _add_workers_arg(g) -> None:
     g.add_argument("--workers", type=_workers_arg, default=None, metavar="N",
                    help="worker processes running the runs concurrently (1: one after the other in this process; "
-                        "default: one a core, as many as fit in memory)")
+                        "default: one a core, as many as fit in memory); with --scheduler local, the LocalCluster's")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the runs as tasks on a Dask cluster: a scheduler's address (tcp://host:8786), or 'local' "
+                        "for a LocalCluster of --workers processes (default: worker processes of this command)")
+    g.add_argument("--cache", metavar="DIR",
+                   help="results folder: a run with a result there is read back, not run again, and each run is "
+                        "written there as it finishes (a sweep's folder works too; default: $SIMT_RAYCAST_CACHE, "
+                        "else ~/.cache/simt-raycast)")
+    g.add_argument("--no-cache", action="store_true", help="neither read nor write results")
 
 
 def _ray_bound(kind: str, w: int, h: int, ao_samples: int) -> int:
@@ -636,9 +644,6 @@ def _warn(line: str | None) -> None:
 
 
 def cmd_run(args) -> int:
-    from cachemodel.simulate import write_json
-
-    from .experiment import check_memory, compare
     from .variants import VARIANTS, get_variant, split_params
 
     js = check_output_path(args.json, "--json") if args.json else None
@@ -659,36 +664,33 @@ def cmd_run(args) -> int:
     w, h = _scene_resolution(args, args.scene)
     n_var = len(VARIANTS) if variants is None else len(variants)
     split_params(list(VARIANTS) if variants is None else variants, _variant_params(args))  # refused before work
+    if args.sensitivity:
+        return _run_sensitivity(args, js, gpu, cal, variants, kinds, w, h, n_var)
+    return _run_cells_command(args, js, gpu, cal, variants, kinds, w, h, n_var)
+
+
+def _run_sensitivity(args, js, gpu, cal, variants, kinds, w, h, n_var) -> int:
+    """``run --sensitivity``: every run simulated under each variation (see
+    :func:`~simt_raycast.experiment.sensitivity_study`)."""
+    from cachemodel.simulate import write_json
+
+    from .experiment import check_memory, configurations, sensitivity_study
+    from .variants import VARIANTS
+
     check_memory(w, h, kinds, ao_samples=args.ao_samples, n_variants=n_var, keep_per_ray=False,
                  slice_lanes=args.chunk_lanes, gpu=gpu)
-    # the total up front: every variant traces each ray type's set, of at most its bound; the bound is
-    # corrected to the set's size as each set is made (rays that miss make no AO or bounce ray)
-    bound = {k: _ray_bound(k, w, h, args.ao_samples) for k in kinds}
-    sens = None
-    if args.sensitivity:
-        from .experiment import configurations, sensitivity_study
-
-        names = list(VARIANTS) if variants is None else variants
-        if any(isinstance(v, list) for v in _variant_params(args).values()):
-            raise CliError("--sensitivity tries each parameter's alternatives itself; give a parameter one value")
-        fixed = _variant_params(args)
-        n_cfg = sum(1 for p, _ in configurations(names) if p not in fixed)
-        with _progress(None, "sensitivity: trace + simulate", args.no_progress) as bar:
-            cmp, sens = sensitivity_study(args.scene, variants=names, kinds=kinds, resolution=(w, h), order=args.order,
-                                          seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size,
-                                          gpu=gpu, calibration=cal, chunk_lanes=args.chunk_lanes,
-                                          progress=bar.update, **fixed)
-        print(f"sensitivity: every run simulated under each constant's variation and traced again in {n_cfg} "
-              "configuration alternatives", file=sys.stderr)
-    else:
-        n_runs = n_var * len(kinds)
-        with _progress(n_var * sum(bound.values()), f"trace + simulate, 0 of {n_runs} runs", args.no_progress) as bar:
-            runs = _RunCount(bar, "trace + simulate", n_runs)
-            cmp = compare(args.scene, variants=variants, kinds=kinds, resolution=(w, h), order=args.order,
-                          seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size, gpu=gpu,
-                          calibration=cal, chunk_lanes=args.chunk_lanes, keep_per_ray=False, progress=bar.update,
-                          on_run=lambda _run: runs(), workers=args.workers,
-                          on_ray_set=lambda kind, n: bar.add_total(n_var * (n - bound[kind])), **_variant_params(args))
+    names = list(VARIANTS) if variants is None else variants
+    if any(isinstance(v, list) for v in _variant_params(args).values()):
+        raise CliError("--sensitivity tries each parameter's alternatives itself; give a parameter one value")
+    fixed = _variant_params(args)
+    n_cfg = sum(1 for p, _ in configurations(names) if p not in fixed)
+    with _progress(None, "sensitivity: trace + simulate", args.no_progress) as bar:
+        cmp, sens = sensitivity_study(args.scene, variants=names, kinds=kinds, resolution=(w, h), order=args.order,
+                                      seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size,
+                                      gpu=gpu, calibration=cal, chunk_lanes=args.chunk_lanes,
+                                      progress=bar.update, **fixed)
+    print(f"sensitivity: every run simulated under each constant's variation and traced again in {n_cfg} "
+          "configuration alternatives", file=sys.stderr)
     sc = cmp.accel.scene
     print(f"{sc.name}: {sc.n_triangles:,} triangles, BVH {cmp.accel.bvh.n_nodes:,} nodes; {gpu.name} model, "
           f"{w}x{h} pixels in {args.order} order, {n_var} variant{'' if n_var == 1 else 's'}")
@@ -702,11 +704,107 @@ def cmd_run(args) -> int:
         data = cmp.to_dict()
         for d, r in zip(data["runs"], cmp.runs):  # per-variant statistics of the traversal and the replay
             d["variant_stats"] = dict(r.stats, **variant_stats(r.sim.program, r.sim))
-        if sens is not None:
-            data["sensitivity"] = {kind: sk.to_dict() for kind, sk in sens.items()}
+        data["sensitivity"] = {kind: sk.to_dict() for kind, sk in sens.items()}
         write_json(js, data)
         print(f"written      {js}")
     return 0
+
+
+def _run_cells_command(args, js, gpu, cal, variants, kinds, w, h, n_var) -> int:
+    """``run`` without ``--sensitivity``: its cells read from the cache or computed (locally or on Dask)."""
+    from cachemodel.simulate import write_json
+
+    from .cellcache import lookup, run_records
+    from .experiment import plan_cells, rows_text, underfill_warning
+
+    cache = _cell_cache(args)
+    plan = plan_cells(args.scene, variants=variants, kinds=kinds, resolution=(w, h), order=args.order, seed=args.seed,
+                      ao_samples=args.ao_samples, leaf_size=args.leaf_size, gpu=gpu, calibration=cal,
+                      chunk_lanes=args.chunk_lanes, keep_per_ray=False,
+                      machine_memory=args.scheduler in (None, "local"), **_variant_params(args))
+    found = lookup(plan.cells, cache, log=_say)
+    try:
+        with _cells_progress(args, plan.cells, found[1], "trace + simulate") as (bar, on_record, on_ray_set):
+            records = run_records(plan.cells, cache=cache, workers=args.workers, scheduler=args.scheduler,
+                                  progress=bar.update, on_ray_set=on_ray_set, on_record=on_record, log=_say,
+                                  workspace=_workspace([plan]), found=found)
+    except KeyboardInterrupt:
+        return _interrupted("run", cache)
+    sc = plan.scene
+    print(f"{sc.name}: {sc.n_triangles:,} triangles, BVH {plan.accel.bvh.n_nodes:,} nodes; {gpu.name} model, "
+          f"{w}x{h} pixels in {args.order} order, {n_var} variant{'' if n_var == 1 else 's'}")
+    print(rows_text([r["row"] for r in records], sc))
+    warning = underfill_warning(((f"{r['variant']} {r['kind']}", r["fill"]) for r in records), gpu.name)
+    _warn(warning)
+    if js is not None:
+        data = {"scene": {"name": sc.name, "sha256": sc.sha256}, "hardware": gpu.name, "resolution": [w, h],
+                # per run its statistics, Embree check, dispatch, and the variant's statistics of the
+                # traversal and the replay
+                "runs": [dict(r["sim"], rays_kind=r["kind"], setting=r["setting"], embree=r["embree"],
+                              dispatch=r["fill"], variant_stats=r["variant_stats"]) for r in records]}
+        if warning:
+            data["warnings"] = [warning]
+        write_json(js, data)
+        print(f"written      {js}")
+    return 0
+
+
+def _interrupted(command: str, cache) -> int:
+    """One line for a Ctrl-C of ``run`` or ``table``: what is kept, and how to go on."""
+    kept = (f"; the runs finished so far are kept in {cache.folder} (run the same command again to compute the rest)"
+            if cache is not None else "")
+    print(f"simt-raycast: {command} interrupted{kept}", file=sys.stderr)
+    return 130
+
+
+def _say(line: str) -> None:
+    print(f"simt-raycast: {line}", file=sys.stderr)
+
+
+def _cell_cache(args):
+    """The results folder of ``--cache`` (default: the user's cache directory), or None for ``--no-cache``."""
+    from .cellcache import CellCache, default_cache_dir
+
+    if args.no_cache:
+        return None
+    return CellCache(args.cache or default_cache_dir())
+
+
+def _workspace(plans):
+    from .table import plans_workspace
+
+    return plans_workspace(plans)
+
+
+@contextlib.contextmanager
+def _cells_progress(args, specs, todo, what: str):
+    """A progress display of the cells to run (``todo``): rays, with the runs finished in its words.
+
+    Yields ``(bar, on_record, on_ray_set)`` for :func:`~simt_raycast.cellcache.run_records`: the total
+    is every cell's ray bound, corrected to each ray set's size as it is made (rays that miss make
+    no AO or bounce ray).
+    """
+    bound = [_ray_bound(s.kind, *s.resolution, s.ao_samples) for s in specs]
+    per_set: dict = {}
+    for i in todo:
+        per_set[specs[i].rayset_key] = per_set.get(specs[i].rayset_key, 0) + 1
+    n = len(todo)
+    with _progress(sum(bound[i] for i in todo), f"{what}, 0 of {n} runs", args.no_progress) as bar:
+        runs = _RunCount(bar, what, n)
+        corrected: set = set()
+
+        def on_record(i, _rec, cached):
+            if not cached:
+                runs()
+
+        def on_ray_set(kind, n_rays):
+            # a ray set of that kind not corrected yet (every scene's sets of a kind have one bound)
+            s = next((s for s in (specs[i] for i in todo) if s.kind == kind and s.rayset_key not in corrected), None)
+            if s is not None:
+                corrected.add(s.rayset_key)
+                bar.add_total(per_set[s.rayset_key] * (n_rays - _ray_bound(kind, *s.resolution, s.ao_samples)))
+
+        yield bar, on_record, on_ray_set
 
 
 def cmd_calibrate(args) -> int:
@@ -851,13 +949,25 @@ def cmd_table(args) -> int:
     if metrics is not None:
         check_metrics(metrics)
     split_params(variants, _variant_params(args))  # a parameter none of the variants uses: refused before work
-    n_runs = len(scenes) * len(kinds) * len(variants)
-    with _progress(n_runs, f"table, 0 of {n_runs} runs", args.no_progress, unit="run") as bar:
-        # resolution None: each scene's own (512x384 for a real scene, 256x192 for a built-in one)
-        table = measure(scenes, variants=variants, kinds=kinds, resolution=args.resolution, gpu=gpu,
-                        calibration=cal, progress=_RunCount(bar, "table", n_runs), order=args.order,
-                        seed=args.seed, ao_samples=args.ao_samples, leaf_size=args.leaf_size,
-                        chunk_lanes=args.chunk_lanes, workers=args.workers, **_variant_params(args))
+    from .cellcache import lookup, run_records
+    from .table import plan_table, table_of, table_resolutions
+
+    cache = _cell_cache(args)
+    plans = plan_table(scenes, variants=variants, kinds=kinds, resolution=args.resolution, gpu=gpu, calibration=cal,
+                       machine_memory=args.scheduler in (None, "local"), order=args.order, seed=args.seed,
+                       ao_samples=args.ao_samples, leaf_size=args.leaf_size, chunk_lanes=args.chunk_lanes,
+                       **_variant_params(args))
+    specs = [c for p in plans for c in p.cells]
+    found = lookup(specs, cache, log=_say)
+    try:
+        with _cells_progress(args, specs, found[1], "table") as (bar, on_record, on_ray_set):
+            records = run_records(specs, cache=cache, workers=args.workers, scheduler=args.scheduler,
+                                  progress=bar.update, on_ray_set=on_ray_set, on_record=on_record, log=_say,
+                                  workspace=_workspace(plans), found=found)
+    except KeyboardInterrupt:
+        return _interrupted("table", cache)
+    # resolution None: each scene's own (512x384 for a real scene, 256x192 for a built-in one)
+    table = table_of(plans, records, gpu, table_resolutions(scenes, args.resolution))
     text = table.format(args.format, metrics)
     _warn(table.underfill_warning())
     if out is not None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -171,24 +172,7 @@ class Comparison:
 
     def text(self) -> str:
         """A readable table of every run; a ray type without rays gets dashes and a note below the table."""
-        out = []
-        for r in self.rows():
-            label = f"{r['variant']} {r['setting']}" if r["setting"] else r["variant"]
-            if not r["count"]:
-                out.append([r["rays"], label, "0", "-", "-", "-", "-", "-", "-",
-                            f"{r['waves_per_cu']} ({r['occupancy_set_by']})",
-                            "no rays", "-", "-"])
-                continue
-            out.append([r["rays"], label, f"{r['count']:,}", _pct(r["simd_efficiency"]),
-                        _pct(r["uniform_instruction_share"]), _fixed(r["lines_per_request"], 2),
-                        _pct(r["l1_hit_rate"]), _pct(r["l2_hit_rate"]), _pct(r["bank_conflict_rate"]),
-                        f"{r['waves_per_cu']} ({r['occupancy_set_by']})", r["bound"], _fixed(r["mrays_per_s"], 1),
-                        "ok" if r["embree_unexplained"] == 0 else f"{r['embree_unexplained']} differ"])
-        # SIMD efficiency of the lane instructions, and beside it the share of the wave-uniform ones
-        table = format_table(["rays", "variant", "count", "SIMD eff", "uniform", "lines/req", "L1 hit", "L2 hit",
-                              "LDS confl", "waves/CU (set by)", "bound", "Mrays/s", "vs Embree"], out)
-        empty = list(dict.fromkeys(r.kind for r in self.runs if not r.sim.n_lanes))
-        return "\n".join([table] + [no_rays_note(k, self.accel.scene) for k in empty])
+        return rows_text(self.rows(), self.accel.scene)
 
     def underfill_warning(self) -> str | None:
         """One line naming the runs whose dispatch underfills the GPU model (:func:`dispatch_fill`), or None."""
@@ -203,6 +187,28 @@ class Comparison:
         if warning:
             out["warnings"] = [warning]
         return out
+
+
+def rows_text(rows, scene) -> str:
+    """The table of ``simt-raycast run``: one line a run (:meth:`Run.row`, or a cell record's ``row``), then a
+    note for each ray type of ``scene`` without rays."""
+    out = []
+    for r in rows:
+        label = f"{r['variant']} {r['setting']}" if r["setting"] else r["variant"]
+        if not r["count"]:
+            out.append([r["rays"], label, "0", "-", "-", "-", "-", "-", "-",
+                        f"{r['waves_per_cu']} ({r['occupancy_set_by']})", "no rays", "-", "-"])
+            continue
+        out.append([r["rays"], label, f"{r['count']:,}", _pct(r["simd_efficiency"]),
+                    _pct(r["uniform_instruction_share"]), _fixed(r["lines_per_request"], 2),
+                    _pct(r["l1_hit_rate"]), _pct(r["l2_hit_rate"]), _pct(r["bank_conflict_rate"]),
+                    f"{r['waves_per_cu']} ({r['occupancy_set_by']})", r["bound"], _fixed(r["mrays_per_s"], 1),
+                    "ok" if r["embree_unexplained"] == 0 else f"{r['embree_unexplained']} differ"])
+    # SIMD efficiency of the lane instructions, and beside it the share of the wave-uniform ones
+    table = format_table(["rays", "variant", "count", "SIMD eff", "uniform", "lines/req", "L1 hit", "L2 hit",
+                          "LDS confl", "waves/CU (set by)", "bound", "Mrays/s", "vs Embree"], out)
+    empty = list(dict.fromkeys(r["rays"] for r in rows if not r["count"]))
+    return "\n".join([table] + [no_rays_note(k, scene) for k in empty])
 
 
 def no_rays_note(kind: str, scene) -> str:
@@ -305,10 +311,14 @@ class Plan:
 def plan_cells(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=None,
                order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, leaf_size: int = 1,
                gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, timing: str = "event",
-               chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, **params) -> Plan:
+               chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, machine_memory: bool = True,
+               **params) -> Plan:
     """Check the arguments of :func:`compare` and lay out its cells, before any work.
 
-    Takes the arguments of :func:`compare` that say what is computed and raises as it does.
+    Takes the arguments of :func:`compare` that say what is computed and raises as it does;
+    ``machine_memory=False`` skips the check against this machine's memory (cells that run on
+    other machines). A scene given by name or path stays so in the cells (with the path made
+    absolute), so that a worker elsewhere can load it; a Scene is carried as it is.
     """
     from .cells import CellSpec
 
@@ -328,13 +338,16 @@ def plan_cells(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=
     rows = [(n, p, label) for n in names for p, label in param_grid(n, shares[n])]
     w, h = as_resolution(default_resolution(scene) if resolution is None else resolution)
     check_ray_settings(order, seed, ao_samples, leaf_size)
-    check_memory(w, h, kinds, ao_samples=ao_samples, n_variants=len(rows), keep_per_ray=keep_per_ray,
-                 slice_lanes=chunk_lanes, gpu=gpu)
+    if machine_memory:
+        check_memory(w, h, kinds, ao_samples=ao_samples, n_variants=len(rows), keep_per_ray=keep_per_ray,
+                     slice_lanes=chunk_lanes, gpu=gpu)
     sc = as_scene(scene)
     accel = build_accel(sc, leaf_size=leaf_size)
     for n, p, _ in rows:  # every parameter checked against the tree before any work
         head_of(n, accel, 0, **p)
     source = sc
+    if isinstance(scene, (str, os.PathLike)):
+        source = os.path.abspath(scene) if os.path.exists(scene) else str(scene)
     cells = [CellSpec(scene=source, scene_sha256=sc.sha256, kind=kind, variant=name, params=dict(p),
                       resolution=(int(w), int(h)), order=order, seed=int(seed), ao_samples=int(ao_samples),
                       leaf_size=int(leaf_size), gpu=gpu, calibration=calibration, timing=timing,

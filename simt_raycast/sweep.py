@@ -32,17 +32,16 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import itertools
 import json
-import math
 import os
 import signal
 import threading
-import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from . import cellcache as _cellcache
 
 #: Top-level keys of a sweep file and their defaults, those of ``simt-raycast run`` and ``compare()``
 #: (each may also be a list: an axis).
@@ -51,10 +50,8 @@ RAY_SETTINGS = {"resolution": "256x192", "order": "tile8", "seed": 0, "ao_sample
 #: compare()'s own keyword parameters that a [kernel] table may set beside the variants' parameters.
 BUILD_PARAMS = {"leaf_size": 1, "chunk_lanes": 1 << 16}
 
-#: Metrics of a cell's result, in column order.
-RESULT_COLUMNS = ("n_rays", "mrays_per_s", "simd_efficiency", "uniform_instruction_share", "lines_per_request",
-                  "l1_hit_rate", "l2_hit_rate", "bank_conflict_rate", "waves_per_cu", "bound", "dram_read_bytes", "embree_unexplained",
-                  "elapsed_s")
+#: Metrics of a cell's result, in column order (the cell cache's, shared with ``run`` and ``table``).
+RESULT_COLUMNS = _cellcache.RESULT_COLUMNS
 
 
 class SweepError(ValueError):
@@ -157,7 +154,6 @@ class SweepSpec:
                 raise SweepError(f"sweep {self.name}: hardware {combo_text}: {exc}") from None
             gpus[combo] = (over, gpu)
         code = code_version()
-        cal_d = dataclasses.asdict(cal)
         k_names, k_axes = list(self.kernel), list(self.kernel.values())
         s_names, s_axes = list(self.settings), list(self.settings.values())
         cells, seen, sized = [], set(), set()
@@ -186,9 +182,10 @@ class SweepSpec:
             v = VARIANTS[variant]
             full = {**BUILD_PARAMS, **build, **v.family.resolved(v, v.make_params(share))}
             full.pop("chunk_lanes")  # the slicing never changes a result
-            ident = {"scene_sha256": sha, "variant": variant, "rays": kind, **settings,
-                     "gpu": dataclasses.asdict(gpu), "calibration": cal_d, "kernel": full, "code": code}
-            key = hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()[:24]
+            # the key of simt_raycast.cellcache: a table's or a run's cell of the same inputs is this cell
+            key = _cellcache.cell_key(_cellcache.cell_ident(scene_sha256=sha, variant=variant, kind=kind,
+                                                            settings=settings, gpu=gpu, calibration=cal,
+                                                            kernel=full, code=code))
             inputs = {"scene": name, "scene_sha256": sha, "variant": variant, "rays": kind, **settings,
                       "hardware": base.name, **{f"hw.{k}": v for k, v in over.items()}, **kernel,
                       "code_version": code}
@@ -388,69 +385,46 @@ def _resolution(value, where: str) -> tuple:
         raise SweepError(f"sweep {where}: {exc}") from None
 
 
-_CODE_VERSION: list = []
-
-
-def code_version() -> str:
-    """Package version and a hash of the simulator's source (every .py of the three packages, and the
-    shipped calibration): any change of the code that computes a result changes every key."""
-    if not _CODE_VERSION:
-        import simt_raycast
-
-        root = Path(__file__).resolve().parent.parent
-        h = hashlib.sha256()
-        for pkg in ("simt_raycast", "kernels", "cachemodel"):
-            for f in sorted((root / pkg).rglob("*")):
-                if f.suffix in (".py", ".toml") and "__pycache__" not in f.parts:
-                    h.update(str(f.relative_to(root)).encode())
-                    h.update(f.read_bytes())
-        _CODE_VERSION.append(f"{simt_raycast.__version__}+{h.hexdigest()[:12]}")
-    return _CODE_VERSION[0]
+#: The code version every key holds (see :func:`simt_raycast.cellcache.code_version`).
+code_version = _cellcache.code_version
 
 
 def run_cell(task: dict) -> dict:
     """Run one sweep cell (on a worker): load the scene, trace, check against Embree, simulate.
 
+    The worker keeps its scenes, trees and last ray set between cells
+    (:func:`simt_raycast.cellcache.run_record_task`).
+
     Args:
         task: :attr:`SweepCell.task`.
 
     Returns:
-        ``{"key", "metrics", "worker"}``; ``metrics`` has the keys of :data:`RESULT_COLUMNS`.
+        The cell's record without its inputs (see :mod:`simt_raycast.cellcache`): ``key``, ``metrics``
+        (the keys of :data:`RESULT_COLUMNS`), ``worker``, and what ``run`` and ``table`` read of it.
 
     Raises:
-        SweepError: the scene on this worker is not the one the sweep was planned with.
+        ValueError: the scene on this worker is not the one the sweep was planned with.
     """
-    import socket
-
     from cachemodel.hardware import load_hardware
     from cachemodel.timing import load_calibration
 
-    from .catalogue import load_scene
-    from .experiment import compare
+    from .cells import CellSpec
+    from .variants import VARIANTS
 
-    t0 = time.perf_counter()
-    sc = load_scene(task["scene_source"])
-    if sc.sha256 != task["scene_sha256"]:
-        raise SweepError(f"scene {task['scene_source']!r} on {socket.gethostname()} has SHA-256 {sc.sha256[:16]}, "
-                         f"not {task['scene_sha256'][:16]} as when the sweep was planned")
     gpu = apply_hardware(load_hardware(task["hardware"]), task["hardware_params"])
     cal = load_calibration(task["calibration"])
-    cmp = compare(sc, variants=[task["variant"]], kinds=(task["rays"],), resolution=tuple(task["resolution"]),
-                  order=task["order"], seed=task["seed"], ao_samples=task["ao_samples"], gpu=gpu, calibration=cal,
-                  keep_per_ray=False, **task["kernel"])
-    (r,) = cmp.runs
-    row = r.row()
-    d = r.sim.to_dict()
-    metrics = {"n_rays": int(row["count"]), "mrays_per_s": row["mrays_per_s"],
-               "simd_efficiency": row["simd_efficiency"],
-               "uniform_instruction_share": row["uniform_instruction_share"],
-               "lines_per_request": row["lines_per_request"],
-               "l1_hit_rate": row["l1_hit_rate"], "l2_hit_rate": row["l2_hit_rate"],
-               "bank_conflict_rate": row["bank_conflict_rate"], "waves_per_cu": int(row["waves_per_cu"]),
-               "bound": row["bound"], "dram_read_bytes": int(d.get("dram", {}).get("read_bytes", r.sim.memory.dram_read_bytes)),
-               "embree_unexplained": int(row["embree_unexplained"]), "elapsed_s": time.perf_counter() - t0}
-    metrics = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}
-    return {"key": task["key"], "metrics": metrics, "worker": socket.gethostname()}
+    kernel = dict(task["kernel"])
+    leaf = kernel.pop("leaf_size", BUILD_PARAMS["leaf_size"])
+    chunk = kernel.pop("chunk_lanes", BUILD_PARAMS["chunk_lanes"])
+    names = {f.name for f in VARIANTS[task["variant"]].param_fields()}
+    spec = CellSpec(scene=task["scene_source"], scene_sha256=task["scene_sha256"], kind=task["rays"],
+                    variant=task["variant"], params={k: v for k, v in kernel.items() if k in names},
+                    resolution=tuple(task["resolution"]), order=task["order"], seed=task["seed"],
+                    ao_samples=task["ao_samples"], leaf_size=leaf, gpu=gpu, calibration=cal, timing="event",
+                    chunk_lanes=chunk, keep_per_ray=False)
+    rec = _cellcache.run_record_task(spec, task["key"], {}, raising=True)
+    rec.pop("inputs", None)  # the sweep writes its own
+    return rec
 
 
 def run_cell_reporting(task: dict) -> dict:
@@ -494,8 +468,8 @@ class SweepSummary:
 
 #: Metrics a result holds as counts (integers >= 0), and as labels (a string, or None without rays);
 #: every other metric is a finite number or None (a rate or ratio of nothing).
-COUNT_METRICS = ("n_rays", "waves_per_cu", "dram_read_bytes", "embree_unexplained")
-LABEL_METRICS = ("bound",)
+COUNT_METRICS = _cellcache.COUNT_METRICS
+LABEL_METRICS = _cellcache.LABEL_METRICS
 
 
 def read_cell(path: Path, key: str):
@@ -521,24 +495,9 @@ def read_cell(path: Path, key: str):
         return None, f"not a JSON object (a {type(rec).__name__})"
     if rec.get("key", key) != key:
         return None, f"the result of another cell ({rec.get('key')!r})"
-    metrics = rec.get("metrics")
-    if not isinstance(metrics, dict):
-        return None, "no metrics"
-    for k in RESULT_COLUMNS:
-        if k not in metrics:
-            return None, f"metric {k} missing"
-        v = metrics[k]
-        if k in LABEL_METRICS:
-            ok = v is None or isinstance(v, str)
-            kind = "a string"
-        elif k in COUNT_METRICS:
-            ok = isinstance(v, int) and not isinstance(v, bool) and v >= 0
-            kind = "a count"
-        else:
-            ok = v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
-            kind = "a finite number"
-        if not ok:
-            return None, f"metric {k} is not {kind} ({v!r})"
+    why = _cellcache.check_metrics(rec)
+    if why:
+        return None, why
     return rec, None
 
 

@@ -23,6 +23,7 @@ in CSV and JSON::
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -98,6 +99,34 @@ class Cell:
                    requests=int(m.requests), l1_accesses=int(m.l1.accesses), l1_hits=int(m.l1.hits),
                    l2_accesses=int(m.l2.accesses), l2_hits=int(m.l2.hits), bound_seconds={d["bound"]: seconds},
                    embree_unexplained=int(run.check.n_unexplained))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Cell":
+        """A cell from its fields as :func:`dataclasses.asdict` gives them, JSON-read (None for NaN).
+
+        Raises:
+            TypeError, ValueError: a field missing, unknown or of the wrong type.
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        if set(d) != names:
+            raise ValueError(f"fields {sorted(set(d) ^ names)} do not belong to a table cell")
+
+        def num(x):
+            if x is None:
+                return float("nan")
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise TypeError(f"{x!r} is not a number")
+            return float(x)
+
+        counts = {}
+        for k in names - {"seconds", "bound_seconds"}:
+            if isinstance(d[k], bool) or not isinstance(d[k], int) or d[k] < 0:
+                raise ValueError(f"{k} {d[k]!r} is not a count")
+            counts[k] = d[k]
+        if not isinstance(d["bound_seconds"], dict):
+            raise TypeError("bound_seconds is not an object")
+        return cls(seconds=num(d["seconds"]), bound_seconds={str(k): num(v) for k, v in d["bound_seconds"].items()},
+                   **counts)
 
     def __add__(self, other: "Cell") -> "Cell":
         bound = dict(self.bound_seconds)
@@ -398,7 +427,7 @@ class VariantTable:
 
 def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce2", "bounce3"),
             resolution=None, gpu=None, calibration=None, progress=None, workers=None, ray_progress=None,
-            on_ray_set=None, **params) -> VariantTable:
+            on_ray_set=None, cache=None, scheduler=None, on_todo=None, log=None, **params) -> VariantTable:
     """Trace and simulate every variant on every ray type of each scene, and lay the results out.
 
     Every (scene, ray type, variant) is a cell (:mod:`simt_raycast.cells`); all the
@@ -418,6 +447,13 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
             :func:`simt_raycast.cells.run_cells`).
         ray_progress: called with the rays finished after each slice of any run.
         on_ray_set: called with ``(kind, n_rays)`` when each scene's ray set of a kind is first made.
+        cache: a results folder (or :class:`~simt_raycast.cellcache.CellCache`): cells with a record
+            there are read, not run, and every cell run is written there as it finishes, so an
+            interrupted table resumes and a repeated one is read back (default: no cache).
+        scheduler: run the cells on a Dask cluster: its address, or ``"local"`` for a LocalCluster
+            of ``workers`` processes (default: this machine's worker processes).
+        on_todo: called with the number of cells to run (those without a record), before any runs.
+        log: called with a line of text for what is worth telling (a damaged record, the dashboard).
         **params: passed to :func:`~simt_raycast.experiment.compare` (order, seed, ao_samples,
             stack_entries, leaf_size, kernel parameters).
 
@@ -428,9 +464,8 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     from cachemodel.simulate import as_calibration, check_progress
 
     from .catalogue import check_scene_arg
-    from .cells import Workspace, run_cells
-    from .experiment import (as_resolution, check_kinds, check_variant_names, default_resolution, dispatch_fill,
-                             plan_cells)
+    from .cellcache import CellCache, run_records
+    from .experiment import as_resolution, check_kinds, check_variant_names
     from .variants import split_params
 
     # every argument checked before the first scene is loaded
@@ -447,31 +482,62 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
     split_params(check_variant_names(variants), {k: v for k, v in params.items() if k not in _COMPARE_ARGS})
     check_progress(progress)
     check_progress(ray_progress)
-    # resolution None: each scene's own (512x384 for a real scene, 256x192 for a built-in one)
-    each = [tuple(resolution) if resolution is not None else tuple(default_resolution(s)) for s in scenes]
-    common = set(each)
-    table = VariantTable(hardware=gpu.name, resolution=common.pop() if len(common) == 1 else ())
-    # a cell needs a run's statistics and Embree check only: its per-ray arrays are not kept
-    plans = [plan_cells(s, variants=variants, kinds=kinds, resolution=res, gpu=gpu, calibration=calibration,
-                        **{"keep_per_ray": False, **params}) for s, res in zip(scenes, each)]
-    specs = [c for p in plans for c in p.cells]
-    owner = [(p, res) for p, res in zip(plans, each) for _ in p.cells]
-    done: dict = {}
+    if cache is not None and not isinstance(cache, CellCache):
+        cache = CellCache(cache)
+    plans = plan_table(scenes, variants=variants, kinds=kinds, resolution=resolution, gpu=gpu,
+                       calibration=calibration, machine_memory=scheduler in (None, "local"), **params)
 
-    def reduce(i, run):  # each run becomes its table cell at once; the run is not kept
-        done[i] = (run.label, run.kind, Cell.of_run(run), dispatch_fill(run.sim))
-        if progress is not None:
+    def ticked(_i, _rec, cached):
+        if progress is not None and not cached:
             progress(1)
+
+    records = run_records([c for p in plans for c in p.cells], cache=cache, workers=workers, scheduler=scheduler,
+                          progress=ray_progress, on_ray_set=on_ray_set, on_record=ticked, log=log,
+                          workspace=plans_workspace(plans),
+                          on_todo=None if on_todo is None else (lambda todo: on_todo(len(todo))))
+    return table_of(plans, records, gpu, table_resolutions(scenes, resolution))
+
+
+def plan_table(scenes, *, variants=None, kinds=(), resolution=None, gpu=None, calibration=None,
+               machine_memory: bool = True, **params) -> list:
+    """The :class:`~simt_raycast.experiment.Plan` of each scene of a table (its arguments checked by
+    :func:`measure`): cells of every ray type and variant, at the scene's resolution (``resolution``,
+    or the scene's default), no per-ray arrays kept."""
+    from .experiment import plan_cells
+
+    return [plan_cells(s, variants=variants, kinds=kinds, resolution=res, gpu=gpu, calibration=calibration,
+                       machine_memory=machine_memory, **{"keep_per_ray": False, **params})
+            for s, res in zip(scenes, table_resolutions(scenes, resolution))]
+
+
+def table_resolutions(scenes, resolution=None) -> list:
+    """Each scene's resolution in a table: ``resolution``, or (None) the scene's own default
+    (512x384 for a real scene, 256x192 for a built-in one)."""
+    from .experiment import default_resolution
+
+    return [tuple(resolution) if resolution is not None else tuple(default_resolution(s)) for s in scenes]
+
+
+def plans_workspace(plans):
+    """A :class:`~simt_raycast.cells.Workspace` holding the scenes and trees of ``plans``."""
+    from .cells import Workspace
 
     ws = Workspace()
     for p in plans:
         ws.add(p.accel, p.cells[0].leaf_size if p.cells else 1)
-    run_cells(specs, workers=workers, progress=ray_progress, on_result=reduce, on_ray_set=on_ray_set, keep=False,
-              workspace=ws)
-    for i, (p, res) in enumerate(owner):  # in the order of the plans, whatever the order the cells finished in
-        row, kind, cell, fill = done[i]
-        table.add_cell(p.scene, row, kind, cell, resolution=res)
-        table.dispatches.append((f"{p.scene.name} {row} {kind}", fill))
+    return ws
+
+
+def table_of(plans, records, gpu, resolutions=None) -> "VariantTable":
+    """The table of ``plans`` from their cells' records (in the plans' cell order); ``resolutions``: each
+    plan's (default: the plan's own)."""
+    resolutions = [tuple(p.resolution) for p in plans] if resolutions is None else [tuple(r) for r in resolutions]
+    common = set(resolutions)
+    table = VariantTable(hardware=gpu.name, resolution=common.pop() if len(common) == 1 else ())
+    owner = [(p, res) for p, res in zip(plans, resolutions) for _ in p.cells]
+    for (p, res), rec in zip(owner, records):  # in the order of the plans, whatever the order they finished in
+        table.add_cell(p.scene, rec["label"], rec["kind"], Cell.from_dict(rec["cell"]), resolution=res)
+        table.dispatches.append((f"{p.scene.name} {rec['label']} {rec['kind']}", rec["fill"]))
     return table
 
 

@@ -131,7 +131,8 @@ def test_ctrl_c_stops_the_workers_and_says_so_in_one_line(tmp_path):
     out, err = p.communicate(timeout=60)
     assert len(workers) == 2
     assert p.returncode == 130, err
-    assert err.strip().splitlines() == ["simt-raycast: interrupted"]
+    (line,) = err.strip().splitlines()
+    assert line.startswith("simt-raycast: table interrupted; the runs finished so far are kept in ")
     for w in workers:
         with pytest.raises(ProcessLookupError):
             os.kill(w, 0)

@@ -51,14 +51,15 @@ def test_table_and_picture_arguments_read_as_typed_and_reach_the_variants(monkey
         assert "--treelet-nodes" in helptext and "--stack-entry-bytes" in helptext, name
     seen = {}
 
-    def fake_measure(scenes, **kw):
+    def fake_plan_table(scenes, **kw):
         seen.update(kw, scenes=scenes)
-        return table.VariantTable(hardware="fury-x", resolution=kw["resolution"])
+        raise ValueError("planned")  # what the command asked for is all this test needs
 
-    monkeypatch.setattr(table, "measure", fake_measure)
+    monkeypatch.setattr(table, "plan_table", fake_plan_table)
     assert main(["table", "--scenes", "bumpy,bumpy", "--rays", "primary,ao,primary", "--no-progress",
                  "--variants", "stack-lds,singular_localStack,implicit", "--treelet-nodes", "64",
-                 "--stack-entry-bytes", "2"]) == 0
+                 "--stack-entry-bytes", "2"]) == 2
+    assert "planned" in _err(capsys)
     assert seen["scenes"] == ["bumpy"] and seen["kinds"] == ["primary", "ao"]
     assert seen["variants"] == ["stack-lds", "implicit"]  # an alias and its name are one row, traced once
     assert seen["treelet_nodes"] == 64 and seen["stack_entry_bytes"] == 2
