@@ -1064,6 +1064,151 @@ def issue_costs(program, gpu, instruction_scale: float = 1.0) -> np.ndarray:
 WAIT_DEFAULT = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 
+@wp.kernel(enable_backward=False, module="cachemodel_eventsim_store")
+def _compact_kernel(seg_k: wp.array(dtype=wp.int64), seg_wave: wp.array(dtype=wp.int64),
+                    k_pc: wp.array(dtype=wp.int32), k_lds: wp.array(dtype=wp.float64),
+                    k_req: wp.array(dtype=wp.int64), q_line: wp.array(dtype=wp.uint64),
+                    q_full: wp.array(dtype=wp.uint64), w_kstart: wp.array(dtype=wp.int64),
+                    w_kend: wp.array(dtype=wp.int64), w_gid: wp.array(dtype=wp.int64),
+                    new_k: wp.array(dtype=wp.int64), totals: wp.array(dtype=wp.int64)):
+    # Move the remaining instructions (and their requests) of the waves still running to the
+    # front of the instruction store, in place: the segments come in ascending order of their
+    # first instruction, so every one moves down, over space no later segment still needs.
+    n = seg_k.shape[0]
+    dk = wp.int64(0)
+    dq = wp.int64(0)
+    i = int(0)
+    while i < n:
+        ks = seg_k[i]
+        wi = int(seg_wave[i])
+        ke = w_kend[wi]
+        q0 = k_req[ks]
+        q1 = k_req[ke]
+        j = wp.int64(0)
+        while j < q1 - q0:
+            q_line[dq + j] = q_line[q0 + j]
+            q_full[dq + j] = q_full[q0 + j]
+            j += wp.int64(1)
+        j = wp.int64(0)
+        while j < ke - ks:
+            k_pc[dk + j] = k_pc[ks + j]
+            k_lds[dk + j] = k_lds[ks + j]
+            k_req[dk + j] = k_req[ks + j] - q0 + dq
+            j += wp.int64(1)
+        new_k[i] = dk
+        w_kstart[i] = dk
+        w_kend[i] = dk + (ke - ks)
+        w_gid[i] = w_gid[wi]
+        dk = dk + (ke - ks)
+        dq = dq + (q1 - q0)
+        i += 1
+    k_req[dk] = dq
+    totals[0] = dk
+    totals[1] = dq
+
+
+class _InstructionStore:
+    """The wave instructions the event kernel reads: per instruction its pc, LDS cycles and first
+    request, per request its line and write mask, per wave its instructions and global id.
+
+    Chunks are appended; when one does not fit, the remaining instructions of the waves still
+    running are moved to the front (:func:`_compact_kernel`, in place), and the store grows to
+    1.5 times what it then needs where that would leave less than a third free, so an instruction
+    is moved at most twice on average however small the chunks, and memory stays within 1.5 times
+    the resident waves' remaining instructions plus a chunk.
+    """
+
+    def __init__(self, resident_waves: int):
+        self.nk = self.nq = self.nw = 0
+        self.resident_waves = int(resident_waves)
+        self.compactions = 0  #: times the store was compacted (for tests)
+        self._alloc(1 << 12, 1 << 12, 1 << 8)
+        self.k_req[0] = 0
+
+    def _alloc(self, cap_k: int, cap_q: int, cap_w: int) -> None:
+        old = getattr(self, "k_pc", None)
+        fields = {"k_pc": (cap_k, np.int32), "k_lds": (cap_k, np.float64), "k_req": (cap_k + 1, np.int64),
+                  "q_line": (cap_q, np.uint64), "q_full": (cap_q, np.uint64), "w_kstart": (cap_w, np.int64),
+                  "w_kend": (cap_w, np.int64), "w_gid": (cap_w, np.int64)}
+        used = {"k_pc": self.nk, "k_lds": self.nk, "k_req": self.nk + 1, "q_line": self.nq, "q_full": self.nq,
+                "w_kstart": self.nw, "w_kend": self.nw, "w_gid": self.nw}
+        for name, (cap, dt) in fields.items():
+            if old is None:
+                setattr(self, name, np.empty(cap, dt))
+                continue
+            a = getattr(self, name)
+            if cap == len(a):
+                continue
+            setattr(self, name, None)
+            try:
+                # in place where nothing else holds it (a large block is remapped, not copied, so the
+                # old and the new never sit in memory together)
+                a.resize(cap, refcheck=True)
+            except ValueError:
+                b = np.empty(cap, dt)
+                b[:used[name]] = a[:used[name]]
+                a = b
+            setattr(self, name, a)
+
+    def compact(self, s_wave: np.ndarray, s_k: np.ndarray) -> None:
+        """Keep only the remaining instructions of the waves still running (renumbering their slots)."""
+        live = np.flatnonzero(s_wave >= 0)
+        live = live[np.argsort(s_k[live], kind="stable")]
+        n = len(live)
+        new_k = np.zeros(max(n, 1), np.int64)
+        totals = np.zeros(2, np.int64)
+        wp.launch(_compact_kernel, dim=1, device="cpu", inputs=[
+            cpu_array(s_k[live].astype(np.int64), wp.int64), cpu_array(s_wave[live].astype(np.int64), wp.int64),
+            cpu_array(self.k_pc, wp.int32), cpu_array(self.k_lds, wp.float64), cpu_array(self.k_req, wp.int64),
+            cpu_array(self.q_line, wp.uint64), cpu_array(self.q_full, wp.uint64),
+            cpu_array(self.w_kstart, wp.int64), cpu_array(self.w_kend, wp.int64), cpu_array(self.w_gid, wp.int64),
+            cpu_array(new_k, wp.int64), cpu_array(totals, wp.int64)])
+        s_k[live] = new_k[:n]
+        s_wave[live] = np.arange(n, dtype=np.int64)
+        self.nk, self.nq, self.nw = int(totals[0]), int(totals[1]), n
+        self.compactions += 1
+
+    def append(self, k_pc, k_lds, k_req, q_line, q_full, w_start, w_end, gid, s_wave, s_k) -> int:
+        """Add a chunk's instructions (``k_req``, ``w_start`` and ``w_end`` numbered from 0); returns the
+        store index of its first wave."""
+        nk, nq, nw = len(k_pc), len(q_line), len(gid)
+        if not self.nw and nw:
+            # sized once, from the first chunk, for the resident waves' instructions plus a chunk like it
+            # (memory growing by steps is written twice, and its first touch is slow); grown if need be
+            waves = self.resident_waves + nw
+            self._alloc(max(len(self.k_pc), waves * nk // nw), max(len(self.q_line), waves * nq // nw),
+                        max(len(self.w_gid), waves))
+        if (self.nk + nk > len(self.k_pc) or self.nq + nq > len(self.q_line) or self.nw + nw > len(self.w_gid)):
+            self.compact(s_wave, s_k)
+            # at least a third left free after this chunk: the next compaction is that far off, so
+            # an instruction is moved at most twice on average
+            need_k, need_q, need_w = self.nk + nk, self.nq + nq, self.nw + nw
+            if 3 * need_k > 2 * len(self.k_pc) or 3 * need_q > 2 * len(self.q_line) or 3 * need_w > 2 * len(self.w_gid):
+                self._alloc(max(len(self.k_pc), int(1.5 * need_k)), max(len(self.q_line), int(1.5 * need_q)),
+                            max(len(self.w_gid), int(1.5 * need_w)))
+        k0, q0, w0 = self.nk, self.nq, self.nw
+        self.k_pc[k0:k0 + nk] = k_pc
+        self.k_lds[k0:k0 + nk] = k_lds
+        self.k_req[k0:k0 + nk + 1] = k_req + q0
+        self.q_line[q0:q0 + nq] = q_line
+        self.q_full[q0:q0 + nq] = q_full
+        self.w_kstart[w0:w0 + nw] = w_start + k0
+        self.w_kend[w0:w0 + nw] = w_end + k0
+        self.w_gid[w0:w0 + nw] = gid
+        self.nk, self.nq, self.nw = k0 + nk, q0 + nq, w0 + nw
+        return w0
+
+    def views(self) -> dict:
+        """The used part of every array (at least one element each, as the kernel's inputs need)."""
+        def used(name, n):
+            a = getattr(self, name)
+            return a[:max(n, 1)]
+        return {"k_pc": used("k_pc", self.nk), "k_lds": used("k_lds", self.nk), "k_req": used("k_req", self.nk + 1),
+                "q_line": used("q_line", self.nq), "q_full": used("q_full", self.nq),
+                "w_kstart": used("w_kstart", self.nw), "w_kend": used("w_kend", self.nw),
+                "w_gid": used("w_gid", self.nw)}
+
+
 class EventSimulator:
     """The event simulation's state, fed chunk by chunk of whole workgroups.
 
@@ -1078,10 +1223,12 @@ class EventSimulator:
             instructions, only take the wave's own issue turns).
 
     Each :meth:`feed` simulates until a free CU block needs a workgroup not
-    fed yet; :meth:`finish` runs the rest. The waves still running when a
-    chunk pauses keep their remaining instructions, copied to the front of the
-    next chunk's store, so memory stays bounded by a chunk plus the resident
-    waves and the result is bit-identical for any chunking.
+    fed yet; :meth:`finish` runs the rest. Chunks are appended to one
+    instruction store (:class:`_InstructionStore`), whose waves still running
+    keep their remaining instructions when it is compacted, so memory stays
+    bounded by a chunk plus the resident waves, each instruction is copied a
+    bounded number of times whatever the chunking, and the result is
+    bit-identical for any chunking.
     """
 
     def __init__(self, gpu, program, occupancy: int, overhead_ops: float = 0.0, overhead_simd_share: float = 0.5):
@@ -1093,7 +1240,7 @@ class EventSimulator:
         if not 0 <= overhead_simd_share <= 1:
             raise ValueError(f"overhead_simd_share must be in 0..1, got {overhead_simd_share}")
         pl = gpu.pipeline
-        self.gpu, self.program, self.occupancy = gpu, program, int(occupancy)
+        self.gpu, self.program, self.occupancy, self.wpw = gpu, program, int(occupancy), int(wpw)
         self.overhead_ops, self.overhead_simd_share = float(overhead_ops), float(overhead_simd_share)
         cus = gpu.cus
         line = gpu.l2.line_bytes
@@ -1208,53 +1355,26 @@ class EventSimulator:
         self.acc = f(N_CAUSES)
         self.vmc = f(N_VM)
         self.busy = f(cus * N_BUSY)
-        # the instruction store of waves still running
-        self._store = None
+        # the instructions of the waves fed (and still running)
+        self._store = _InstructionStore(S)
+        self._first_new = 0
         self.n_waves_fed = 0
         # per-wave records, in the order waves end
         self._rec = {k: [] for k in ("gid", "start", "end", "l1req", "l1miss")}
 
     def feed(self, rep, req, lds, events, final: bool = False) -> None:
         """Add a chunk (its events, replay, requests and LDS cycles) and simulate as far as it allows."""
-        k_pc = rep.winstr_pc.astype(np.int32)
-        k_req = np.ascontiguousarray(req.winstr_req_start, np.int64)
+        if self.n_waves_fed and int(self.ist[IS_NEXT_WG]) * self.wpw < self.n_waves_fed:
+            raise RuntimeError("a chunk follows one that ended in a partial workgroup; only the last chunk may")
         k_lds = np.zeros(rep.n_winstr, np.float64)
         if len(lds.lds_winstr):
             k_lds[lds.lds_winstr] = lds.cycles
-        q_line = np.ascontiguousarray(req.req_line, np.uint64)
-        q_full = self._write_coverage(events, rep, req)
-        w_start = rep.wave_winstr_start[:-1].astype(np.int64)
-        w_end = rep.wave_winstr_start[1:].astype(np.int64)
-        gid = self.n_waves_fed + np.arange(rep.n_waves, dtype=np.int64)
-        # prepend the remaining instructions of the waves still running
-        live = np.flatnonzero(self.s_wave >= 0)
-        n_live = len(live)
-        if n_live:
-            st = self._store
-            lw = self.s_wave[live]
-            ks, ke = self.s_k[live], st["w_kend"][lw]
-            nk = ke - ks
-            kidx = _ranges(ks, nk)
-            qs, qe = st["k_req"][kidx], st["k_req"][kidx + 1]
-            qidx = _ranges(qs, qe - qs)
-            c_req = np.concatenate([[0], np.cumsum(qe - qs)]).astype(np.int64)
-            nq_old = int(c_req[-1])
-            k_pc = np.concatenate([st["k_pc"][kidx], k_pc])
-            k_lds = np.concatenate([st["k_lds"][kidx], k_lds])
-            k_req = np.concatenate([c_req[:-1], k_req + nq_old])
-            q_line = np.concatenate([st["q_line"][qidx], q_line])
-            q_full = np.concatenate([st["q_full"][qidx], q_full])
-            c_k = np.concatenate([[0], np.cumsum(nk)]).astype(np.int64)
-            nk_old = int(c_k[-1])
-            w_start = np.concatenate([c_k[:-1], w_start + nk_old])
-            w_end = np.concatenate([c_k[1:], w_end + nk_old])
-            gid = np.concatenate([st["w_gid"][lw], gid])
-            self.s_wave[live] = np.arange(n_live, dtype=np.int64)
-            self.s_k[live] = c_k[:-1]
-        self._store = {"k_pc": k_pc, "k_req": k_req, "k_lds": k_lds, "q_line": q_line, "q_full": q_full,
-                       "w_kend": w_end, "w_gid": gid}
+        w = rep.wave_winstr_start
+        self._first_new = self._store.append(
+            rep.winstr_pc, k_lds, req.winstr_req_start, req.req_line, self._write_coverage(events, rep, req),
+            w[:-1], w[1:], self.n_waves_fed + np.arange(rep.n_waves, dtype=np.int64), self.s_wave, self.s_k)
         self.n_waves_fed += rep.n_waves
-        self._run(w_start, n_live, final)
+        self._run(self._first_new, final)
 
     def _write_coverage(self, events, rep, req) -> np.ndarray:
         """Per request: the bytes of its line a write's lanes write (GCN's L2 byte mask); 0 for reads."""
@@ -1281,30 +1401,23 @@ class EventSimulator:
 
     def finish(self) -> None:
         """Simulate to the end: no more workgroups will come."""
-        if self._store is None:
+        if not self.n_waves_fed:
             return
-        self._run(self._w_start, self._first_new, True)
+        self._run(self._first_new, True)
 
-    def _run(self, w_start, first_new, final):
-        st = self._store
-        self._w_start = np.ascontiguousarray(w_start, np.int64)
-        self._first_new = first_new
-        n_w = max(len(st["w_gid"]), 1)
+    def _run(self, first_new, final):
+        st = self._store.views()
+        n_w = max(self._store.nw, 1)
         out = {"gid": np.zeros(n_w, np.int64), "start": np.zeros(n_w), "end": np.zeros(n_w),
                "l1req": np.zeros(n_w, np.int64), "l1miss": np.zeros(n_w, np.int64), "n": np.zeros(1, np.int64)}
-        k_req = st["k_req"] if len(st["k_req"]) else np.zeros(1, np.int64)
-        ensure = lambda a, dt: a if len(a) else np.zeros(1, dt)  # noqa: E731
-        first_new_gid = int(st["w_gid"][first_new]) if first_new < len(st["w_gid"]) else self.n_waves_fed
+        first_new_gid = int(st["w_gid"][first_new]) if first_new < self._store.nw else self.n_waves_fed
         wp.launch(_event_kernel, dim=1, device="cpu", inputs=[
             cpu_array(self.cfi, wp.int64), cpu_array(self.cff, wp.float64),
             cpu_array(self.pc_kind, wp.int32), cpu_array(self.pc_space, wp.int32), cpu_array(self.pc_cost, wp.float64),
             cpu_array(self.pc_ta, wp.float64), cpu_array(self.pc_wait, wp.uint64),
-            cpu_array(ensure(st["k_pc"], np.int32), wp.int32), cpu_array(k_req, wp.int64),
-            cpu_array(ensure(st["k_lds"], np.float64), wp.float64),
-            cpu_array(ensure(st["q_line"], np.uint64), wp.uint64),
-            cpu_array(ensure(st["q_full"], np.uint64), wp.uint64),
-            cpu_array(ensure(self._w_start, np.int64), wp.int64), cpu_array(ensure(st["w_kend"], np.int64), wp.int64),
-            cpu_array(ensure(st["w_gid"], np.int64), wp.int64),
+            cpu_array(st["k_pc"], wp.int32), cpu_array(st["k_req"], wp.int64), cpu_array(st["k_lds"], wp.float64),
+            cpu_array(st["q_line"], wp.uint64), cpu_array(st["q_full"], wp.uint64),
+            cpu_array(st["w_kstart"], wp.int64), cpu_array(st["w_kend"], wp.int64), cpu_array(st["w_gid"], wp.int64),
             int(first_new), wp.int64(first_new_gid), wp.int64(self.n_waves_fed), int(bool(final)),
             cpu_array(self.ist, wp.int64), cpu_array(self.fac, wp.float64), cpu_array(self.heap_t, wp.float64),
             cpu_array(self.heap_s, wp.int32), cpu_array(self.fifo_blk, wp.int32), cpu_array(self.fifo_t, wp.float64),
@@ -1348,15 +1461,3 @@ class EventSimulator:
         rec = {k: np.concatenate(v) if v else np.zeros(0) for k, v in self._rec.items()}
         order = np.argsort(rec["gid"], kind="stable")
         return {k: v[order] for k, v in rec.items()}
-
-
-def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Concatenated ``arange(s, s + c)`` for each start and count (vectorised)."""
-    counts = np.asarray(counts, np.int64)
-    total = int(counts.sum())
-    if total == 0:
-        return np.zeros(0, np.int64)
-    ends = np.cumsum(counts)
-    idx = np.arange(total, dtype=np.int64)
-    rep_start = np.repeat(np.asarray(starts, np.int64) - (ends - counts), counts)
-    return idx + rep_start

@@ -677,3 +677,27 @@ def test_run_sensitivity_traces_each_configuration_once_more(tmp_path, capsys):
     lds = sens["constants"]["stack_entries"]
     assert lds["=16"]["stack-lds"] == sens["baseline_mrays_per_s"]["stack-lds"]
     assert lds["=128"]["stack-lds"] > 0
+
+
+def test_the_instruction_store_compacts_under_one_workgroup_chunks_with_the_same_result():
+    # a cooperative trace (hundreds of instructions a wave) on a 1-CU GPU (12 resident waves of 48)
+    # fed one workgroup at a time: the store moves the resident waves' remaining instructions to its
+    # front many times, and the numbers stay those of the whole trace fed at once
+    from simt_raycast import load_scene, run as trace
+    from simt_raycast.accel import build_accel
+    from simt_raycast.rays import make_rays
+
+    scene = load_scene("bumpy")
+    res = trace("partition-copy", build_accel(scene), make_rays(scene, "bounce1", 64, 48, order="tile8"))
+    gpu = dataclasses.replace(FURY_X, cus=1, scalar=dataclasses.replace(FURY_X.scalar, shared_by_cus=1))
+    whole = Simulator(res.program, gpu, calibration=CAL0)
+    whole.feed(res.events)
+    parts = Simulator(res.program, gpu, calibration=CAL0)
+    step = parts.lanes_per_chunk
+    for lo in range(0, res.events.n_lanes, step):
+        parts.feed(res.events.lanes(lo, min(lo + step, res.events.n_lanes)))
+    assert parts._ev._store.compactions >= 2 and whole._ev._store.compactions == 0
+    a, b = whole.result(), parts.result()
+    assert a.to_dict() == b.to_dict()
+    for k, v in a.per_wave.items():
+        assert np.array_equal(b.per_wave[k], v), k
