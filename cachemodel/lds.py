@@ -178,6 +178,21 @@ def _lds_kernel(
         # a uniform instruction has one event for all its lanes: every lane reads its word
         uni = evstart[k + wp.int64(1)] - p == wp.int64(1)
         m = winstr_mask[k]
+        # Lanes reading the words the first lane of their half-wave reads add nothing (a broadcast),
+        # so a uniform read or write costs each half-wave what one lane alone costs: model the
+        # leader only, in one half-wave, and count that half-wave once per active one.
+        same_halves = int(0)
+        if uni and not atomic and m != wp.uint64(0):
+            g = int(0)
+            while g * lanes_per_cycle < 64:
+                width = wp.min(lanes_per_cycle, 64 - g * lanes_per_cycle)
+                gm = wp.uint64(0xFFFFFFFFFFFFFFFF)
+                if width < 64:
+                    gm = ((wp.uint64(1) << wp.uint64(width)) - wp.uint64(1)) << wp.uint64(g * lanes_per_cycle)
+                if (m & gm) != wp.uint64(0):
+                    same_halves = same_halves + 1
+                g = g + 1
+            m = m & (wp.uint64(0) - m)
         while m != wp.uint64(0):
             low = m & (wp.uint64(0) - m)
             m = m ^ low
@@ -234,6 +249,8 @@ def _lds_kernel(
                 word = word + wp.uint64(1)
         if group_end > 0:
             acc = _close_half(words, worst, banks, acc)
+        if same_halves > 1:
+            acc = acc * wp.int64(same_halves)
         out_cycles[ii] = acc[0]
         out_conflict[ii] = acc[1]
         out_halves[ii] = acc[2]

@@ -162,3 +162,36 @@ def test_misaligned_and_odd_geometries_against_hand_reference():
         for spread in (64, 1024, 1 << 20):
             addrs = [None if rng.random() < 0.2 else int(a) for a in rng.integers(0, spread, 64)]
             one_lds(addrs, size=size, banks=banks, bank_bytes=bank_bytes, lanes_per_cycle=lanes_per_cycle)
+
+
+def _uniform(addr: int, mask: int, size: int, kind=Kind.LOAD, **kw):
+    """LDS result of one uniform wave instruction: one event (the leader's) for every lane of ``mask``."""
+    from cachemodel.replay import ReplayResult
+
+    prog = Program("lds", instrs((0, "LDS", kind, Space.LDS, size)), Op(0))
+    leader = (mask & -mask).bit_length() - 1
+    ev = Events(lane=np.array([leader], np.uint32), pc=np.zeros(1, np.uint16), addr=np.array([addr], np.uint64),
+                depth=np.zeros(1, np.uint8), n_lanes=64)
+    rep = ReplayResult(n_waves=1, wave_size=64, n_lanes=64, winstr_wave=np.zeros(1, np.int32),
+                       winstr_pc=np.zeros(1, np.uint16), winstr_mask=np.array([mask], np.uint64),
+                       winstr_active=np.array([bin(mask).count("1")], np.uint8),
+                       winstr_event_start=np.array([0, 1], np.int64), wave_winstr_start=np.array([0, 1], np.int64),
+                       lane_event=np.zeros(1, np.int64), loop_iterations=np.zeros(1, np.int64))
+    res = lds_conflicts(prog, ev, rep, **kw)
+    return int(res.cycles[0]), int(res.conflict_cycles[0]), int(res.active_halves[0])
+
+
+@pytest.mark.parametrize("mask", [1, 0b101, (1 << 40) | 1, 1 << 63, (1 << 64) - 1, 0xFFFF0000FFFF0000])
+@pytest.mark.parametrize("addr, size", [(0, 4), (6, 4), (8, 8), (4, 16), (2, 256), (0, 132)])
+@pytest.mark.parametrize("lanes_per_cycle", [16, 32, 64])
+def test_a_uniform_access_costs_every_lane_reading_the_leaders_words(mask, addr, size, lanes_per_cycle):
+    # every lane of EXEC accesses the leader's bytes: a broadcast in each active half-wave, so the
+    # instruction costs each active half-wave what the leader alone costs (256 bytes: two words a bank)
+    lanes = {i: addr for i in range(64) if mask >> i & 1}
+    assert _uniform(addr, mask, size, lanes_per_cycle=lanes_per_cycle) == hand_reference(
+        lanes, size, lanes_per_cycle=lanes_per_cycle)
+
+
+def test_a_uniform_atomic_serialises_its_lanes():
+    # no broadcast for atomics: 32 lanes of a half-wave updating one word take 32 cycles
+    assert _uniform(0, (1 << 64) - 1, 4, kind=Kind.ATOMIC) == (64, 62, 2)
