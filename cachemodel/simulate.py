@@ -23,7 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 
+from ._warp import cpu_array
 from .atomicio import atomic_write
 from .coalescer import coalesce
 from .hardware import FURY_X, GpuConfig, as_gpu
@@ -226,6 +228,60 @@ class SimulationResult:
         return "\n".join(out)
 
 
+_DepthCounts = wp.types.vector(length=N_DEPTHS, dtype=wp.int64)
+
+
+@wp.kernel(enable_backward=False, module="cachemodel_simulate_stats")
+def _stats_kernel(winstr_pc: wp.array(dtype=wp.uint16), winstr_active: wp.array(dtype=wp.uint8),
+                  winstr_wave: wp.array(dtype=wp.int32), evstart: wp.array(dtype=wp.int64),
+                  lane_event: wp.array(dtype=wp.int64), depth: wp.array(dtype=wp.uint8),
+                  uniform_pc: wp.array(dtype=wp.uint8), by_pc_n: wp.array(dtype=wp.int64),
+                  by_pc_l: wp.array(dtype=wp.int64), depth_lanes: wp.array(dtype=wp.int64),
+                  depth_instr: wp.array(dtype=wp.int64), wave_lane_instr: wp.array(dtype=wp.int64),
+                  wave_active: wp.array(dtype=wp.int64), totals: wp.array(dtype=wp.int64)):
+    # One pass over a piece's wave instructions, in order, for every count the simulation keeps of
+    # them: per pc its instructions and active lanes; per wave its lane (not wave-uniform)
+    # instructions and their active lanes; the lane instructions' events per BVH depth and the
+    # lane instructions touching each depth (a depth's stamp is the last instruction that counted
+    # it, as in cachemodel.replay's depth counts); totals [uniform instructions, active lanes of
+    # the lane instructions]. The by-pc and by-depth counts add to what they hold.
+    lanes = _DepthCounts()
+    instrs = _DepthCounts()
+    stamp = _DepthCounts()
+    for d in range(N_DEPTHS):
+        stamp[d] = wp.int64(-1)
+    n_uniform = wp.int64(0)
+    active = wp.int64(0)
+    n_k = wp.int64(winstr_pc.shape[0])
+    k = wp.int64(0)
+    while k < n_k:
+        pc = int(winstr_pc[k])
+        a = wp.int64(winstr_active[k])
+        by_pc_n[pc] = by_pc_n[pc] + wp.int64(1)
+        by_pc_l[pc] = by_pc_l[pc] + a
+        if uniform_pc[pc] != wp.uint8(0):
+            n_uniform = n_uniform + wp.int64(1)
+        else:
+            w = int(winstr_wave[k])
+            wave_lane_instr[w] = wave_lane_instr[w] + wp.int64(1)
+            wave_active[w] = wave_active[w] + a
+            active = active + a
+            p = evstart[k]
+            end = evstart[k + wp.int64(1)]
+            while p < end:
+                d = int(depth[lane_event[p]])
+                lanes[d] = lanes[d] + wp.int64(1)
+                instrs[d] = instrs[d] + wp.where(stamp[d] != k, wp.int64(1), wp.int64(0))
+                stamp[d] = k
+                p = p + wp.int64(1)
+        k = k + wp.int64(1)
+    for d in range(N_DEPTHS):
+        depth_lanes[d] = depth_lanes[d] + lanes[d]
+        depth_instr[d] = depth_instr[d] + instrs[d]
+    totals[0] = n_uniform
+    totals[1] = active
+
+
 #: Events a :class:`Simulator` replays and simulates at once: a larger chunk is fed in pieces.
 FEED_EVENTS = 1 << 20
 
@@ -288,6 +344,7 @@ class Simulator:
         self._uniform_pc = np.zeros(MAX_PCS, bool)
         for ins in program.instrs:
             self._uniform_pc[ins.pc] = ins.uniform
+        self._uniform_u8 = self._uniform_pc.astype(np.uint8)
         self._by_pc_n = np.zeros(MAX_PCS, np.int64)
         self._by_pc_l = np.zeros(MAX_PCS, np.int64)
         self._d_lanes = np.zeros(N_DEPTHS, np.int64)
@@ -350,19 +407,13 @@ class Simulator:
         self._n_lanes += ev.n_lanes
         self._n_events += len(ev)
         self._n_k += rep.n_winstr
-        lane = ~self._uniform_pc[rep.winstr_pc]
-        self._n_uniform += rep.n_winstr - int(np.count_nonzero(lane))
-        self._active += int(rep.winstr_active[lane].sum(dtype=np.int64))
         self._loops += int(rep.loop_iterations.sum())
-        self._by_pc_n += np.bincount(rep.winstr_pc, minlength=MAX_PCS)
-        self._by_pc_l += np.bincount(rep.winstr_pc, weights=rep.winstr_active, minlength=MAX_PCS).astype(np.int64)
-        dl, di = rep.depth_counts(ev)
-        self._d_lanes += dl
-        self._d_instr += di
         self._wave_instr.append(np.diff(rep.wave_winstr_start).astype(np.int64))
-        self._wave_lane_instr.append(np.bincount(rep.winstr_wave[lane], minlength=rep.n_waves).astype(np.int64))
-        self._wave_active.append(np.bincount(rep.winstr_wave[lane], weights=rep.winstr_active[lane],
-                                             minlength=rep.n_waves).astype(np.int64))
+        wave_lane_instr, wave_active = np.zeros(rep.n_waves, np.int64), np.zeros(rep.n_waves, np.int64)
+        if rep.n_winstr:
+            self._count(rep, ev, wave_lane_instr, wave_active)
+        self._wave_lane_instr.append(wave_lane_instr)
+        self._wave_active.append(wave_active)
         if self._ev is not None:
             pass  # the event simulation counts each wave's L1 requests itself
         elif req.n_requests:
@@ -371,6 +422,19 @@ class Simulator:
                                                 minlength=rep.n_waves).astype(np.int64))
         else:
             self._wave_l1req.append(np.zeros(rep.n_waves, np.int64))
+
+    def _count(self, rep, ev: Events, wave_lane_instr: np.ndarray, wave_active: np.ndarray) -> None:
+        """Add a piece's counts by pc, by depth and by wave, in one native pass (:func:`_stats_kernel`)."""
+        totals = np.zeros(2, np.int64)
+        wp.launch(_stats_kernel, dim=1, device="cpu", inputs=[
+            cpu_array(rep.winstr_pc, wp.uint16), cpu_array(rep.winstr_active, wp.uint8),
+            cpu_array(rep.winstr_wave, wp.int32), cpu_array(rep.winstr_event_start, wp.int64),
+            cpu_array(rep.lane_event, wp.int64), cpu_array(ev.depth, wp.uint8),
+            cpu_array(self._uniform_u8, wp.uint8), cpu_array(self._by_pc_n, wp.int64),
+            cpu_array(self._by_pc_l, wp.int64), cpu_array(self._d_lanes, wp.int64), cpu_array(self._d_instr, wp.int64),
+            cpu_array(wave_lane_instr, wp.int64), cpu_array(wave_active, wp.int64), cpu_array(totals, wp.int64)])
+        self._n_uniform += int(totals[0])
+        self._active += int(totals[1])
 
     def result(self) -> SimulationResult:
         """Close the run (the event model runs to its end; dirty L2 lines written back) and report it."""
