@@ -40,9 +40,11 @@ def _block(nbytes: int) -> np.ndarray:
         fits = [b for b in free if b.nbytes >= nbytes]
         if fits:
             return min(fits, key=lambda b: b.nbytes)
-        if len(_BLOCKS) >= _BLOCKS_KEPT and free:
-            drop = min(free, key=lambda b: b.nbytes)
-            del _BLOCKS[next(i for i, b in enumerate(_BLOCKS) if b is drop)]  # by identity: == compares arrays
+        # a free block too small for this request is too small for the ones after it (a run's slices
+        # grow to a steady size after its first): dropped, not kept resident beside the new one
+        small = {id(b) for b in free}
+        del free
+        _BLOCKS[:] = [b for b in _BLOCKS if id(b) not in small]
         blk = np.empty(nbytes, dtype=np.uint8)
         if len(_BLOCKS) < _BLOCKS_KEPT:
             _BLOCKS.append(blk)
