@@ -349,7 +349,7 @@ def lookup(specs, cache: CellCache | None, *, log=None, keys=None) -> tuple:
 
 def run_records(specs, *, cache: CellCache | None = None, workers: int | None = None, scheduler: str | None = None,
                 progress=None, on_ray_set=None, on_record=None, on_todo=None, log=None, workspace=None,
-                found=None) -> list:
+                found=None, memory: int | None = None) -> list:
     """The records of ``specs``, in their order: read from ``cache`` where there, computed (and written) otherwise.
 
     Args:
@@ -368,6 +368,8 @@ def run_records(specs, *, cache: CellCache | None = None, workers: int | None = 
         workspace: the :class:`~simt_raycast.cells.Workspace` whose scenes and trees this machine's
             cells reuse.
         found: what :func:`lookup` returned for these cells and cache, if the caller looked already.
+        memory: the bytes this machine's processes may use together (see
+            :func:`simt_raycast.cells.memory_budget`).
 
     Raises:
         CellFailed: a cell failed on a Dask worker.
@@ -403,7 +405,7 @@ def run_records(specs, *, cache: CellCache | None = None, workers: int | None = 
             keep(todo[j], record_of(run, sub[j], elapsed_s=timings.get(j, (0.0, 0.0))[1], key=keys[todo[j]]))
 
         run_cells(sub, workers=workers, progress=progress, on_ray_set=on_ray_set, on_result=done, keep=False,
-                  timings=timings, workspace=workspace)
+                  timings=timings, workspace=workspace, memory=memory)
         return out
     _run_on_dask(specs, todo, keys, keep, scheduler=scheduler, workers=workers, on_ray_set=on_ray_set,
                  progress=progress, say=say)

@@ -34,8 +34,8 @@ import time
 import traceback
 from dataclasses import dataclass
 
-#: Relative cost of a ray of each family (their events a ray, on Sponza), for scheduling only.
-FAMILY_COST = {"stack": 1.0, "stackless": 1.4, "stream": 6.0, "partition": 9.0}
+#: Relative cost of a ray of each family (CPU time of a cell on Sponza at 512x384), for scheduling only.
+FAMILY_COST = {"stack": 1.0, "stackless": 1.6, "stream": 7.0, "partition": 14.0, "mbvh": 4.0, "drst": 7.0}
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +57,8 @@ class CellSpec:
         chunk_lanes: lanes traced and simulated at once.
         keep_per_ray: keep the run's per-ray results (see :func:`~simt_raycast.experiment.compare`).
         setting: the label of the parameter setting when a comparison runs several, else "".
+        memory: an estimate of the peak bytes of a worker process running the cell
+            (:func:`~simt_raycast.experiment.cell_peak_bytes`), for scheduling; 0 if unknown.
     """
 
     scene: object
@@ -75,6 +77,7 @@ class CellSpec:
     chunk_lanes: int
     keep_per_ray: bool
     setting: str = ""
+    memory: int = 0  #: estimated peak bytes of a worker process running it (0: unknown)
 
     @property
     def rayset_key(self) -> tuple:
@@ -207,17 +210,37 @@ def worth_workers(specs) -> bool:
     return len(specs) > 1 and sum(s.cost() for s in specs) >= MIN_PARALLEL_COST
 
 
-#: Resident memory of the parent process while workers run its cells (interpreter, Warp, the scene's tree).
-PARENT_BYTES = 300 << 20
+#: Resident memory of the parent process while workers run its cells (interpreter, Warp, the scene's
+#: trees): measured 248 MiB for the Sponza table.
+PARENT_BYTES = 260 << 20
+#: A worker process between cells: the interpreter, Warp and its loaded kernels, its scene and trees,
+#: its last ray set and the event memory it keeps for reuse: measured 386 MiB after Sponza cells.
+IDLE_WORKER_BYTES = 390 << 20
+#: The memory the worker processes of one command may use together, with the command's own (the
+#: project's bar): cells whose estimates would exceed it do not run at the same time. A machine with
+#: less memory bounds it instead; ``--memory`` sets another.
+DEFAULT_MEMORY_BUDGET = 2 << 30
 
 
 def cell_memory(spec: CellSpec) -> int:
-    """An upper estimate of the peak resident bytes of a worker process running ``spec``."""
-    from .experiment import memory_estimate
+    """An estimate of the peak resident bytes of a worker process running ``spec`` (its ``memory``, else
+    the largest of its family, see :func:`simt_raycast.experiment.cell_peak_bytes`)."""
+    if spec.memory:
+        return int(spec.memory)
+    from .experiment import cell_peak_bytes
+    from .variants import get_variant
 
     w, h = spec.resolution
-    return memory_estimate(w * h, (spec.kind,), ao_samples=spec.ao_samples, n_runs=1,
-                           keep_per_ray=spec.keep_per_ray, slice_lanes=spec.chunk_lanes, gpu=spec.gpu)
+    return cell_peak_bytes(get_variant(spec.variant).family.name, spec.gpu.cus * spec.gpu.waves_per_cu,
+                           w * h * (spec.ao_samples if spec.kind == "ao" else 1))
+
+
+def memory_budget(budget: int | None = None) -> int:
+    """The bytes a command's processes may use together: ``budget`` (default :data:`DEFAULT_MEMORY_BUDGET`),
+    at most the machine's."""
+    from .experiment import machine_memory_bytes
+
+    return int(min(DEFAULT_MEMORY_BUDGET if budget is None else budget, machine_memory_bytes()))
 
 
 def plan_workers(specs, workers: int | None = None, memory: int | None = None) -> int:
@@ -226,37 +249,37 @@ def plan_workers(specs, workers: int | None = None, memory: int | None = None) -
     Args:
         specs: the cells.
         workers: asked for (None: one a core, fewer where memory or the cells do not need them).
-        memory: bytes available (default: the machine's, see
-            :func:`simt_raycast.experiment.machine_memory_bytes`).
+        memory: the bytes the command's processes may use together (:func:`memory_budget`).
 
     Returns:
-        ``workers`` when given, else the most of one a core that fits: a parent and that many
-        workers each running the cell with the largest estimate (:func:`cell_memory`).
+        ``workers`` when given (at most one a cell), else the most of one a core that fit the
+        budget: the command, every worker idle, and one running the cell with the smallest
+        estimate (:func:`cell_memory`); the pool then runs at the same time only cells that fit
+        together (see :class:`CellPool`).
 
     Raises:
-        ValueError: ``workers`` below 1, or more workers than the memory holds (with the figures).
+        ValueError: ``workers`` below 1, or more workers than the budget holds idle (with the figures).
     """
-    from .experiment import machine_memory_bytes
-
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     specs = list(specs)
     if not specs:
         return 1
-    have = machine_memory_bytes() if memory is None else int(memory)
-    per = max(cell_memory(s) for s in specs)
-    fit = max(1, (have - PARENT_BYTES) // per)
+    have = memory_budget(memory)
+    least = min(cell_memory(s) for s in specs)
+    fit = max(1, 1 + (have - PARENT_BYTES - least) // IDLE_WORKER_BYTES)
     if workers is None:
         return int(max(1, min(default_workers(), len(specs), fit)))
-    if workers > 1 and PARENT_BYTES + workers * per > have:
-        raise ValueError(f"{workers} workers would need about {(PARENT_BYTES + workers * per) / 2**30:.1f} GiB "
-                         f"({per / 2**30:.2f} GiB for the largest cell each), more than this machine's "
-                         f"{have / 2**30:.1f} GiB; use --workers {fit} or fewer")
+    if workers > 1 and workers > fit:
+        need = PARENT_BYTES + least + (workers - 1) * IDLE_WORKER_BYTES
+        raise ValueError(f"{workers} workers would need about {need / 2**30:.1f} GiB with one cell running, more "
+                         f"than the {have / 2**30:.1f} GiB they may use; use --workers {fit} or fewer, or a larger "
+                         "--memory")
     return min(workers, len(specs))
 
 
 def run_cells(specs, *, workers: int | None = None, progress=None, on_result=None, on_ray_set=None,
-              workspace=None, keep: bool = True, timings: dict | None = None) -> list:
+              workspace=None, keep: bool = True, timings: dict | None = None, memory: int | None = None) -> list:
     """Run cells and return their :class:`~simt_raycast.experiment.Run` objects in the order of ``specs``.
 
     Args:
@@ -270,7 +293,10 @@ def run_cells(specs, *, workers: int | None = None, progress=None, on_result=Non
             processes get its scenes.
         keep: return the runs; False returns Nones (a caller that reduces each run in
             ``on_result`` then holds no run longer than that).
-        timings: filled with ``index -> (CPU seconds, wall seconds)`` of each cell.
+        timings: filled with ``index -> (CPU seconds, wall seconds, start, end)`` of each cell (start
+            and end on :func:`time.monotonic`, one clock for all the processes of the machine).
+        memory: the bytes the command's processes may use together (:func:`memory_budget`): cells
+            run at the same time only where their estimates fit it.
 
     Raises:
         KeyboardInterrupt: interrupted; the workers are stopped.
@@ -279,7 +305,7 @@ def run_cells(specs, *, workers: int | None = None, progress=None, on_result=Non
     specs = list(specs)
     if workers is None and not worth_workers(specs):
         workers = 1
-    n = plan_workers(specs, workers)
+    n = plan_workers(specs, workers, memory)
     seen: set = set()
 
     def ray_set(spec):
@@ -293,10 +319,11 @@ def run_cells(specs, *, workers: int | None = None, progress=None, on_result=Non
         ws = workspace or Workspace()
         out = []
         for i, s in enumerate(specs):
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0 = time.monotonic(), time.process_time()
             run = ws.run(s, progress=progress, on_ray_set=ray_set(s))
+            t1 = time.monotonic()
             if timings is not None:
-                timings[i] = (time.process_time() - c0, time.perf_counter() - t0)
+                timings[i] = (time.process_time() - c0, t1 - t0, t0, t1)
             out.append(run if keep else None)
             if on_result is not None:
                 on_result(i, run)
@@ -304,6 +331,7 @@ def run_cells(specs, *, workers: int | None = None, progress=None, on_result=Non
         return out
     with CellPool(n) as pool:
         return pool.map(specs, progress=progress, on_result=on_result, keep=keep, timings=timings,
+                        memory=memory_budget(memory),
                         scenes=workspace.scenes if workspace is not None else None,
                         on_ray_set=lambda i, kind, n_rays: ray_set(specs[i])(kind, n_rays))
 
@@ -341,13 +369,14 @@ def _worker_entry(fd: int, threads: int) -> None:  # pragma: no cover - runs in 
         def ray_set(kind, n, idx=idx):
             conn.send(("rays", idx, kind, int(n)))
 
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.monotonic(), time.process_time()
         try:
             run = ws.run(spec, progress=progress, threads=threads, on_ray_set=ray_set)
         except BaseException as exc:  # reported to the parent, which raises it
             conn.send(("error", idx, _picklable(exc), traceback.format_exc()))
             continue
-        conn.send(("done", idx, run, (time.process_time() - c0, time.perf_counter() - t0)))
+        t1 = time.monotonic()
+        conn.send(("done", idx, run, (time.process_time() - c0, t1 - t0, t0, t1)))
 
 
 def _picklable(exc: BaseException) -> BaseException:
@@ -444,13 +473,18 @@ class CellPool:
         self.workers = []
 
     def map(self, specs, *, progress=None, on_result=None, on_ray_set=None, keep: bool = True,
-            timings: dict | None = None, scenes: dict | None = None) -> list:
+            timings: dict | None = None, scenes: dict | None = None, memory: int | None = None) -> list:
         """Run ``specs`` on the workers; their runs in the order of ``specs`` (see :func:`run_cells`).
 
         ``scenes`` (SHA-256 -> Scene) are sent to each worker once, with its first cell of the
-        scene, instead of being loaded there from the cells' sources.
+        scene, instead of being loaded there from the cells' sources. ``memory``: a worker takes a
+        cell only if this command, its idle workers and the cells running would stay within it at
+        their estimates (:func:`cell_memory`), else it waits for one to finish; a cell that fits
+        nothing runs alone.
         """
         scenes = scenes or {}
+        budget = float("inf") if memory is None else int(memory)
+        est = [cell_memory(s) for s in specs]
         from multiprocessing.connection import wait
 
         from .variants import get_variant
@@ -464,7 +498,12 @@ class CellPool:
             while left:
                 for w in self.workers:
                     if w.busy is None and pending:
-                        i = _pick(pending, specs, costs, w.rayset)
+                        used = PARENT_BYTES + sum(est[v.busy] if v.busy is not None else IDLE_WORKER_BYTES
+                                                  for v in self.workers if v is not w)
+                        alone = all(v.busy is None for v in self.workers)
+                        i = _pick(pending, specs, costs, w.rayset, lambda j: alone or used + est[j] <= budget)
+                        if i is None:
+                            continue  # none fits beside the cells running: wait for one to finish
                         pending.remove(i)
                         w.busy, w.rayset = i, specs[i].rayset_key
                         sha = specs[i].scene_sha256
@@ -527,16 +566,19 @@ class CellPool:
 SAME_RAYSET_SHARE = 0.5
 
 
-def _pick(pending: list, specs, costs, rayset) -> int:
-    """The next cell for a worker holding ``rayset``.
+def _pick(pending: list, specs, costs, rayset, fits=lambda _i: True):
+    """The next cell for a worker holding ``rayset``, among those that ``fits``; None if none does.
 
     The costliest cell left of that ray set if it costs at least
     :data:`SAME_RAYSET_SHARE` of the costliest left (making a ray set again
     costs less than such a cell), else the costliest left: long cells start
     first, so the last one to finish is short.
     """
-    top = pending[0]  # pending is sorted by cost, descending
-    for i in pending:
+    able = [i for i in pending if fits(i)]  # pending is sorted by cost, descending
+    if not able:
+        return None
+    top = able[0]
+    for i in able:
         if costs[i] < SAME_RAYSET_SHARE * costs[top]:
             break
         if specs[i].rayset_key == rayset:

@@ -430,6 +430,9 @@ def _add_workers_arg(g) -> None:
                         "written there as it finishes (a sweep's folder works too; default: $SIMT_RAYCAST_CACHE, "
                         "else ~/.cache/simt-raycast)")
     g.add_argument("--no-cache", action="store_true", help="neither read nor write results")
+    g.add_argument("--memory", type=_positive_float, default=None, metavar="GIB",
+                   help="GiB this command and its worker processes may use together: runs whose estimates would "
+                        "exceed it together do not run at the same time (default: 2, at most the machine's)")
 
 
 def _ray_bound(kind: str, w: int, h: int, ao_samples: int) -> int:
@@ -727,7 +730,7 @@ def _run_cells_command(args, js, gpu, cal, variants, kinds, w, h, n_var) -> int:
         with _cells_progress(args, plan.cells, found[1], "trace + simulate") as (bar, on_record, on_ray_set):
             records = run_records(plan.cells, cache=cache, workers=args.workers, scheduler=args.scheduler,
                                   progress=bar.update, on_ray_set=on_ray_set, on_record=on_record, log=_say,
-                                  workspace=_workspace([plan]), found=found)
+                                  workspace=_workspace([plan]), found=found, memory=_memory_arg(args))
     except KeyboardInterrupt:
         return _interrupted("run", cache)
     sc = plan.scene
@@ -755,6 +758,11 @@ def _interrupted(command: str, cache) -> int:
             if cache is not None else "")
     print(f"simt-raycast: {command} interrupted{kept}", file=sys.stderr)
     return 130
+
+
+def _memory_arg(args):
+    """``--memory`` in bytes, or None (the default budget)."""
+    return None if args.memory is None else int(args.memory * 2**30)
 
 
 def _say(line: str) -> None:
@@ -963,7 +971,7 @@ def cmd_table(args) -> int:
         with _cells_progress(args, specs, found[1], "table") as (bar, on_record, on_ray_set):
             records = run_records(specs, cache=cache, workers=args.workers, scheduler=args.scheduler,
                                   progress=bar.update, on_ray_set=on_ray_set, on_record=on_record, log=_say,
-                                  workspace=_workspace(plans), found=found)
+                                  workspace=_workspace(plans), found=found, memory=_memory_arg(args))
     except KeyboardInterrupt:
         return _interrupted("table", cache)
     # resolution None: each scene's own (512x384 for a real scene, 256x192 for a built-in one)

@@ -115,6 +115,37 @@ BYTES_PER_SLICE_LANE = 8_000
 #: The interpreter, Warp, Embree's BVH and the scene: a fixed cost.
 BASE_BYTES = 400 << 20
 
+#: A worker process running one cell (see :func:`cell_peak_bytes`), beyond its ray set and its event
+#: simulation's instruction store: the interpreter, Warp and the kernels, the scene, its trees and
+#: Embree's, a slice of 65,536 lanes' events and the simulator's temporaries. Measured on Sponza at
+#: 512x384 (bounce 1, every variant): 430 to 470 MiB a worker beyond the store, ray set included.
+WORKER_BYTES = 430 << 20
+#: Bytes the event simulation's instruction store holds a resident wave (its remaining wave
+#: instructions, 20 B each, and their line requests, 16 B each), by family: the most measured over
+#: the variants of the family on Sponza bounce-1 rays at 512x384 (the store's peak over the
+#: resident waves and the piece being fed), times 1.25 for the deeper second and third bounces
+#: (partition-inplace on bounce 2 peaked at 1.25 GB a worker, 1.0 GB on bounce 1). Deeper trees give more.
+STORE_BYTES_PER_WAVE = {"stack": 33_000, "stackless": 116_000, "stream": 229_000, "partition": 476_000,
+                        "mbvh": 128_000, "drst": 209_000}
+#: The store holds the resident waves and the piece being fed: measured 1.5 to 1.7 times the resident ones.
+STORE_WAVES_PER_RESIDENT = 1.7
+
+
+def cell_peak_bytes(family: str, resident_waves: int, n_rays: int) -> int:
+    """An estimate of the peak resident bytes of a worker process running one cell.
+
+    Args:
+        family: the variant's family name (:data:`STORE_BYTES_PER_WAVE`; another takes the largest).
+        resident_waves: the waves the GPU model holds at once (CUs x the kernel's waves a CU).
+        n_rays: the cell's rays (at most).
+
+    Returns:
+        :data:`WORKER_BYTES`, the ray set at :data:`BYTES_PER_RAY` and the instruction store.
+    """
+    per_wave = STORE_BYTES_PER_WAVE.get(family, max(STORE_BYTES_PER_WAVE.values()))
+    waves = min(int(resident_waves) * STORE_WAVES_PER_RESIDENT, -(-int(n_rays) // 64) + int(resident_waves))
+    return int(WORKER_BYTES + BYTES_PER_RAY * int(n_rays) + per_wave * waves)
+
 
 @dataclass(frozen=True, eq=False)
 class Run:
@@ -348,10 +379,19 @@ def plan_cells(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=
     source = sc
     if isinstance(scene, (str, os.PathLike)):
         source = os.path.abspath(scene) if os.path.exists(scene) else str(scene)
+    peaks = {}
+    for name, p, label in rows:  # what a worker running each row's cells peaks at, by ray type
+        prog = head_of(name, accel, 0, **p).program
+        occ = gpu.occupancy(prog.vgprs_per_lane, prog.lds_bytes_per_wave * prog.waves_per_workgroup,
+                            prog.waves_per_workgroup, prog.sgprs_per_wave)
+        for kind in kinds:
+            rays = int(w) * int(h) * (int(ao_samples) if kind == "ao" else 1)
+            peaks[(name, label, kind)] = cell_peak_bytes(get_variant(name).family.name, gpu.cus * max(occ, 1), rays)
     cells = [CellSpec(scene=source, scene_sha256=sc.sha256, kind=kind, variant=name, params=dict(p),
                       resolution=(int(w), int(h)), order=order, seed=int(seed), ao_samples=int(ao_samples),
                       leaf_size=int(leaf_size), gpu=gpu, calibration=calibration, timing=timing,
-                      chunk_lanes=chunk_lanes, keep_per_ray=bool(keep_per_ray), setting=label)
+                      chunk_lanes=chunk_lanes, keep_per_ray=bool(keep_per_ray), setting=label,
+                      memory=peaks[(name, label, kind)])
              for kind in kinds for name, p, label in rows]
     return Plan(scene=sc, accel=accel, cells=cells, resolution=(int(w), int(h)), gpu=gpu)
 
@@ -360,7 +400,7 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=Non
             order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, leaf_size: int = 1,
             gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, timing: str = "event",
             chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None, on_run=None,
-            on_ray_set=None, workers: int | None = None, **params) -> Comparison:
+            on_ray_set=None, workers: int | None = None, memory: int | None = None, **params) -> Comparison:
     """Trace and simulate every variant on every ray type of a scene, streaming.
 
     Each (ray type, variant and setting) is a cell (:mod:`simt_raycast.cells`): the cells run
@@ -391,6 +431,9 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=Non
         workers: worker processes (1: serially in this process; default: one a core, as many as
             fit in memory, see :func:`simt_raycast.cells.plan_workers`; a comparison too small
             to gain from them runs serially).
+        memory: the bytes this process and its workers may use together (default 2 GiB, at most
+            the machine's; see :func:`simt_raycast.cells.memory_budget`): cells whose estimates
+            would exceed it together do not run at the same time.
         params: the variants' parameters (``stack_entries``, ``treelet_nodes``, ...; see
             ``simt-raycast run --help``): each goes to the variants that use it. A list of
             values (``workgroup_size=[64, 128]``) runs each variant that uses it once per
@@ -418,7 +461,7 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=Non
     plan = plan_cells(scene, variants=variants, kinds=kinds, resolution=resolution, order=order, seed=seed,
                       ao_samples=ao_samples, leaf_size=leaf_size, gpu=gpu, calibration=calibration, timing=timing,
                       chunk_lanes=chunk_lanes, keep_per_ray=keep_per_ray, **params)
-    runs = run_cells(plan.cells, workers=workers, progress=progress, on_ray_set=on_ray_set,
+    runs = run_cells(plan.cells, workers=workers, progress=progress, on_ray_set=on_ray_set, memory=memory,
                      workspace=Workspace(plan.accel, leaf_size),
                      on_result=None if on_run is None else (lambda _i, r: on_run(r)))
     return Comparison(scene=plan.scene.name, accel=plan.accel, gpu=plan.gpu, runs=runs, resolution=plan.resolution)

@@ -427,7 +427,8 @@ class VariantTable:
 
 def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce2", "bounce3"),
             resolution=None, gpu=None, calibration=None, progress=None, workers=None, ray_progress=None,
-            on_ray_set=None, cache=None, scheduler=None, on_todo=None, log=None, **params) -> VariantTable:
+            on_ray_set=None, cache=None, scheduler=None, on_todo=None, log=None, memory=None,
+            **params) -> VariantTable:
     """Trace and simulate every variant on every ray type of each scene, and lay the results out.
 
     Every (scene, ray type, variant) is a cell (:mod:`simt_raycast.cells`); all the
@@ -454,6 +455,8 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
             of ``workers`` processes (default: this machine's worker processes).
         on_todo: called with the number of cells to run (those without a record), before any runs.
         log: called with a line of text for what is worth telling (a damaged record, the dashboard).
+        memory: the bytes this machine's processes may use together (default 2 GiB, see
+            :func:`simt_raycast.cells.memory_budget`).
         **params: passed to :func:`~simt_raycast.experiment.compare` (order, seed, ao_samples,
             stack_entries, leaf_size, kernel parameters).
 
@@ -493,7 +496,7 @@ def measure(scenes, *, variants=None, kinds=("primary", "ao", "bounce1", "bounce
 
     records = run_records([c for p in plans for c in p.cells], cache=cache, workers=workers, scheduler=scheduler,
                           progress=ray_progress, on_ray_set=on_ray_set, on_record=ticked, log=log,
-                          workspace=plans_workspace(plans),
+                          workspace=plans_workspace(plans), memory=memory,
                           on_todo=None if on_todo is None else (lambda todo: on_todo(len(todo))))
     return table_of(plans, records, gpu, table_resolutions(scenes, resolution))
 

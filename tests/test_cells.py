@@ -87,16 +87,30 @@ def test_a_variant_registered_at_run_time_runs_on_the_workers(serial):
 
 
 def test_workers_are_as_many_as_memory_holds():
-    cells = plan_cells("bumpy", variants=VARIANT_PAIR, kinds=KINDS, resolution=RES).cells
-    per = max(cell_memory(c) for c in cells)
-    from simt_raycast.cells import PARENT_BYTES
+    from simt_raycast.cells import IDLE_WORKER_BYTES, PARENT_BYTES
 
-    assert plan_workers(cells, memory=PARENT_BYTES + per) == 1
+    cells = plan_cells("bumpy", variants=VARIANT_PAIR, kinds=KINDS, resolution=RES).cells
+    least = min(cell_memory(c) for c in cells)
+    assert all(c.memory == cell_memory(c) > 0 for c in cells)
+    assert plan_workers(cells, memory=PARENT_BYTES + least) == 1
+    assert plan_workers(cells, memory=PARENT_BYTES + least + IDLE_WORKER_BYTES) == 2
     assert plan_workers(cells, 1) == 1 and plan_workers(cells[:1], 2) == 1
     with pytest.raises(ValueError, match=r"3 workers would need about [\d.]+ GiB .* use --workers 1 or fewer"):
-        plan_workers(cells, 3, memory=PARENT_BYTES + per)
+        plan_workers(cells, 3, memory=PARENT_BYTES + least)
     with pytest.raises(ValueError, match="workers must be an integer >= 1"):
         plan_workers(cells, 0)
+
+
+def test_cells_that_do_not_fit_together_run_one_after_the_other():
+    from simt_raycast.cells import PARENT_BYTES
+
+    plan = plan_cells("bumpy", variants=VARIANT_PAIR, kinds=KINDS, resolution=(16, 16), keep_per_ray=False)
+    big = [dataclasses.replace(c, memory=1 << 30) for c in plan.cells]  # 1 GiB each, as far as the pool knows
+    timings = {}
+    with CellPool(2) as pool:
+        pool.map(big, timings=timings, memory=PARENT_BYTES + (3 << 29))  # room for one and a half of them
+    spans = sorted((t[2], t[3]) for t in timings.values())
+    assert len(spans) == 4 and all(a[1] <= b[0] for a, b in zip(spans, spans[1:]))
 
 
 def test_run_cells_serially_reuses_each_ray_set():
