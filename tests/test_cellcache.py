@@ -142,3 +142,18 @@ def test_a_cache_folder_that_is_a_file_is_refused_before_any_work(tmp_path, caps
     code = main(["table", "--variants", "stack-lds", "--rays", "primary", "--resolution", "8x8", "--no-progress",
                  "--cache", str(f)])
     assert code == 2 and "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_run_on_a_local_cluster_of_two_workers_writes_the_serial_json(tmp_path, capsys):
+    # the run command through --scheduler local: Dask worker processes, each cell a task; its --json (every
+    # run's SimulationResult.to_dict() and statistics) must be the serial run's byte for byte
+    argv = ["--variants", ",".join(VARIANTS), "--rays", ",".join(KINDS), "--resolution", "32x24", "--no-progress"]
+    assert main(["run", "--json", str(tmp_path / "serial.json"), "--no-cache", "--workers", "1"] + argv) == 0
+    serial = capsys.readouterr().out
+    cache = tmp_path / "cache"
+    assert main(["run", "--json", str(tmp_path / "dask.json"), "--cache", str(cache), "--scheduler", "local",
+                 "--workers", "2"] + argv) == 0
+    assert capsys.readouterr().out.replace("dask.json", "serial.json") == serial
+    assert (tmp_path / "dask.json").read_text() == (tmp_path / "serial.json").read_text()
+    records = [json.loads(p.read_text()) for p in (cache / "cells").glob("*.json")]
+    assert len(records) == 4  # every cell kept, so the same command again computes nothing
