@@ -1,16 +1,21 @@
 """Throughput of the GPU model on real traversal traces, and of its caches against pycachesim.
 
-Run ``python bench/bench_simulate.py [--scene sponza] [--resolution 512x384]``.
+Run ``python bench/bench_simulate.py [--scene sponza] [--resolution 512x384] [--variants ...] [--kinds ...]``.
 
-1. The whole model (replay, coalescing, LDS banks, L1 x 64 + scalar + L2,
-   timing) on the traces of the three stack variants, primary and bounce-1
-   rays in 8x8-tile order, on one core: lane-events per second, best of
-   ``--repeats`` after a warm-up, for the event model (the default) and the
-   bound model, with the peak resident memory of the process. Per-core rates
-   use the process's CPU time (one thread), which a machine shared with other
-   jobs inflates less than wall time.
+1. The whole model (replay, coalescing, LDS banks, write masks, L1 x 64 +
+   scalar + L2, the event simulation) on the traces of every family: the
+   single-ray variants (the three stack placements, stackless) and the
+   cooperative ones (ray streaming, partitioning) are reported separately, on
+   primary and bounce-1 rays in 8x8-tile order. Each run streams as ``run``
+   and ``table`` do (slices traced, fed to a Simulator, dropped: a
+   cooperative trace of 120 M events is never held whole), and the
+   simulation's CPU time is the process's CPU time inside the simulator
+   (its traversal, on one thread, is timed apart), so the rate is per core
+   and a machine shared with other jobs inflates it less than wall time.
+   Per stage: replay, coalescer, LDS banks, the event kernel, feeding it
+   (the instruction store), and the rest of the glue.
 2. The cache hierarchy alone against pycachesim on the same request stream:
-   the L1 requests of that trace in the model's GPU-wide issue order, loads
+   the L1 requests of the LDS-stack trace in the model's GPU-wide issue order, loads
    only (pycachesim and this model write-allocate differently), fed to 64
    LRU L1s backed by one shared L2, in both simulators. pycachesim gets one
    ``iterload`` call per wave instruction (its batched entry point; every
@@ -35,7 +40,6 @@ from cachemodel.hardware import FURY_X
 from cachemodel.memory import MemorySystem
 from cachemodel.program import Kind
 from cachemodel.replay import replay
-from cachemodel.simulate import simulate
 from simt_raycast.catalogue import load_scene, scene_dir
 from simt_raycast.rays import make_rays
 from simt_raycast.accel import build_accel
@@ -93,24 +97,86 @@ def best_of(fn, repeats, clock=time.perf_counter):
     return out, best
 
 
-def best_wall_and_cpu(fn, repeats):
-    """(result, best wall seconds, best CPU seconds) of ``repeats`` calls after a warm-up."""
-    fn()
-    wall = cpu = float("inf")
-    out = None
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        out = fn()
-        wall = min(wall, time.perf_counter() - t0)
-        cpu = min(cpu, time.process_time() - c0)
-    return out, wall, cpu
+SINGLE_RAY = ("stack-lds", "stack-global", "stack-scratch", "stackless")
+COOPERATIVE = ("stream-ray-copy", "stream-child-inplace", "partition-inplace", "partition-copy")
+
+#: Stages timed, by the function that does each (module, attribute).
+STAGES = {"replay": ("cachemodel.simulate", "replay"), "coalescer": ("cachemodel.simulate", "coalesce"),
+          "LDS banks": ("cachemodel.simulate", "lds_conflicts"),
+          "event kernel": ("cachemodel.eventsim", "EventSimulator._run"),
+          "feeding (store, write masks)": ("cachemodel.eventsim", "EventSimulator.feed")}
+
+
+class _StageClock:
+    """CPU seconds spent in each of :data:`STAGES` (feeding excludes the kernel it calls)."""
+
+    def __init__(self):
+        import importlib
+
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+        self._undo = []
+        for stage, (mod, attr) in STAGES.items():
+            owner = importlib.import_module(mod)
+            parts = attr.split(".")
+            for p in parts[:-1]:
+                owner = getattr(owner, p)
+            real = getattr(owner, parts[-1])
+            setattr(owner, parts[-1], self._wrap(stage, real))
+            self._undo.append((owner, parts[-1], real))
+
+    def _wrap(self, stage, fn):
+        def timed(*a, **k):
+            c = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.seconds[stage] += time.process_time() - c
+        return timed
+
+    def by_stage(self) -> dict:
+        out = dict(self.seconds)
+        out["feeding (store, write masks)"] -= out["event kernel"]
+        return out
+
+
+def streamed(variant, acc, rays, gpu, clock: _StageClock) -> tuple:
+    """Trace ``rays`` slice by slice into a Simulator: (result, traversal CPU s, simulation CPU s, stages)."""
+    from cachemodel.simulate import Simulator
+    from simt_raycast.pipeline import Sink, head_of, stream_run
+
+    head = head_of(variant, acc, len(rays))
+    sim = Simulator(head.program, gpu)
+    spent = [0.0]
+
+    class Timed(Sink):
+        lanes_multiple = sim.lanes_per_chunk
+
+        def add(self, lo, hi, part):
+            c = time.process_time()
+            sim.feed(part.events)
+            spent[0] += time.process_time() - c
+
+    for k in clock.seconds:
+        clock.seconds[k] = 0.0
+    c0 = time.process_time()
+    import inspect
+
+    extra = {"threads": 1} if "threads" in inspect.signature(stream_run).parameters else {}  # older builds: 2
+    stream_run(variant, acc, rays, (Timed(),), keep_per_ray=False, head=head, **extra)
+    c = time.process_time()
+    out = sim.result()
+    spent[0] += time.process_time() - c
+    return out, time.process_time() - c0 - spent[0], spent[0], clock.by_stage()
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="sponza")
     ap.add_argument("--resolution", default="512x384")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="repeats of the cache comparison")
+    ap.add_argument("--variants", default=",".join(SINGLE_RAY + COOPERATIVE))
+    ap.add_argument("--kinds", default="primary,bounce1")
+    ap.add_argument("--no-caches", action="store_true", help="skip the comparison with pycachesim")
     args = ap.parse_args(argv)
     w, h = (int(x) for x in args.resolution.split("x"))
     name = args.scene
@@ -120,24 +186,43 @@ def main(argv=None) -> int:
     scene = load_scene(name)
     acc = build_accel(scene)
     gpu = FURY_X
-    print(f"{scene.name}, {w}x{h} tile8, {gpu.name}, one core\n")
-    print("| rays | variant | timing | rays | lane-events | simulate s (wall) | CPU s | M lane-events/s per core "
-          "(CPU) | Mrays/s (model) |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
-    traces = {}
-    for kind in ("primary", "bounce1"):
-        rays = make_rays(scene, kind, w, h, order="tile8")
-        for variant in ("stack-lds", "stack-global", "stack-scratch"):
-            res = run(variant, acc, rays)
-            if variant == "stack-lds":
-                traces[kind] = res
-            for timing in ("event", "bound"):
-                out, dt, cpu = best_wall_and_cpu(lambda: simulate(res.program, res.events, gpu, timing=timing),
-                                                 args.repeats)
-                print(f"| {kind} | {variant} | {timing} | {len(rays):,} | {len(res.events):,} | {dt:.2f} | "
-                      f"{cpu:.2f} | {len(res.events) / cpu / 1e6:.1f} | {out.timing.mrays_per_s:.1f} |", flush=True)
-            del res
+    variants = args.variants.split(",")
+    kinds = args.kinds.split(",")
+    clock = _StageClock()
+    # warm-up: every kernel compiled (or loaded) before anything is timed
+    small = make_rays(scene, "primary", 64, 48, order="tile8")
+    for v in variants:
+        streamed(v, acc, small, gpu, clock)
+    print(f"{scene.name}, {w}x{h} tile8, {gpu.name}, event model, one core (CPU time)\n")
+    stage_names = list(STAGES)
+    print("| rays | variant | family | lane-events | traversal CPU s | simulation CPU s | M lane-events/s per core | "
+          + " | ".join(f"{s} s" for s in stage_names) + " | other s | Mrays/s (model) |")
+    print("|---|---|---|---:|---:|---:|---:|" + "---:|" * (len(stage_names) + 2))
+    from simt_raycast.variants import get_variant
+
+    totals: dict = {}
+    for group in (SINGLE_RAY, COOPERATIVE, tuple(v for v in variants if v not in SINGLE_RAY + COOPERATIVE)):
+        for kind in kinds:
+            rays = make_rays(scene, kind, w, h, order="tile8")
+            for v in (x for x in variants if x in group):
+                out, trav, sim_s, stages = streamed(v, acc, rays, gpu, clock)
+                fam = get_variant(v).family
+                other = sim_s - sum(stages.values())
+                key = ("cooperative" if fam.cooperative else "single-ray", kind)
+                t = totals.setdefault(key, [0, 0.0])
+                t[0] += out.n_events
+                t[1] += sim_s
+                print(f"| {kind} | {v} | {fam.name} | {out.n_events / 1e6:.1f} M | {trav:.2f} | {sim_s:.2f} | "
+                      f"{out.n_events / sim_s / 1e6:.1f} | " + " | ".join(f"{stages[s]:.2f}" for s in stage_names)
+                      + f" | {other:.2f} | {out.timing.mrays_per_s:.2f} |", flush=True)
+            del rays
+    print()
+    for (group, kind), (n, sec) in totals.items():
+        print(f"{group} {kind}: {n / sec / 1e6:.1f} M lane-events/s per core ({n / 1e6:.0f} M lane-events, {sec:.1f} s)")
     print(f"\npeak resident memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:,.0f} MiB")
+    if args.no_caches:
+        return 0
+    traces = {kind: run("stack-lds", acc, make_rays(scene, kind, w, h, order="tile8")) for kind in ("primary", "bounce1")}
 
     print("\n| stream | requests | cachemodel M req/s | pycachesim M req/s | speedup | counts |")
     print("|---|---:|---:|---:|---:|---|")
