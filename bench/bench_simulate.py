@@ -108,12 +108,14 @@ STAGES = {"replay": ("cachemodel.simulate", "replay"), "coalescer": ("cachemodel
 
 
 class _StageClock:
-    """CPU seconds spent in each of :data:`STAGES` (feeding excludes the kernel it calls)."""
+    """CPU seconds spent in each of :data:`STAGES`, each exclusive of the stages it calls (feeding
+    excludes the event kernel it runs; the kernel's runs outside feeding, at the end, count too)."""
 
     def __init__(self):
         import importlib
 
         self.seconds = dict.fromkeys(STAGES, 0.0)
+        self._active: list = []
         self._undo = []
         for stage, (mod, attr) in STAGES.items():
             owner = importlib.import_module(mod)
@@ -127,16 +129,19 @@ class _StageClock:
     def _wrap(self, stage, fn):
         def timed(*a, **k):
             c = time.process_time()
+            self._active.append(stage)
             try:
                 return fn(*a, **k)
             finally:
-                self.seconds[stage] += time.process_time() - c
+                self._active.pop()
+                dt = time.process_time() - c
+                self.seconds[stage] += dt
+                if self._active:  # the enclosing stage's own time excludes this one's
+                    self.seconds[self._active[-1]] -= dt
         return timed
 
     def by_stage(self) -> dict:
-        out = dict(self.seconds)
-        out["feeding (store, write masks)"] -= out["event kernel"]
-        return out
+        return dict(self.seconds)
 
 
 def streamed(variant, acc, rays, gpu, clock: _StageClock) -> tuple:
