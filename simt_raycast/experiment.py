@@ -37,9 +37,9 @@ from cachemodel.timing import Calibration
 from .accel import Accel, build_accel
 from .catalogue import as_scene, check_scene_arg
 from .pipeline import DEFAULT_CHUNK_LANES, HitCheckSink, SimulatorSink, head_of, stream_run
-from .rays import DEFAULT_ORDER, DEFAULT_RESOLUTION, ORDERS, RAY_KINDS, Hits, parse_resolution
+from .rays import DEFAULT_ORDER, DEFAULT_RESOLUTION, ORDERS, RAY_KINDS, Hits, make_rays, parse_resolution
 from .rayset import check_seed
-from .reference import HitComparison
+from .reference import HitComparison, reference_for, reference_hits
 from .variants import VARIANTS, TraversalResult, get_variant, param_grid, split_params
 
 #: Ray types of :func:`compare` and ``simt-raycast run`` unless asked otherwise.
