@@ -6,7 +6,9 @@ This is what the ``simt-raycast run`` command and the notebooks call::
     table = compare("bumpy", kinds=("primary", "ao", "bounce1"), resolution=(128, 96))
     print(table.text())
 
-Everything streams: each variant traces its ray set one slice of whole
+Each (ray type, variant) is an independent cell (:mod:`simt_raycast.cells`), and
+the cells run concurrently on worker processes, one a core by default, with the
+numbers of a serial run. Everything streams: each variant traces its ray set one slice of whole
 dispatch rounds at a time (:func:`simt_raycast.pipeline.stream_run`), each
 slice's events go straight into a :class:`cachemodel.simulate.Simulator` and
 its hits are checked against Embree, and the events are dropped. Peak memory
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,6 +115,37 @@ BYTES_PER_SLICE_LANE = 8_000
 #: The interpreter, Warp, Embree's BVH and the scene: a fixed cost.
 BASE_BYTES = 400 << 20
 
+#: A worker process running one cell (see :func:`cell_peak_bytes`), beyond its ray set and its event
+#: simulation's instruction store: the interpreter, Warp and the kernels, the scene, its trees and
+#: Embree's, a slice of 65,536 lanes' events and the simulator's temporaries. Measured on Sponza at
+#: 512x384 (bounce 1, every variant): 430 to 470 MiB a worker beyond the store, ray set included.
+WORKER_BYTES = 430 << 20
+#: Bytes the event simulation's instruction store holds a resident wave (its remaining wave
+#: instructions, 20 B each, and their line requests, 16 B each), by family: the most measured over
+#: the variants of the family on Sponza bounce-1 rays at 512x384 (the store's peak over the
+#: resident waves and the piece being fed), times 1.25 for the deeper second and third bounces
+#: (partition-inplace on bounce 2 peaked at 1.25 GB a worker, 1.0 GB on bounce 1). Deeper trees give more.
+STORE_BYTES_PER_WAVE = {"stack": 33_000, "stackless": 116_000, "stream": 229_000, "partition": 476_000,
+                        "mbvh": 128_000, "drst": 209_000}
+#: The store holds the resident waves and the piece being fed: measured 1.5 to 1.7 times the resident ones.
+STORE_WAVES_PER_RESIDENT = 1.7
+
+
+def cell_peak_bytes(family: str, resident_waves: int, n_rays: int) -> int:
+    """An estimate of the peak resident bytes of a worker process running one cell.
+
+    Args:
+        family: the variant's family name (:data:`STORE_BYTES_PER_WAVE`; another takes the largest).
+        resident_waves: the waves the GPU model holds at once (CUs x the kernel's waves a CU).
+        n_rays: the cell's rays (at most).
+
+    Returns:
+        :data:`WORKER_BYTES`, the ray set at :data:`BYTES_PER_RAY` and the instruction store.
+    """
+    per_wave = STORE_BYTES_PER_WAVE.get(family, max(STORE_BYTES_PER_WAVE.values()))
+    waves = min(int(resident_waves) * STORE_WAVES_PER_RESIDENT, -(-int(n_rays) // 64) + int(resident_waves))
+    return int(WORKER_BYTES + BYTES_PER_RAY * int(n_rays) + per_wave * waves)
+
 
 @dataclass(frozen=True, eq=False)
 class Run:
@@ -169,24 +203,7 @@ class Comparison:
 
     def text(self) -> str:
         """A readable table of every run; a ray type without rays gets dashes and a note below the table."""
-        out = []
-        for r in self.rows():
-            label = f"{r['variant']} {r['setting']}" if r["setting"] else r["variant"]
-            if not r["count"]:
-                out.append([r["rays"], label, "0", "-", "-", "-", "-", "-", "-",
-                            f"{r['waves_per_cu']} ({r['occupancy_set_by']})",
-                            "no rays", "-", "-"])
-                continue
-            out.append([r["rays"], label, f"{r['count']:,}", _pct(r["simd_efficiency"]),
-                        _pct(r["uniform_instruction_share"]), _fixed(r["lines_per_request"], 2),
-                        _pct(r["l1_hit_rate"]), _pct(r["l2_hit_rate"]), _pct(r["bank_conflict_rate"]),
-                        f"{r['waves_per_cu']} ({r['occupancy_set_by']})", r["bound"], _fixed(r["mrays_per_s"], 1),
-                        "ok" if r["embree_unexplained"] == 0 else f"{r['embree_unexplained']} differ"])
-        # SIMD efficiency of the lane instructions, and beside it the share of the wave-uniform ones
-        table = format_table(["rays", "variant", "count", "SIMD eff", "uniform", "lines/req", "L1 hit", "L2 hit",
-                              "LDS confl", "waves/CU (set by)", "bound", "Mrays/s", "vs Embree"], out)
-        empty = list(dict.fromkeys(r.kind for r in self.runs if not r.sim.n_lanes))
-        return "\n".join([table] + [no_rays_note(k, self.accel.scene) for k in empty])
+        return rows_text(self.rows(), self.accel.scene)
 
     def underfill_warning(self) -> str | None:
         """One line naming the runs whose dispatch underfills the GPU model (:func:`dispatch_fill`), or None."""
@@ -201,6 +218,28 @@ class Comparison:
         if warning:
             out["warnings"] = [warning]
         return out
+
+
+def rows_text(rows, scene) -> str:
+    """The table of ``simt-raycast run``: one line a run (:meth:`Run.row`, or a cell record's ``row``), then a
+    note for each ray type of ``scene`` without rays."""
+    out = []
+    for r in rows:
+        label = f"{r['variant']} {r['setting']}" if r["setting"] else r["variant"]
+        if not r["count"]:
+            out.append([r["rays"], label, "0", "-", "-", "-", "-", "-", "-",
+                        f"{r['waves_per_cu']} ({r['occupancy_set_by']})", "no rays", "-", "-"])
+            continue
+        out.append([r["rays"], label, f"{r['count']:,}", _pct(r["simd_efficiency"]),
+                    _pct(r["uniform_instruction_share"]), _fixed(r["lines_per_request"], 2),
+                    _pct(r["l1_hit_rate"]), _pct(r["l2_hit_rate"]), _pct(r["bank_conflict_rate"]),
+                    f"{r['waves_per_cu']} ({r['occupancy_set_by']})", r["bound"], _fixed(r["mrays_per_s"], 1),
+                    "ok" if r["embree_unexplained"] == 0 else f"{r['embree_unexplained']} differ"])
+    # SIMD efficiency of the lane instructions, and beside it the share of the wave-uniform ones
+    table = format_table(["rays", "variant", "count", "SIMD eff", "uniform", "lines/req", "L1 hit", "L2 hit",
+                          "LDS confl", "waves/CU (set by)", "bound", "Mrays/s", "vs Embree"], out)
+    empty = list(dict.fromkeys(r["rays"] for r in rows if not r["count"]))
+    return "\n".join([table] + [no_rays_note(k, scene) for k in empty])
 
 
 def no_rays_note(kind: str, scene) -> str:
@@ -281,12 +320,92 @@ def check_memory(width: int, height: int, kinds=DEFAULT_KINDS, *, ao_samples: in
     return need
 
 
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """The cells of a comparison, checked and ready to run (see :func:`plan_cells`).
+
+    Attributes:
+        scene: the Scene.
+        accel: its tree (built to check every parameter against it).
+        cells: one :class:`~simt_raycast.cells.CellSpec` per (ray type, variant and setting), in that order.
+        resolution: primary ray resolution (width, height).
+        gpu: the hardware simulated.
+    """
+
+    scene: object
+    accel: Accel
+    cells: list
+    resolution: tuple
+    gpu: GpuConfig
+
+
+def plan_cells(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=None,
+               order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, leaf_size: int = 1,
+               gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, timing: str = "event",
+               chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, machine_memory: bool = True,
+               **params) -> Plan:
+    """Check the arguments of :func:`compare` and lay out its cells, before any work.
+
+    Takes the arguments of :func:`compare` that say what is computed and raises as it does;
+    ``machine_memory=False`` skips the check against this machine's memory (cells that run on
+    other machines). A scene given by name or path stays so in the cells (with the path made
+    absolute), so that a worker elsewhere can load it; a Scene is carried as it is.
+    """
+    from .cells import CellSpec
+
+    # every argument is checked here, before the scene is loaded: a mistake costs no work
+    check_scene_arg(scene)
+    kinds = check_kinds(kinds)
+    chunk_lanes = check_count(chunk_lanes, "chunk_lanes")
+    if not isinstance(keep_per_ray, (bool, np.bool_)):
+        raise TypeError(f"keep_per_ray must be True or False, got {keep_per_ray!r}")
+    if timing not in TIMING_MODELS:
+        raise ValueError(f"unknown timing model {timing!r}; choose from {', '.join(TIMING_MODELS)}")
+    gpu = as_gpu(gpu)
+    calibration = as_calibration(calibration)
+    names = check_variant_names(variants)
+    shares = split_params(names, params)
+    # one row a variant and setting: list-valued parameters are axes (param_grid)
+    rows = [(n, p, label) for n in names for p, label in param_grid(n, shares[n])]
+    w, h = as_resolution(default_resolution(scene) if resolution is None else resolution)
+    check_ray_settings(order, seed, ao_samples, leaf_size)
+    if machine_memory:
+        check_memory(w, h, kinds, ao_samples=ao_samples, n_variants=len(rows), keep_per_ray=keep_per_ray,
+                     slice_lanes=chunk_lanes, gpu=gpu)
+    sc = as_scene(scene)
+    accel = build_accel(sc, leaf_size=leaf_size)
+    for n, p, _ in rows:  # every parameter checked against the tree before any work
+        head_of(n, accel, 0, **p)
+    source = sc
+    if isinstance(scene, (str, os.PathLike)):
+        source = os.path.abspath(scene) if os.path.exists(scene) else str(scene)
+    peaks = {}
+    for name, p, label in rows:  # what a worker running each row's cells peaks at, by ray type
+        prog = head_of(name, accel, 0, **p).program
+        occ = gpu.occupancy(prog.vgprs_per_lane, prog.lds_bytes_per_wave * prog.waves_per_workgroup,
+                            prog.waves_per_workgroup, prog.sgprs_per_wave)
+        for kind in kinds:
+            rays = int(w) * int(h) * (int(ao_samples) if kind == "ao" else 1)
+            peaks[(name, label, kind)] = cell_peak_bytes(get_variant(name).family.name, gpu.cus * max(occ, 1), rays)
+    cells = [CellSpec(scene=source, scene_sha256=sc.sha256, kind=kind, variant=name, params=dict(p),
+                      resolution=(int(w), int(h)), order=order, seed=int(seed), ao_samples=int(ao_samples),
+                      leaf_size=int(leaf_size), gpu=gpu, calibration=calibration, timing=timing,
+                      chunk_lanes=chunk_lanes, keep_per_ray=bool(keep_per_ray), setting=label,
+                      memory=peaks[(name, label, kind)])
+             for kind in kinds for name, p, label in rows]
+    return Plan(scene=sc, accel=accel, cells=cells, resolution=(int(w), int(h)), gpu=gpu)
+
+
 def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=None,
             order: str = DEFAULT_ORDER, seed: int = 0, ao_samples: int = 1, leaf_size: int = 1,
             gpu: GpuConfig = FURY_X, calibration: Calibration | None = None, timing: str = "event",
             chunk_lanes: int = DEFAULT_CHUNK_LANES, keep_per_ray: bool = True, progress=None, on_run=None,
-            on_ray_set=None, **params) -> Comparison:
+            on_ray_set=None, workers: int | None = None, memory: int | None = None, **params) -> Comparison:
     """Trace and simulate every variant on every ray type of a scene, streaming.
+
+    Each (ray type, variant and setting) is a cell (:mod:`simt_raycast.cells`): the cells run
+    concurrently on worker processes, one a core by default, and give exactly (bit for bit)
+    the numbers of a serial run (``workers=1``).
 
     Args:
         scene: a scene name or path (see :func:`simt_raycast.catalogue.load_scene`) or a Scene.
@@ -303,11 +422,18 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=Non
             dispatch rounds): the bound on event memory.
         keep_per_ray: keep each run's hits and per-ray counters in ``Run.traversal``
             (24 bytes a ray a run); False keeps only the statistics.
-        progress: called with the number of rays finished after each slice.
-        on_run: called with each :class:`Run` as soon as it is finished (e.g. to count runs).
-        on_ray_set: called with ``(kind, n_rays)`` when a ray type's set is made, before any
+        progress: called with the number of rays finished after each slice (of any cell).
+        on_run: called with each :class:`Run` as soon as it is finished (e.g. to count runs), in
+            the order the runs finish.
+        on_ray_set: called with ``(kind, n_rays)`` when a ray type's set is first made, before any
             variant traces it (a progress display corrects its total with it: AO and bounce
             sets hold fewer rays than pixels where rays miss).
+        workers: worker processes (1: serially in this process; default: one a core, as many as
+            fit in memory, see :func:`simt_raycast.cells.plan_workers`; a comparison too small
+            to gain from them runs serially).
+        memory: the bytes this process and its workers may use together (default 2 GiB, at most
+            the machine's; see :func:`simt_raycast.cells.memory_budget`): cells whose estimates
+            would exceed it together do not run at the same time.
         params: the variants' parameters (``stack_entries``, ``treelet_nodes``, ...; see
             ``simt-raycast run --help``): each goes to the variants that use it. A list of
             values (``workgroup_size=[64, 128]``) runs each variant that uses it once per
@@ -315,7 +441,8 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=Non
             ``Run.setting`` (see :func:`simt_raycast.variants.param_grid`).
 
     Returns:
-        A :class:`Comparison`; every hit is checked against Embree (``Run.check``).
+        A :class:`Comparison` of the runs in (ray type, variant) order; every hit is checked
+        against Embree (``Run.check``).
 
     Raises:
         TypeError: a parameter no variant has, or an argument of the wrong type (named).
@@ -323,59 +450,35 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=Non
             uses or a bad value, or a request whose estimated memory
             (:func:`memory_estimate`) exceeds the machine's. Every argument is
             checked before the scene is loaded.
+        KeyboardInterrupt: interrupted (the workers are stopped).
     """
-    # every argument is checked here, before the scene is loaded: a mistake costs no work
-    check_scene_arg(scene)
-    kinds = check_kinds(kinds)
-    chunk_lanes = check_count(chunk_lanes, "chunk_lanes")
+    from .cells import Workspace, run_cells
+
     check_progress(progress)
-    if not isinstance(keep_per_ray, (bool, np.bool_)):
-        raise TypeError(f"keep_per_ray must be True or False, got {keep_per_ray!r}")
     for name, f in (("on_run", on_run), ("on_ray_set", on_ray_set)):
         if f is not None and not callable(f):
             raise TypeError(f"{name} must be a callable or None, got {type(f).__name__} {f!r}")
-    if timing not in TIMING_MODELS:
-        raise ValueError(f"unknown timing model {timing!r}; choose from {', '.join(TIMING_MODELS)}")
-    gpu = as_gpu(gpu)
-    calibration = as_calibration(calibration)
-    names = check_variant_names(variants)
-    shares = split_params(names, params)
-    # one row a variant and setting: list-valued parameters are axes (param_grid)
-    rows = [(n, p, label) for n in names for p, label in param_grid(n, shares[n])]
-    w, h = as_resolution(default_resolution(scene) if resolution is None else resolution)
-    check_ray_settings(order, seed, ao_samples, leaf_size)
-    check_memory(w, h, kinds, ao_samples=ao_samples, n_variants=len(rows), keep_per_ray=keep_per_ray,
-                 slice_lanes=chunk_lanes, gpu=gpu)
-    sc = as_scene(scene)
-    accel = build_accel(sc, leaf_size=leaf_size)
-    for n, p, _ in rows:  # every parameter checked against the tree before any work
-        head_of(n, accel, 0, **p)
-    ref = reference_for(sc)
-    result = Comparison(scene=sc.name, accel=accel, gpu=gpu, resolution=(int(w), int(h)))
-    for kind in kinds:
-        rays = make_rays(sc, kind, w, h, order=order, seed=seed, ao_samples=ao_samples, reference=ref)
-        ref_hits = reference_hits(ref, rays, chunk_lanes)
-        if on_ray_set is not None:
-            on_ray_set(kind, len(rays))
-        for name, p, label in rows:
-            one = run_one(name, kind, accel, rays, ref_hits, gpu=gpu, calibration=calibration, timing=timing,
-                          chunk_lanes=chunk_lanes, keep_per_ray=keep_per_ray, progress=progress, **p)
-            result.runs.append(dataclasses.replace(one, setting=label) if label else one)
-            if on_run is not None:
-                on_run(result.runs[-1])
-        del rays, ref_hits
-    return result
+    plan = plan_cells(scene, variants=variants, kinds=kinds, resolution=resolution, order=order, seed=seed,
+                      ao_samples=ao_samples, leaf_size=leaf_size, gpu=gpu, calibration=calibration, timing=timing,
+                      chunk_lanes=chunk_lanes, keep_per_ray=keep_per_ray, **params)
+    runs = run_cells(plan.cells, workers=workers, progress=progress, on_ray_set=on_ray_set, memory=memory,
+                     workspace=Workspace(plan.accel, leaf_size),
+                     on_result=None if on_run is None else (lambda _i, r: on_run(r)))
+    return Comparison(scene=plan.scene.name, accel=plan.accel, gpu=plan.gpu, runs=runs, resolution=plan.resolution)
 
 
 def run_one(variant, kind: str, accel, rays, ref_hits: Hits, *, gpu: GpuConfig = FURY_X,
             calibration: Calibration | None = None, timing: str = "event", chunk_lanes: int = DEFAULT_CHUNK_LANES,
-            keep_per_ray: bool = True, progress=None, **params) -> Run:
-    """One variant over one ray set, streamed into a simulator and checked against ``ref_hits``."""
+            keep_per_ray: bool = True, progress=None, threads: int = 2, **params) -> Run:
+    """One variant over one ray set, streamed into a simulator and checked against ``ref_hits``.
+
+    ``threads`` (1 or 2) launch the traversal; they never change a result.
+    """
     head = head_of(variant, accel, len(rays), **params)
     sim = Simulator(head.program, gpu, calibration=calibration, timing=timing)
     check = HitCheckSink(ref_hits, rays, accel.scene.triangles)
     streamed = stream_run(head.variant, accel, rays, (SimulatorSink(sim), check), chunk_lanes=chunk_lanes,
-                          keep_per_ray=keep_per_ray, progress=progress, head=head)
+                          keep_per_ray=keep_per_ray, progress=progress, head=head, threads=threads)
     return Run(kind=kind, variant=head.variant.name, traversal=streamed.traversal, check=check.check,
                sim=sim.result(), stats=streamed.stats)
 
