@@ -58,26 +58,30 @@ from __future__ import annotations
 
 import warp as wp
 
-from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, Space, WaveLoop
-
 from . import resources
-from .intersect import RayPre, precompute, ray_box, ray_triangle_at
-from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
-from .ray_streaming import (COUNTER_BYTES, LIST_ENTRY_BYTES, MAX_GROUP, STACK_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW,
-                            StreamOut, StreamParams, list_addr, list_pc, store_hits)
-from .stack_traversal import HIT_BYTES, RAY_BYTES, TRI_BYTES, Rays
+from .intersect import ray_box, ray_triangle_at
+from .lane_record import LaneRec, begin, record, record_barrier, record_guard, record_waves
+from .range_stacks import (BAR_INIT, FETCH_NODE, FETCH_TRI, FIRST_ATOM, HIT_WRITE, INIT_HIT, LIST_INIT_G,  # noqa: F401
+                           LIST_INIT_L, LREAD_G, LREAD_L, POP, PREFIX_A, PUSH_ROOT, RAY_READ, RESET_INIT, TMAX_WRITE,
+                           count_nonempty, keep_hit, open_lane, own_pcs, read_range, write_ranges)
+from . import range_stacks
+from .range_stacks import RangeScratch
+from .range_stacks import program as range_stack_program
+from .ray_streaming import (COUNTER_BYTES, MAX_GROUP, STACK_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, StreamOut,
+                            StreamParams, count_visit, finish_packet, packet_lanes, record_packet_start,
+                            record_pop_fetch, start_rays)
+from .stack_traversal import TRI_BYTES, Rays
 
 NODE4_BYTES = 128  #: see simt_raycast.layout.Bvh4Layout
 SLOTS = 4  #: children of a node, ray stacks of a workgroup
-#: VALU work of an append (position and address), charged to its atomic.
-APPEND_VALU_OPS = 3  # estimate (no probe)
 #: VALU work of lane 0's child order before it pushes: four projections along its ray and a
 #: sorting network of four keys.
 ORDER_VALU_OPS = 20  # estimate (no probe)
 
-(INIT_HIT, LIST_INIT_L, LIST_INIT_G, RESET_INIT, PUSH_ROOT, BAR_INIT, POP, FETCH_NODE, PREFIX_A, LREAD_L, LREAD_G,
- RAY_READ, FETCH_TRI, HIT_WRITE, TMAX_WRITE, ATOM0, ATOM1, ATOM2, ATOM3, BAR_A, COUNT_READ, W0_L, W0_G, W1_L, W1_G,
- W2_L, W2_G, W3_L, W3_G, RESET, PUSH, BAR_B) = range(32)
+# Program counters: INIT_HIT .. TMAX_WRITE are kernels.range_stacks'.
+(ATOM0, ATOM1, ATOM2, ATOM3, BAR_A, COUNT_READ, W0_L, W0_G, W1_L, W1_G, W2_L, W2_G, W3_L, W3_G, RESET, PUSH,
+ BAR_B) = range(FIRST_ATOM, FIRST_ATOM + 17)
+assert own_pcs(SLOTS) == (BAR_A, COUNT_READ, W0_L, RESET, PUSH, BAR_B)
 
 
 @wp.struct
@@ -104,59 +108,18 @@ class Bvh4Arrays:
     tri_ids: wp.array(dtype=wp.int32)  # (N,): input-file triangle id
 
 
-def _list_op(pc_lds: int, pc_global: int):
-    return If(Op(pc_lds), Op(pc_global))
-
-
-def program(name: str, lds_bytes: int, waves_per_workgroup: int, *, res: resources.KernelResources) -> Program:
-    """The declared program of ``mbvh-stream``.
+def program(name: str, lds_bytes: int, waves_per_workgroup: int, *, res: resources.KernelResources):
+    """The declared program of ``mbvh-stream`` (kernels.range_stacks.program: four ray stacks, the 128-byte node).
 
     Args:
         name: the variant's name.
         lds_bytes: LDS the workgroup allocates (task stack, counters, in-LDS ray-stack entries).
         waves_per_workgroup: waves of one workgroup; barriers only beyond one.
     """
-    bar_ = (lambda pc: [Op(pc)]) if waves_per_workgroup > 1 else (lambda pc: [])
-    G, L, A = Space.GLOBAL, Space.LDS, Space.NONE
-    ld, stv, at, bar, mk = Kind.LOAD, Kind.STORE, Kind.ATOMIC, Kind.BARRIER, Kind.MARKER
-    rows = [
-        (INIT_HIT, "INIT_HIT", stv, G, HIT_BYTES, 0),
-        (LIST_INIT_L, "LIST_INIT_L", stv, L, LIST_ENTRY_BYTES, 0),
-        (LIST_INIT_G, "LIST_INIT_G", stv, G, LIST_ENTRY_BYTES, 0),
-        (RESET_INIT, "RESET_INIT", stv, L, 2 * COUNTER_BYTES, 0),
-        (PUSH_ROOT, "PUSH_ROOT", stv, L, STACK_ENTRY_BYTES, 0),
-        (BAR_INIT, "BAR_INIT", bar, A, 0, 0),
-        (POP, "POP", ld, L, STACK_ENTRY_BYTES, 2),
-        # a vector load with one address for every lane (its index comes from LDS): 8 dwordx4
-        (FETCH_NODE, "FETCH_NODE", ld, G, NODE4_BYTES, 0),
-        (PREFIX_A, "PREFIX_A", mk, A, 0, 1),
-        (LREAD_L, "LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
-        (LREAD_G, "LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),
-        (RAY_READ, "RAY_READ", ld, G, RAY_BYTES, res.box_test_valu_ops),
-        (FETCH_TRI, "FETCH_TRI", ld, G, TRI_BYTES, res.tri_test_valu_ops),
-        (HIT_WRITE, "HIT_WRITE", stv, G, HIT_BYTES, 0),
-        (TMAX_WRITE, "TMAX_WRITE", stv, G, 4, 0),
-        *[(ATOM0 + c, f"ATOM{c}", at, L, 4, APPEND_VALU_OPS) for c in range(SLOTS)],
-        (BAR_A, "BAR_A", bar, A, 0, 0),
-        (COUNT_READ, "COUNT_READ", ld, L, COUNTER_BYTES, 4),
-        *[(W0_L + 2 * c + g, f"W{c}_{'G' if g else 'L'}", stv, G if g else L, LIST_ENTRY_BYTES, 0)
-          for c in range(SLOTS) for g in (0, 1)],
-        (RESET, "RESET", stv, L, COUNTER_BYTES, ORDER_VALU_OPS),
-        (PUSH, "PUSH", stv, L, STACK_ENTRY_BYTES, 0),
-        (BAR_B, "BAR_B", bar, A, 0, 0),
-    ]
-    uniform = {POP, FETCH_NODE, PREFIX_A, COUNT_READ, BAR_A, BAR_B}
-    instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
-    lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
-                    If(Seq(Op(HIT_WRITE), Op(TMAX_WRITE))), *[If(Op(ATOM0 + c)) for c in range(SLOTS)])
-    # a lane that writes read in this visit, so an If aligns its writes
-    writes = [If(_list_op(W0_L + 2 * c, W0_G + 2 * c)) for c in range(SLOTS)]
-    visit = [Op(POP), Op(FETCH_NODE), Prefix(PREFIX_A, lane_work), *bar_(BAR_A), Op(COUNT_READ), *writes,
-             If(Seq(Op(RESET), Loop(Op(PUSH)))), *bar_(BAR_B)]
-    body = Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
-               *bar_(BAR_INIT), WaveLoop(Seq(*visit)))
-    return Program(name, instrs, body, vgprs_per_lane=res.vgprs_per_lane, sgprs_per_wave=res.sgprs_per_wave,
-                   lds_bytes_per_wave=-(-lds_bytes // waves_per_workgroup), waves_per_workgroup=waves_per_workgroup)
+    # FETCH_NODE: 8 dwordx4 with one address for every lane; lane 0's child order is charged to RESET
+    return range_stack_program(name, lds_bytes, waves_per_workgroup, res=res, slots=SLOTS, node_bytes=NODE4_BYTES,
+                               atom_name="ATOM", ray_read_valu_ops=res.box_test_valu_ops,
+                               reset_valu_ops=ORDER_VALU_OPS)
 
 
 def capacity(group: int, max_depth4: int) -> tuple[int, int]:
@@ -170,34 +133,9 @@ def capacity(group: int, max_depth4: int) -> tuple[int, int]:
     return 3 * max_depth4 + 4, SLOTS * group * (max_depth4 + 2)
 
 
-@wp.struct
-class MbvhScratch:
-    """Per-workgroup working memory."""
-
-    arena: wp.array(dtype=wp.int32)  # list_cap per workgroup: the four ray stacks, list_cap / 4 each
-    st_node: wp.array(dtype=wp.int32)  # stack_cap per workgroup
-    st_slot: wp.array(dtype=wp.int32)
-    st_first: wp.array(dtype=wp.int32)
-    st_cnt: wp.array(dtype=wp.int32)
-    l_rid: wp.array(dtype=wp.int32)  # MAX_GROUP per workgroup
-    l_pos: wp.array(dtype=wp.int32)  # 4 MAX_GROUP per workgroup: its place in each child's range, -1 none
-    pre: wp.array(dtype=RayPre)  # per ray of the launch
-    best_t: wp.array(dtype=wp.float32)
-    best_tri: wp.array(dtype=wp.int32)
-
-
-def make_scratch(n_wg: int, list_cap: int, stack_cap: int, chunk: int, device) -> MbvhScratch:
-    """Working memory for ``n_wg`` workgroups of a launch of ``chunk`` rays."""
-    i32 = lambda n: wp.empty(max(n, 1), dtype=wp.int32, device=device)  # noqa: E731
-    s = MbvhScratch()
-    s.arena = i32(n_wg * list_cap)
-    s.st_node, s.st_slot, s.st_first, s.st_cnt = (i32(n_wg * stack_cap) for _ in range(4))
-    s.l_rid = i32(n_wg * MAX_GROUP)
-    s.l_pos = i32(n_wg * SLOTS * MAX_GROUP)
-    s.pre = wp.empty(chunk, dtype=RayPre, device=device)
-    s.best_t = wp.empty(chunk, dtype=wp.float32, device=device)
-    s.best_tri = i32(chunk)
-    return s
+def make_scratch(n_wg: int, list_cap: int, stack_cap: int, chunk: int, device) -> RangeScratch:
+    """Working memory for ``n_wg`` workgroups of a launch of ``chunk`` rays (four ray stacks: kernels.range_stacks)."""
+    return range_stacks.make_scratch(SLOTS, n_wg, list_cap, stack_cap, chunk, device)
 
 
 @wp.func
@@ -212,7 +150,7 @@ def slot_hi(nd: Node4, c: int):
 
 def _make_kernel(traced: bool):
     @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
-    def mbvh_traverse(rays: Rays, bvh: Bvh4Arrays, p: StreamParams, rb: LaneRec, s: MbvhScratch, out: StreamOut,
+    def mbvh_traverse(rays: Rays, bvh: Bvh4Arrays, p: StreamParams, rb: LaneRec, s: RangeScratch, out: StreamOut,
                       wg_per_thread: int):
         # traced: one thread runs every workgroup of the launch in order (kernels.lane_record)
         t_first = wp.tid() * wg_per_thread
@@ -220,32 +158,16 @@ def _make_kernel(traced: bool):
         cursor = wp.int64(0)
         cap = p.list_cap // SLOTS  # entries of one ray stack
         for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
-            wg = p.wg_base + tid
-            r0 = tid * p.group
-            nl = wp.min(p.group, p.n_rays - r0)
-            lane0 = p.lane_base + r0
+            wg, r0, nl, lane0 = packet_lanes(p, tid)
             if wp.static(traced):
                 begin(rb, lane0, cursor)
             A = tid * p.list_cap
             SB = tid * p.stack_cap
             LB = tid * MAX_GROUP
-            for j in range(nl):
-                r = r0 + j
-                s.best_t[r] = rays.tmax[r]
-                s.best_tri[r] = -1
-                s.pre[r] = precompute(rays.origin[r], rays.direction[r])
-                out.nodes[r] = 0
-                out.tris[r] = 0
-                s.arena[A + j] = j  # the root's task: ray stack 0, entries 0 .. nl - 1
-                if wp.static(traced):
-                    record(rb, j, INIT_HIT, p.hit_base + wp.uint64(lane0 + j) * wp.uint64(HIT_BYTES), 0)
-                    record(rb, j, list_pc(p, j, LIST_INIT_L), list_addr(p, wg, j), 0)
+            # the root's task: ray stack 0, entries 0 .. nl - 1
+            start_rays(rays, s.pre, s.best_t, s.best_tri, out.nodes, out.tris, s.arena, A, r0, nl)
             if wp.static(traced):
-                record(rb, 0, RESET_INIT, wp.uint64(p.count_off), 0)
-                record(rb, 0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
-                if p.barriers != 0:
-                    for j in range(nl):
-                        record(rb, j, BAR_INIT, wp.uint64(0), 0)
+                record_packet_start(rb, p, wg, lane0, nl)
             s.st_node[SB] = 0
             s.st_slot[SB] = 0
             s.st_first[SB] = 0
@@ -257,7 +179,7 @@ def _make_kernel(traced: bool):
             visit = int(0)
             nw = (nl + 63) // 64
             status = int(STATUS_OK)
-            while sp > 0:
+            while sp > 0 and status == STATUS_OK:
                 sp -= 1
                 node = s.st_node[SB + sp]
                 L = s.st_slot[SB + sp]
@@ -269,36 +191,24 @@ def _make_kernel(traced: bool):
                 visit += 1
                 cbase = p.count_off + par * COUNTER_BYTES
                 if wp.static(traced):
-                    record_waves(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    record_waves(rb, nw, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE4_BYTES), depth)
-                wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
-                wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
+                    record_pop_fetch(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), FETCH_NODE,
+                                     p.node_base + wp.uint64(node) * wp.uint64(NODE4_BYTES), depth)
+                count_visit(out, depth, cnt)
                 nd = bvh.nodes[node]
                 tmax_top = wp.max(wp.max(top[0], top[1]), wp.max(top[2], top[3]))
                 fits = tmax_top + cnt <= cap
                 m = wp.where(fits, cnt, 0)
                 if wp.static(traced):
                     record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
-                # every lane's entry and ray are read before any lane tests (one wave instruction each)
-                for j in range(m):
-                    e = L * cap + first + j
-                    rid = s.arena[A + e]
-                    s.l_rid[LB + j] = rid
-                    if wp.static(traced):
-                        record(rb, j, list_pc(p, e, LREAD_L), list_addr(p, wg, e), depth)
-                        record(rb, j, RAY_READ, p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES), depth)
-                n = wp.vec4i(0, 0, 0, 0)
+                read_range(rb, wp.static(traced), p, s.arena, s.l_rid, A, LB, L * cap + first, m, wg, lane0, depth)
+                n = wp.vec4i(0, 0, 0, 0)  # the rays joining each child's range
                 for j in range(m):
                     rid = s.l_rid[LB + j]
                     r = r0 + rid
-                    for c in range(SLOTS):
-                        s.l_pos[SLOTS * (LB + j) + c] = -1
-                    if p.any_hit != 0 and s.best_tri[r] >= 0:
+                    live, pre, tmin, best = open_lane(rays, s.pre, s.best_t, s.best_tri, out.nodes, s.l_pos, SLOTS,
+                                                      LB + j, r, p.any_hit)
+                    if not live:
                         continue  # the ray is done: it joins no child
-                    out.nodes[r] = out.nodes[r] + 1
-                    pre = s.pre[r]
-                    tmin = rays.tmin[r]
-                    best = s.best_t[r]
                     ent = wp.vec4(-1.0, -1.0, -1.0, -1.0)
                     n_leaf = wp.vec4i(0, 0, 0, 0)
                     for c in range(SLOTS):
@@ -330,14 +240,8 @@ def _make_kernel(traced: bool):
                                     break
                         c += 1
                     if found >= 0:
-                        s.best_t[r] = best
-                        s.best_tri[r] = found
-                        if wp.static(traced):
-                            record(rb, j, HIT_WRITE, p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES),
-                                   depth + 1)
-                            record(rb, j, TMAX_WRITE,
-                                   p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28),
-                                   depth + 1)
+                        keep_hit(rb, wp.static(traced), p, j, lane0 + rid, depth + 1, s.best_t, s.best_tri, r, best,
+                                 found)
                         if p.any_hit != 0:
                             continue
                     for c in range(SLOTS):
@@ -350,19 +254,9 @@ def _make_kernel(traced: bool):
                     record_barrier(rb, p.barriers, nw, BAR_A, depth)
                     record_waves(rb, nw, COUNT_READ, wp.uint64(cbase), depth)
                 # the children's ranges at their stacks' tops (over the range just read, in its own stack)
-                for j in range(m):
-                    rid = s.l_rid[LB + j]
-                    for c in range(SLOTS):
-                        pos = s.l_pos[SLOTS * (LB + j) + c]
-                        if pos >= 0:
-                            e = c * cap + top[c] + pos
-                            s.arena[A + e] = rid
-                            if wp.static(traced):
-                                record(rb, j, list_pc(p, e, W0_L + 2 * c), list_addr(p, wg, e), depth)
-                pushes = int(0)
-                for c in range(SLOTS):
-                    if n[c] > 0:
-                        pushes += 1
+                write_ranges(rb, wp.static(traced), p, s.arena, s.l_rid, s.l_pos, A, LB, m, SLOTS, cap, top, W0_L, wg,
+                             depth)
+                pushes = count_nonempty(n, SLOTS)
                 if not fits or sp + pushes > p.stack_cap:
                     status = STATUS_OVERFLOW
                     pushes = 0
@@ -394,18 +288,12 @@ def _make_kernel(traced: bool):
                             s.st_cnt[SB + sp] = n[best_c]
                             sp += 1
                     max_sp = wp.max(max_sp, sp)
-                    for c in range(SLOTS):
-                        top[c] = top[c] + n[c]
+                    top = top + n
                     max_used = wp.max(max_used, top[0] + top[1] + top[2] + top[3])
                 if wp.static(traced):
                     record_barrier(rb, p.barriers, nw, BAR_B, depth)
-                if status != STATUS_OK:
-                    break
-            out.wg_arena[tid] = max_used
-            store_hits(out.tri, out.t, out.status, out.max_sp, s.best_tri, s.best_t, bvh.tri_ids, r0, nl, status,
-                       max_sp)
-            if wp.static(traced):
-                cursor = flush(rb, nl, lane0, cursor)
+            cursor = finish_packet(rb, wp.static(traced), out, tid, max_used, s.best_tri, s.best_t, bvh.tri_ids, r0, nl,
+                                   status, max_sp, nl, lane0, cursor)
 
     return mbvh_traverse
 

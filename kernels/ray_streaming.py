@@ -324,6 +324,97 @@ def record_leaf_triangles(rb: LaneRec, j: int, pc: int, tri_base: wp.uint64, fir
 
 
 @wp.func
+def packet_lanes(p: StreamParams, tid: int):
+    """The lanes of launch-local workgroup ``tid`` of a launch of one ray per lane.
+
+    Returns:
+        ``(wg, r0, nl, lane0)``: the dispatch workgroup, the packet's first ray (launch-local),
+        its lanes (= rays) and the dispatch lane of its first ray.
+    """
+    r0 = tid * p.group
+    return p.wg_base + tid, r0, wp.min(p.group, p.n_rays - r0), p.lane_base + r0
+
+
+@wp.func
+def start_rays(rays: Rays, pre: wp.array(dtype=RayPre), best_t: wp.array(dtype=wp.float32),
+               best_tri: wp.array(dtype=wp.int32), nodes: wp.array(dtype=wp.int32), tris: wp.array(dtype=wp.int32),
+               arena: wp.array(dtype=wp.int32), a0: int, r0: int, n: int):
+    """Set up rays ``r0 .. r0 + n - 1`` of a packet whose arena starts at ``a0``.
+
+    Each ray starts with its own ``tmax`` as best distance, no triangle, its precomputed
+    reciprocals and zero counts; the arena's first ``n`` entries are the root's range
+    (packet-local ray ids ``0 .. n - 1``).
+    """
+    for i in range(n):
+        r = r0 + i
+        best_t[r] = rays.tmax[r]
+        best_tri[r] = -1
+        pre[r] = precompute(rays.origin[r], rays.direction[r])
+        nodes[r] = 0
+        tris[r] = 0
+        arena[a0 + i] = i
+
+
+@wp.func
+def record_packet_start(rb: LaneRec, p: StreamParams, wg: int, lane0: int, nl: int):
+    """Record the start of a packet of one ray per lane (the pcs INIT_HIT .. BAR_INIT).
+
+    Every lane clears its hit record and writes its root-range entry; lane 0 zeroes the
+    counters and pushes the root; a workgroup of several waves then meets at a barrier.
+    """
+    for j in range(nl):
+        record(rb, j, INIT_HIT, p.hit_base + wp.uint64(lane0 + j) * wp.uint64(HIT_BYTES), 0)
+        record(rb, j, list_pc(p, j, LIST_INIT_L), list_addr(p, wg, j), 0)
+    record(rb, 0, RESET_INIT, wp.uint64(p.count_off), 0)
+    record(rb, 0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
+    if p.barriers != 0:
+        for j in range(nl):
+            record(rb, j, BAR_INIT, wp.uint64(0), 0)
+
+
+@wp.func
+def record_pop_fetch(rb: LaneRec, n_waves: int, pc_pop: int, stack_addr: wp.uint64, pc_fetch: int,
+                     node_addr: wp.uint64, depth: int):
+    """Record a task's pop from the LDS stack and its node's fetch, both wave-uniform, in every wave."""
+    record_waves(rb, n_waves, pc_pop, stack_addr, depth)
+    record_waves(rb, n_waves, pc_fetch, node_addr, depth)
+
+
+@wp.func
+def count_visit(out: StreamOut, depth: int, entries: int):
+    """Count one node visit at ``depth`` (clamped to 255) and its ``entries`` list entries."""
+    wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
+    wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(entries))
+
+
+@wp.func
+def record_hit(rb: LaneRec, j: int, pc_hit: int, pc_tmax: int, hit_base: wp.uint64, ray_base: wp.uint64, slot: int,
+               depth: int):
+    """Record lane ``j``'s new hit for ray slot ``slot``: its hit record, then its ray's ``tmax`` (byte 28)."""
+    record(rb, j, pc_hit, hit_base + wp.uint64(slot) * wp.uint64(HIT_BYTES), depth)
+    record(rb, j, pc_tmax, ray_base + wp.uint64(slot) * wp.uint64(RAY_BYTES) + wp.uint64(28), depth)
+
+
+@wp.func
+def finish_packet(rb: LaneRec, traced: bool, out: StreamOut, tid: int, arena_used: int,
+                  best_tri: wp.array(dtype=wp.int32), best_t: wp.array(dtype=wp.float32),
+                  tri_ids: wp.array(dtype=wp.int32), r0: int, n: int, status: int, max_sp: int, n_lanes: int,
+                  lane0: int, cursor: wp.int64):
+    """End launch-local workgroup ``tid``: write its arena use and its ``n`` rays' hits (store_hits).
+
+    With ``traced`` its ``n_lanes`` lanes' events are flushed to the destination (lane_record.flush).
+
+    Returns:
+        The destination cursor after the workgroup's events (``cursor`` when not traced).
+    """
+    out.wg_arena[tid] = arena_used
+    store_hits(out.tri, out.t, out.status, out.max_sp, best_tri, best_t, tri_ids, r0, n, status, max_sp)
+    if traced:
+        return flush(rb, n_lanes, lane0, cursor)
+    return cursor
+
+
+@wp.func
 def prefers_child1(nd_lo0: wp.vec3, nd_hi0: wp.vec3, nd_lo1: wp.vec3, nd_hi1: wp.vec3, d: wp.vec3):
     """Whether a ray of direction ``d`` meets child 1 first: along the axis that separates
     the children's box centres most, ``d`` points from child 1 towards child 0."""
@@ -346,33 +437,16 @@ def _make_kernel(traced: bool):
         n_wg = (p.n_rays + p.group - 1) // p.group
         cursor = wp.int64(0)
         for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
-            wg = p.wg_base + tid
-            r0 = tid * p.group  # first ray of the packet (launch-local)
-            nl = wp.min(p.group, p.n_rays - r0)  # lanes (= rays) of this workgroup
-            lane0 = p.lane_base + r0
+            wg, r0, nl, lane0 = packet_lanes(p, tid)
             if wp.static(traced):
                 begin(rb, lane0, cursor)
             A = tid * p.list_cap
             SB = tid * p.stack_cap
             PB = tid * 2 * MAX_GROUP
             child = p.family == FAMILY_CHILD
-            for j in range(nl):
-                r = r0 + j
-                s.best_t[r] = rays.tmax[r]
-                s.best_tri[r] = -1
-                s.pre[r] = precompute(rays.origin[r], rays.direction[r])
-                out.nodes[r] = 0
-                out.tris[r] = 0
-                s.arena[A + j] = j
-                if wp.static(traced):
-                    record(rb, j, INIT_HIT, p.hit_base + wp.uint64(lane0 + j) * wp.uint64(HIT_BYTES), 0)
-                    record(rb, j, list_pc(p, j, LIST_INIT_L), list_addr(p, wg, j), 0)
+            start_rays(rays, s.pre, s.best_t, s.best_tri, out.nodes, out.tris, s.arena, A, r0, nl)
             if wp.static(traced):
-                record(rb, 0, RESET_INIT, wp.uint64(p.count_off), 0)
-                record(rb, 0, PUSH_ROOT, wp.uint64(p.stack_off), 0)
-                if p.barriers != 0:
-                    for j in range(nl):
-                        record(rb, j, BAR_INIT, wp.uint64(0), 0)
+                record_packet_start(rb, p, wg, lane0, nl)
             s.st_node[SB] = 0
             s.st_off[SB] = 0
             s.st_cnt[SB] = nl
@@ -384,7 +458,7 @@ def _make_kernel(traced: bool):
             clock = int(0)  # wave-loop iterations started: the stamp of SYNC events
             nw = (nl + 63) // 64
             status = int(STATUS_OK)
-            while sp > 0:
+            while sp > 0 and status == STATUS_OK:
                 sp -= 1
                 node = s.st_node[SB + sp]
                 off = s.st_off[SB + sp]
@@ -396,10 +470,9 @@ def _make_kernel(traced: bool):
                 clock += 1
                 cbase = p.count_off + par * COUNTER_BYTES
                 if wp.static(traced):
-                    record_waves(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                    record_waves(rb, nw, FETCH_NODE, p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
-                wp.atomic_add(out.depth_visits, wp.min(depth, 255), wp.int64(1))
-                wp.atomic_add(out.depth_entries, wp.min(depth, 255), wp.int64(cnt))
+                    record_pop_fetch(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), FETCH_NODE,
+                                     p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
+                count_visit(out, depth, cnt)
                 nd = bvh.nodes[node]
                 ref0 = nd.link[0]
                 ref1 = nd.link[1]
@@ -471,11 +544,8 @@ def _make_kernel(traced: bool):
                                                       tested, depth + 1)
                         if found >= 0:
                             if wp.static(traced):
-                                record(rb, j, HIT_UPDATE,
-                                       p.hit_base + wp.uint64(lane0 + rid) * wp.uint64(HIT_BYTES), depth + 1)
-                                record(rb, j, TMAX_UPDATE,
-                                       p.ray_base + wp.uint64(lane0 + rid) * wp.uint64(RAY_BYTES) + wp.uint64(28),
-                                       depth + 1)
+                                record_hit(rb, j, HIT_UPDATE, TMAX_UPDATE, p.hit_base, p.ray_base, lane0 + rid,
+                                           depth + 1)
                             # per ray: the lane owns the record; per child: an atomic minimum of
                             # (distance, triangle), the order of the packed 64-bit value
                             cur_t = s.best_t[r]
@@ -598,13 +668,8 @@ def _make_kernel(traced: bool):
                     max_sp = wp.max(max_sp, sp)
                 if wp.static(traced):
                     record_barrier(rb, p.barriers, nw, BAR_B, depth)
-                if status != STATUS_OK:
-                    break
-            out.wg_arena[tid] = max_arena
-            store_hits(out.tri, out.t, out.status, out.max_sp, s.best_tri, s.best_t, bvh.tri_ids, r0, nl, status,
-                       max_sp)
-            if wp.static(traced):
-                cursor = flush(rb, nl, lane0, cursor)
+            cursor = finish_packet(rb, wp.static(traced), out, tid, max_arena, s.best_tri, s.best_t, bvh.tri_ids, r0, nl,
+                                   status, max_sp, nl, lane0, cursor)
 
     return stream_traverse
 
