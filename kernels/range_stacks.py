@@ -20,7 +20,7 @@ from .intersect import RayPre
 from .lane_record import LaneRec, record
 from .ray_streaming import (APPEND_VALU_OPS, BAR_INIT, COUNTER_BYTES, FETCH_NODE, INIT_HIT, LIST_ENTRY_BYTES, LIST_INIT_G,
                             LIST_INIT_L, MAX_GROUP, POP, PUSH_ROOT, RESET_INIT, STACK_ENTRY_BYTES, StreamParams, list_addr,
-                            list_pc, record_hit)
+                            list_pc, packet_start_rows, record_hit)
 from .stack_traversal import HIT_BYTES, RAY_BYTES, TRI_BYTES, Rays
 
 # Program counters shared by both kernels; INIT_HIT .. FETCH_NODE are those of kernels.ray_streaming.
@@ -61,15 +61,7 @@ def program(name: str, lds_bytes: int, waves_per_workgroup: int, *, res: resourc
     G, L, A = Space.GLOBAL, Space.LDS, Space.NONE
     ld, stv, at, bar, mk = Kind.LOAD, Kind.STORE, Kind.ATOMIC, Kind.BARRIER, Kind.MARKER
     rows = [
-        (INIT_HIT, "INIT_HIT", stv, G, HIT_BYTES, 0),
-        (LIST_INIT_L, "LIST_INIT_L", stv, L, LIST_ENTRY_BYTES, 0),
-        (LIST_INIT_G, "LIST_INIT_G", stv, G, LIST_ENTRY_BYTES, 0),
-        (RESET_INIT, "RESET_INIT", stv, L, 2 * COUNTER_BYTES, 0),
-        (PUSH_ROOT, "PUSH_ROOT", stv, L, STACK_ENTRY_BYTES, 0),
-        (BAR_INIT, "BAR_INIT", bar, A, 0, 0),
-        (POP, "POP", ld, L, STACK_ENTRY_BYTES, 2),
-        # a vector load with one address for every lane (its index comes from LDS)
-        (FETCH_NODE, "FETCH_NODE", ld, G, node_bytes, 0),
+        *packet_start_rows(node_bytes),
         (PREFIX_A, "PREFIX_A", mk, A, 0, 1),
         (LREAD_L, "LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
         (LREAD_G, "LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),

@@ -128,6 +128,32 @@ def _list_op(pc_lds: int, pc_global: int):
     return If(Op(pc_lds), Op(pc_global))
 
 
+def packet_start_rows(node_bytes: int) -> list[tuple]:
+    """The instruction rows ``INIT_HIT .. FETCH_NODE`` of a kernel of one ray per lane.
+
+    They are the first pcs of ``ray-stream`` and of the range-stack kernels
+    (:mod:`kernels.range_stacks`): the packet's start, then a visit's pop and its node's
+    fetch (a vector load with one address for every lane, its index read from LDS).
+
+    Args:
+        node_bytes: the node record the fetch reads.
+
+    Returns:
+        ``(pc, name, kind, space, bytes, valu_ops)`` rows, as :class:`cachemodel.program.Instr` takes them.
+    """
+    G, L, A = Space.GLOBAL, Space.LDS, Space.NONE
+    return [
+        (INIT_HIT, "INIT_HIT", Kind.STORE, G, HIT_BYTES, 0),
+        (LIST_INIT_L, "LIST_INIT_L", Kind.STORE, L, LIST_ENTRY_BYTES, 0),
+        (LIST_INIT_G, "LIST_INIT_G", Kind.STORE, G, LIST_ENTRY_BYTES, 0),
+        (RESET_INIT, "RESET_INIT", Kind.STORE, L, 2 * COUNTER_BYTES, 0),
+        (PUSH_ROOT, "PUSH_ROOT", Kind.STORE, L, STACK_ENTRY_BYTES, 0),
+        (BAR_INIT, "BAR_INIT", Kind.BARRIER, A, 0, 0),
+        (POP, "POP", Kind.LOAD, L, STACK_ENTRY_BYTES, 2),
+        (FETCH_NODE, "FETCH_NODE", Kind.LOAD, G, node_bytes, 0),
+    ]
+
+
 def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_workgroup: int, *,
             res: resources.KernelResources) -> Program:
     """The declared program of a ray-streaming variant.
@@ -147,15 +173,7 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
     G, L, A = Space.GLOBAL, Space.LDS, Space.NONE
     ld, stv, at, bar, mk = Kind.LOAD, Kind.STORE, Kind.ATOMIC, Kind.BARRIER, Kind.MARKER
     rows = [
-        (INIT_HIT, "INIT_HIT", stv, G, HIT_BYTES, 0),
-        (LIST_INIT_L, "LIST_INIT_L", stv, L, LIST_ENTRY_BYTES, 0),
-        (LIST_INIT_G, "LIST_INIT_G", stv, G, LIST_ENTRY_BYTES, 0),
-        (RESET_INIT, "RESET_INIT", stv, L, 2 * COUNTER_BYTES, 0),
-        (PUSH_ROOT, "PUSH_ROOT", stv, L, STACK_ENTRY_BYTES, 0),
-        (BAR_INIT, "BAR_INIT", bar, A, 0, 0),
-        (POP, "POP", ld, L, STACK_ENTRY_BYTES, 2),
-        # a vector load with one address for every lane (see the module docstring)
-        (FETCH_NODE, "FETCH_NODE", ld, G, NODE_BYTES, 0),
+        *packet_start_rows(NODE_BYTES),
         (LREAD_L, "LREAD_L", ld, L, LIST_ENTRY_BYTES, 1),
         (LREAD_G, "LREAD_G", ld, G, LIST_ENTRY_BYTES, 1),
         (TMAX_UPDATE, "TMAX_ATOMIC" if child else "TMAX_WRITE", at if child else stv, G, 4, 0),

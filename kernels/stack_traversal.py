@@ -368,6 +368,34 @@ class LaneOut:
 
 
 @wp.func
+def lane_ray(rays: Rays, i: int):
+    """Ray ``i`` as a lane starts it.
+
+    Returns:
+        ``(tmin, tmax, pre)``: its interval and its precomputed reciprocals.
+    """
+    return rays.tmin[i], rays.tmax[i], precompute(rays.origin[i], rays.direction[i])
+
+
+@wp.func
+def store_lane(out: LaneOut, i: int, hit: bool, tri: int, t: float, status: int, n_nodes: int, n_tris: int,
+               max_sp: int, n_entered: int):
+    """Write lane ``i``'s result: its hit (input-file triangle ``tri`` at ``t``; a miss, -1 and inf,
+    unless ``hit``), its status and its counts."""
+    if hit:
+        out.tri[i] = tri
+        out.t[i] = t
+    else:
+        out.tri[i] = -1
+        out.t[i] = wp.inf
+    out.status[i] = status
+    out.nodes[i] = n_nodes
+    out.tris[i] = n_tris
+    out.max_sp[i] = max_sp
+    out.treelets[i] = n_entered
+
+
+@wp.func
 def stack_addr(ap: AddressParams, lane: int, sp: int):
     j = lane % 64
     e = ap.stack_entries
@@ -398,13 +426,9 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
                        tb: TraceBuffers, out: LaneOut):
         tid = wp.tid()
         lane = lane_base + tid
-        org = rays.origin[tid]
-        dirn = rays.direction[tid]
-        tmin = rays.tmin[tid]
-        best_t = rays.tmax[tid]
+        tmin, best_t, pre = lane_ray(rays, tid)
         if wp.static(traced):
             emit_fast(tb, lane, LOAD_RAY, ap.ray_base + wp.uint64(lane) * wp.uint64(RAY_BYTES), 0)
-        pre = precompute(org, dirn)
         best = int(-1)
         status = int(STATUS_OK)
         if wp.static(spill):
@@ -694,20 +718,12 @@ def _make_kernel(traced: bool, treelets: bool, inline: bool = False, spill: bool
             have = False
         if wp.static(traced):
             emit_fast(tb, lane, STORE_HIT, ap.hit_base + wp.uint64(lane) * wp.uint64(HIT_BYTES), 0)
-        if status != STATUS_OK or best < 0:
-            out.tri[tid] = -1
-            out.t[tid] = wp.inf
-        else:
-            if wp.static(inline):
-                out.tri[tid] = best  # the leaf's input triangle id
-            else:
-                out.tri[tid] = bvh.tri_ids[best]
-            out.t[tid] = best_t
-        out.status[tid] = status
-        out.nodes[tid] = n_nodes
-        out.tris[tid] = n_tris
-        out.max_sp[tid] = max_sp
-        out.treelets[tid] = n_entered
+        hit = status == STATUS_OK and best >= 0
+        tri = best  # inline: the leaf's input triangle id
+        if wp.static(not inline):
+            if hit:
+                tri = bvh.tri_ids[best]
+        store_lane(out, tid, hit, tri, best_t, status, n_nodes, n_tris, max_sp, n_entered)
 
     return stack_traverse
 

@@ -59,8 +59,8 @@ from cachemodel.program import Instr, Kind, If, Loop, Op, Program, Seq, Space
 
 from . import resources
 from .emitter import TraceBuffers, emit_fast
-from .intersect import precompute, ray_box, ray_triangle, ray_triangle_at
-from .stack_traversal import (HIT_BYTES, RAY_BYTES, STATUS_OK, TRI_BYTES, LaneOut, Rays)
+from .intersect import ray_box, ray_triangle, ray_triangle_at
+from .stack_traversal import (HIT_BYTES, RAY_BYTES, STATUS_OK, TRI_BYTES, LaneOut, Rays, lane_ray, store_lane)
 
 NODE_BYTES = 32  #: see simt_raycast.layout.SkipLayout
 LEAF_COUNT_BITS = 4  #: leaf word = first * 16 + count (simt_raycast.layout.SkipLayout)
@@ -185,13 +185,9 @@ def _make_kernel(traced: bool, treelets: bool, indexed: bool = False):
                            tb: TraceBuffers, out: LaneOut):
         tid = wp.tid()
         lane = lane_base + tid
-        org = rays.origin[tid]
-        dirn = rays.direction[tid]
-        tmin = rays.tmin[tid]
-        best_t = rays.tmax[tid]
+        tmin, best_t, pre = lane_ray(rays, tid)
         if wp.static(traced):
             emit_fast(tb, lane, LOAD_RAY, ap.ray_base + wp.uint64(lane) * wp.uint64(RAY_BYTES), 0)
-        pre = precompute(org, dirn)
         best = int(-1)
         n_nodes = int(0)
         n_tris = int(0)
@@ -269,17 +265,10 @@ def _make_kernel(traced: bool, treelets: bool, indexed: bool = False):
                 break
         if wp.static(traced):
             emit_fast(tb, lane, STORE_HIT, ap.hit_base + wp.uint64(lane) * wp.uint64(HIT_BYTES), 0)
-        if best < 0:
-            out.tri[tid] = -1
-            out.t[tid] = wp.inf
-        else:
-            out.tri[tid] = sk.tri_ids[best]
-            out.t[tid] = best_t
-        out.status[tid] = STATUS_OK
-        out.nodes[tid] = n_nodes
-        out.tris[tid] = n_tris
-        out.max_sp[tid] = 0
-        out.treelets[tid] = n_entered
+        tri = int(-1)
+        if best >= 0:
+            tri = sk.tri_ids[best]
+        store_lane(out, tid, best >= 0, tri, best_t, STATUS_OK, n_nodes, n_tris, 0, n_entered)
 
     return stackless_traverse
 
