@@ -186,14 +186,29 @@ def test_load_hardware_errors(tmp_path):
         load_hardware(invalid)
 
 
+def _check_table_is_optional(tmp_path, table: str, default) -> str:
+    """Check that FURY_X's TOML cut before its ``[table]`` (an older file) loads with ``default`` there.
+
+    Args:
+        tmp_path: where the cut file is written.
+        table: the TOML table (and the GpuConfig field) that older files lack.
+        default: what the loaded configuration must hold in its place.
+
+    Returns:
+        The whole TOML text, for the test's further checks.
+    """
+    text = FURY_X.to_toml()
+    assert f"[{table}]" in text
+    old = tmp_path / "old.toml"
+    old.write_text(text.split(f"[{table}]")[0])
+    assert getattr(load_hardware(old), table) == default
+    return text
+
+
 def test_pipeline_table_is_optional_for_older_files_and_validated(tmp_path):
     from cachemodel.hardware import FURY_X_PIPELINE, PipelineConfig
 
-    text = FURY_X.to_toml()
-    assert "[pipeline]" in text
-    old = tmp_path / "old.toml"
-    old.write_text(text.split("[pipeline]")[0])
-    assert load_hardware(old).pipeline == FURY_X_PIPELINE
+    _check_table_is_optional(tmp_path, "pipeline", FURY_X_PIPELINE)
     d = FURY_X.to_dict()
     del d["pipeline"]["l1_miss_limit"]
     with pytest.raises(ValueError, match="missing key\\(s\\) pipeline.l1_miss_limit"):
@@ -207,11 +222,7 @@ def test_pipeline_table_is_optional_for_older_files_and_validated(tmp_path):
 def test_issue_table_is_optional_and_a_retired_key_is_refused_with_its_replacement(tmp_path):
     from cachemodel.hardware import FURY_X_ISSUE, IssueConfig
 
-    text = FURY_X.to_toml()
-    assert "[issue]" in text
-    old = tmp_path / "old.toml"
-    old.write_text(text.split("[issue]")[0])
-    assert load_hardware(old).issue == FURY_X_ISSUE
+    text = _check_table_is_optional(tmp_path, "issue", FURY_X_ISSUE)
     retired = tmp_path / "retired.toml"
     retired.write_text(text.replace("ta_addresses_per_cycle = 4", "ta_bytes_per_cycle = 64"))
     with pytest.raises(ValueError, match="pipeline.ta_bytes_per_cycle was replaced by pipeline.ta_addresses_per_cycle"):
