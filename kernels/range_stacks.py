@@ -20,7 +20,7 @@ from .intersect import RayPre
 from .lane_record import LaneRec, record
 from .ray_streaming import (APPEND_VALU_OPS, BAR_INIT, COUNTER_BYTES, FETCH_NODE, INIT_HIT, LIST_ENTRY_BYTES, LIST_INIT_G,
                             LIST_INIT_L, MAX_GROUP, POP, PUSH_ROOT, RESET_INIT, STACK_ENTRY_BYTES, StreamParams, list_addr,
-                            list_pc, packet_start_rows, record_hit)
+                            list_pc, packet_start_rows, record_hit, write_entry)
 from .stack_traversal import HIT_BYTES, RAY_BYTES, TRI_BYTES, Rays
 
 # Program counters shared by both kernels; INIT_HIT .. FETCH_NODE are those of kernels.ray_streaming.
@@ -193,10 +193,7 @@ def write_ranges(rb: LaneRec, traced: bool, p: StreamParams, arena: wp.array(dty
         for k in range(slots):
             pos = l_pos[slots * (lb + j) + k]
             if pos >= 0:
-                e = k * cap + top[k] + pos
-                arena[a0 + e] = rid
-                if traced:
-                    record(rb, j, list_pc(p, e, pc_w0 + 2 * k), list_addr(p, wg, e), depth)
+                write_entry(rb, traced, p, arena, a0, wg, j, k * cap + top[k] + pos, rid, pc_w0 + 2 * k, depth)
 
 
 @wp.func

@@ -433,6 +433,41 @@ def finish_packet(rb: LaneRec, traced: bool, out: StreamOut, tid: int, arena_use
 
 
 @wp.func
+def write_entry(rb: LaneRec, traced: bool, p: StreamParams, arena: wp.array(dtype=wp.int32), a0: int, wg: int, j: int,
+                e: int, rid: int, pc_lds: int, depth: int):
+    """Lane ``j`` writes ray id ``rid`` to arena entry ``e`` of workgroup ``wg`` (arena at ``a0``); with
+    ``traced`` it records the store at ``pc_lds`` for an entry in LDS, the next pc for a global one."""
+    arena[a0 + e] = rid
+    if traced:
+        record(rb, j, list_pc(p, e, pc_lds), list_addr(p, wg, e), depth)
+
+
+@wp.func
+def begin_stride(rb: LaneRec, traced: bool, child: bool, clock: int, n_waves: int, pc: int, depth: int):
+    """Start a stride of the lanes' work: per child it is a wave-loop iteration of its own (its
+    marker at ``pc``, and the SYNC clock advances). Returns the clock."""
+    if child:
+        if traced:
+            record_waves(rb, n_waves, pc, wp.uint64(0), depth)
+        return clock + 1
+    return clock
+
+
+@wp.func
+def push_task(rb: LaneRec, traced: bool, pc: int, p: StreamParams, s: StreamScratch, sb: int, sp: int, depth: int,
+              node: int, off: int, cnt: int, free: int):
+    """Lane 0 pushes the task (node, list offset, count, free arena pointer) at stack entry ``sp``
+    of the stack at ``sb``; with ``traced`` it records the store at ``pc``. Returns the new ``sp``."""
+    if traced:
+        record(rb, 0, pc, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+    s.st_node[sb + sp] = node
+    s.st_off[sb + sp] = off
+    s.st_cnt[sb + sp] = cnt
+    s.st_free[sb + sp] = free
+    return sp + 1
+
+
+@wp.func
 def prefers_child1(nd_lo0: wp.vec3, nd_hi0: wp.vec3, nd_lo1: wp.vec3, nd_hi1: wp.vec3, d: wp.vec3):
     """Whether a ray of direction ``d`` meets child 1 first: along the axis that separates
     the children's box centres most, ``d`` points from child 1 towards child 0."""
@@ -465,11 +500,7 @@ def _make_kernel(traced: bool):
             start_rays(rays, s.pre, s.best_t, s.best_tri, out.nodes, out.tris, s.arena, A, r0, nl)
             if wp.static(traced):
                 record_packet_start(rb, p, wg, lane0, nl)
-            s.st_node[SB] = 0
-            s.st_off[SB] = 0
-            s.st_cnt[SB] = nl
-            s.st_free[SB] = nl
-            sp = int(1)
+            sp = push_task(rb, False, PUSH_ROOT, p, s, SB, 0, 0, 0, 0, nl, nl)  # the root (recorded with the start)
             max_sp = int(1)
             max_arena = nl
             visit = int(0)
@@ -511,10 +542,7 @@ def _make_kernel(traced: bool):
                             # the guard of the lanes' work, issued with no lane: the packet overflowed
                             record_waves(rb, nw, PREFIX_A, wp.uint64(0), depth)
                 for st in range(nstride):
-                    if child:
-                        clock += 1
-                        if wp.static(traced):
-                            record_waves(rb, nw, STRIDE_A, wp.uint64(0), depth)
+                    clock = begin_stride(rb, wp.static(traced), child, clock, nw, STRIDE_A, depth)
                     m = wp.min(nl, npairs - st * nl)
                     if wp.static(traced):
                         record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
@@ -583,10 +611,7 @@ def _make_kernel(traced: bool):
                             if wp.static(traced):
                                 record(rb, j, ATOM0, wp.uint64(cbase), depth)
                             if p.inplace == 0:
-                                s.arena[A + base0 + n0] = rid
-                                if wp.static(traced):
-                                    record(rb, j, list_pc(p, base0 + n0, W0_L), list_addr(p, wg, base0 + n0),
-                                           depth)
+                                write_entry(rb, wp.static(traced), p, s.arena, A, wg, j, base0 + n0, rid, W0_L, depth)
                             n0 += 1
                         if in1:
                             s.p_pos1[PB + q] = n1
@@ -597,10 +622,7 @@ def _make_kernel(traced: bool):
                             if wp.static(traced):
                                 record(rb, j, pa, wp.uint64(cbase + 4), depth)
                             if p.inplace == 0:
-                                s.arena[A + base1 + n1] = rid
-                                if wp.static(traced):
-                                    record(rb, j, list_pc(p, base1 + n1, pw), list_addr(p, wg, base1 + n1),
-                                           depth)
+                                write_entry(rb, wp.static(traced), p, s.arena, A, wg, j, base1 + n1, rid, pw, depth)
                             n1 += 1
                 if wp.static(traced):
                     record_barrier(rb, p.barriers, nw, BAR_A, depth)
@@ -625,10 +647,7 @@ def _make_kernel(traced: bool):
                         b1 = wp.where(near == 1, near_off, far_off)
                         nst = wp.where(fits, nstride, 0)
                         for st in range(nst):
-                            if child:
-                                clock += 1
-                                if wp.static(traced):
-                                    record_waves(rb, nw, STRIDE_B, wp.uint64(0), depth)
+                            clock = begin_stride(rb, wp.static(traced), child, clock, nw, STRIDE_B, depth)
                             m = wp.min(nl, npairs - st * nl)
                             for j in range(m):
                                 q = st * nl + j
@@ -639,14 +658,10 @@ def _make_kernel(traced: bool):
                                     if child and (ps0 >= 0 or ps1 >= 0):
                                         record(rb, j, SYNC_B, wp.uint64(clock - 1), depth)
                                 if ps0 >= 0:
-                                    s.arena[A + b0 + ps0] = rid
-                                    if wp.static(traced):
-                                        record(rb, j, list_pc(p, b0 + ps0, W0_L), list_addr(p, wg, b0 + ps0), depth)
+                                    write_entry(rb, wp.static(traced), p, s.arena, A, wg, j, b0 + ps0, rid, W0_L, depth)
                                 if ps1 >= 0:
-                                    s.arena[A + b1 + ps1] = rid
-                                    if wp.static(traced):
-                                        record(rb, j, list_pc(p, b1 + ps1, wp.where(child, W0_L, W1_L)),
-                                               list_addr(p, wg, b1 + ps1), depth)
+                                    write_entry(rb, wp.static(traced), p, s.arena, A, wg, j, b1 + ps1, rid,
+                                                wp.where(child, W0_L, W1_L), depth)
                     if wp.static(traced):
                         record_barrier(rb, p.barriers, nw, BAR_W, depth)
                 else:
@@ -668,21 +683,11 @@ def _make_kernel(traced: bool):
                     ref_near = wp.where(near == 1, ref1, ref0)
                     ref_far = wp.where(near == 1, ref0, ref1)
                     if n_far > 0:
-                        if wp.static(traced):
-                            record(rb, 0, PUSH_FAR, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        s.st_node[SB + sp] = ref_far
-                        s.st_off[SB + sp] = far_off
-                        s.st_cnt[SB + sp] = n_far
-                        s.st_free[SB + sp] = far_free
-                        sp += 1
+                        sp = push_task(rb, wp.static(traced), PUSH_FAR, p, s, SB, sp, depth, ref_far, far_off, n_far,
+                                       far_free)
                     if n_near > 0:
-                        if wp.static(traced):
-                            record(rb, 0, PUSH_NEAR, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                        s.st_node[SB + sp] = ref_near
-                        s.st_off[SB + sp] = near_off
-                        s.st_cnt[SB + sp] = n_near
-                        s.st_free[SB + sp] = near_free
-                        sp += 1
+                        sp = push_task(rb, wp.static(traced), PUSH_NEAR, p, s, SB, sp, depth, ref_near, near_off,
+                                       n_near, near_free)
                     max_sp = wp.max(max_sp, sp)
                 if wp.static(traced):
                     record_barrier(rb, p.barriers, nw, BAR_B, depth)
