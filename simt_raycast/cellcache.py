@@ -237,6 +237,38 @@ def check_full(rec: dict):
     return None
 
 
+def read_record(path: Path, key: str, check=check_full):
+    """The record file of cell ``key`` at ``path``, validated before it is reused.
+
+    Args:
+        path: the record file.
+        key: the cell's key, which the record must hold (if it holds one).
+        check: what else the record must pass (a function returning what is wrong, or None);
+            None checks nothing more.
+
+    Returns:
+        ``(record, None)`` for a valid record; ``(None, why)`` otherwise: ``"missing"`` for no
+        file, else what is wrong (not readable, not JSON, not an object, the result of another
+        cell, or what ``check`` says of it).
+    """
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return None, "missing"
+    except (OSError, UnicodeDecodeError) as exc:
+        return None, f"cannot be read ({exc})"
+    try:
+        rec = json.loads(text)  # NaN and Infinity parse, to be named by the checks
+    except ValueError as exc:
+        return None, f"not JSON ({' '.join(str(exc).split())})"
+    if not isinstance(rec, dict):
+        return None, f"not a JSON object (a {type(rec).__name__})"
+    if rec.get("key", key) != key:
+        return None, f"the result of another cell ({rec.get('key')!r})"
+    why = check(rec) if check is not None else None
+    return (None, why) if why else (rec, None)
+
+
 class CellCache:
     """A results folder: one JSON record a cell, ``FOLDER/cells/KEY.json``.
 
@@ -274,23 +306,7 @@ class CellCache:
         ``why`` is ``"missing"`` for no file, else what is wrong (not JSON, not an object, the
         result of another cell, or what ``check`` says of it: by default :func:`check_full`).
         """
-        p = self.path(key)
-        try:
-            text = p.read_text()
-        except FileNotFoundError:
-            return None, "missing"
-        except (OSError, UnicodeDecodeError) as exc:
-            return None, f"cannot be read ({exc})"
-        try:
-            rec = json.loads(text)  # NaN and Infinity parse, to be named by the checks
-        except ValueError as exc:
-            return None, f"not JSON ({' '.join(str(exc).split())})"
-        if not isinstance(rec, dict):
-            return None, f"not a JSON object (a {type(rec).__name__})"
-        if rec.get("key", key) != key:
-            return None, f"the result of another cell ({rec.get('key')!r})"
-        why = check(rec) if check is not None else None
-        return (None, why) if why else (rec, None)
+        return read_record(self.path(key), key, check)
 
     def write(self, key: str, record: dict) -> Path:
         """Write a cell's record atomically (a reader never sees half of it)."""

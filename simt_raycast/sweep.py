@@ -33,7 +33,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import itertools
-import json
 import os
 import signal
 import threading
@@ -481,24 +480,7 @@ def read_cell(path: Path, key: str):
         object, of another cell, or with a missing or bad metric (``why`` says which); such a cell
         is computed again.
     """
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        return None, "missing"
-    except (OSError, UnicodeDecodeError) as exc:
-        return None, f"cannot be read ({exc})"
-    try:
-        rec = json.loads(text)  # NaN and Infinity parse, to be named by the metric check below
-    except ValueError as exc:
-        return None, f"not JSON ({' '.join(str(exc).split())})"
-    if not isinstance(rec, dict):
-        return None, f"not a JSON object (a {type(rec).__name__})"
-    if rec.get("key", key) != key:
-        return None, f"the result of another cell ({rec.get('key')!r})"
-    why = _cellcache.check_metrics(rec)
-    if why:
-        return None, why
-    return rec, None
+    return _cellcache.read_record(path, key, _cellcache.check_metrics)
 
 
 def _connect(scheduler, workers, in_process):
