@@ -99,8 +99,8 @@ no launch cost; scratch addresses keep the trace's slab per
 wave (hardware reuses a slab per resident slot: the footprint, not the
 per-wave pattern, is overstated).
 
-Events are pops of a binary heap of wave slots keyed by (time, slot), so the
-run is deterministic. All state lives in arrays that persist between calls:
+Events are pops of a priority queue of wave slots keyed by (time, slot) (a
+tournament tree over the slots), so the run is deterministic. All state lives in arrays that persist between calls:
 a chunk of the trace is simulated until a free block needs a workgroup that
 has not been fed yet, and the next call resumes exactly there, so any chunking
 gives bit-identical results (see :class:`EventSimulator`).
@@ -396,63 +396,52 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, wmask: wp.uint64, t_arr
     return done, l2q, dq, dram
 
 
-@wp.func
-def _heap_before(heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), a: int, b: int) -> bool:
-    # Heap entry a comes before b: earlier, or as early with a lower slot (so the order is deterministic).
-    return heap_t[a] < heap_t[b] or (heap_t[a] == heap_t[b] and heap_s[a] < heap_s[b])
+# The wave-slot queue: a tournament tree over the slots (``heap_t``: each slot's event time, +inf
+# while it is not queued, padded to ``p2``, a power of two; ``heap_s``: node ``n`` of ``2 * p2`` holds
+# the earliest (time, slot) of its subtree, node ``p2 + s`` is slot ``s``, node 1 the root). The
+# order is (time, slot), as a binary heap of the same entries pops them: every slot is queued at
+# most once, so the earliest entry is unique and the pops are those of any priority queue. Setting
+# a slot's time walks its leaf's path to the root (log2(p2) branch-free steps on the raw arrays).
+_QUEUE_SET = """
+    double* key = heap_t.data;
+    int* tree = heap_s.data;
+    key[slot] = t;
+    int w = slot;
+    double kw = t;
+    int n = p2 + slot;
+    while (n > 1) {
+        int o = tree[n ^ 1];
+        double ko = key[o];
+        // branch-free: which of the two comes first is data, not a predictable branch
+        long long m = -(long long)((int)(ko < kw) | ((int)(ko == kw) & (int)(o < w)));
+#if !defined(__CUDA_ARCH__) && !defined(__CUDACC_RTC__)
+        __asm__("" : "+r"(m));  // keeps the compiler from turning the masks back into a branch
+#endif
+        w = (int)(((long long)o & m) | ((long long)w & ~m));
+        long long bo, bw;
+        __builtin_memcpy(&bo, &ko, 8);
+        __builtin_memcpy(&bw, &kw, 8);
+        bw = (bo & m) | (bw & ~m);
+        __builtin_memcpy(&kw, &bw, 8);
+        n >>= 1;
+        tree[n] = w;
+    }
+"""
 
 
-@wp.func
-def _heap_swap(heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), a: int, b: int):
-    tt = heap_t[a]
-    ts = heap_s[a]
-    heap_t[a] = heap_t[b]
-    heap_s[a] = heap_s[b]
-    heap_t[b] = tt
-    heap_s[b] = ts
+@wp.func_native(_QUEUE_SET)
+def _queue_set(heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), p2: int, slot: int,
+               t: wp.float64):
+    """Set ``slot``'s time in the wave-slot queue (+inf takes it out)."""
+    ...
 
 
 @wp.func
 def _heap_push(heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), ist: wp.array(dtype=wp.int64),
                t: wp.float64, slot: int):
-    """Push ``slot`` at time ``t`` on the wave-slot min-heap (ties by slot: the order stays deterministic)."""
-    hq = int(ist[IS_HEAP_N])
-    heap_t[hq] = t
-    heap_s[hq] = slot
-    while hq > 0:
-        par = (hq - 1) / 2
-        if _heap_before(heap_t, heap_s, par, hq):
-            break
-        _heap_swap(heap_t, heap_s, par, hq)
-        hq = par
+    """Queue ``slot`` (not queued) at time ``t``; ties by slot, so the order stays deterministic."""
+    _queue_set(heap_t, heap_s, heap_s.shape[0] / 2, slot, t)
     ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
-
-
-@wp.func
-def _heap_pop(heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), ist: wp.array(dtype=wp.int64)):
-    """Pop the earliest (time, slot) of the wave-slot min-heap (not empty): ties by slot, as :func:`_heap_push`."""
-    hn = int(ist[IS_HEAP_N]) - 1
-    ist[IS_HEAP_N] = wp.int64(hn)
-    t = heap_t[0]
-    slot = heap_s[0]
-    if hn > 0:
-        heap_t[0] = heap_t[hn]
-        heap_s[0] = heap_s[hn]
-        i = int(0)
-        while True:
-            l = 2 * i + 1
-            if l >= hn:
-                break
-            m = l
-            r = l + 1
-            if r < hn:
-                if _heap_before(heap_t, heap_s, r, l):
-                    m = r
-            if _heap_before(heap_t, heap_s, i, m):
-                break
-            _heap_swap(heap_t, heap_s, m, i)
-            i = m
-    return t, slot
 
 
 @wp.func
@@ -580,6 +569,7 @@ def _event_kernel(
     lat2h = cff[CF_LAT2] * wp.float64(0.5)
     lat_lds = cff[CF_LAT_LDS]
     zero = wp.float64(0.0)
+    p2 = heap_s.shape[0] / 2
     if ist[IS_STARTED] == wp.int64(0):
         # every block free at time 0, block-major so workgroup i goes to CU i mod cus
         bb = int(0)
@@ -642,8 +632,10 @@ def _event_kernel(
             break
         if ist[IS_HEAP_N] == wp.int64(0):
             break
-        # --- pop the earliest (time, slot)
-        now, slot = _heap_pop(heap_t, heap_s, ist)
+        # --- the earliest (time, slot): it stays queued at its time until its next time is set below
+        # (nothing is taken from the queue meanwhile, so the order is that of popping it here)
+        slot = int(heap_s[1])
+        now = heap_t[slot]
         cu = slot / occ
         local = slot % occ
         simd = cu * simds + local % simds
@@ -948,7 +940,10 @@ def _event_kernel(
                                     s_upc[slot] = pc
                                     nxt = wp.max(done, accept)
         if push != 0:
-            _heap_push(heap_t, heap_s, ist, nxt, slot)
+            _queue_set(heap_t, heap_s, p2, slot, nxt)
+        else:
+            _queue_set(heap_t, heap_s, p2, slot, wp.float64(wp.inf))
+            ist[IS_HEAP_N] = ist[IS_HEAP_N] - wp.int64(1)
     r_n[0] = wp.int64(n_ret)
 
 @wp.kernel(enable_backward=False, module="cachemodel_eventsim_cov")
@@ -1307,8 +1302,14 @@ class EventSimulator:
         self.S = S
         self.ist = np.zeros(N_IST, np.int64)
         self.fac = np.zeros(N_FAC, np.float64)
-        self.heap_t = np.zeros(S, np.float64)
-        self.heap_s = np.zeros(S, np.int32)
+        # the wave-slot queue (see _QUEUE_SET): every slot's time +inf (none queued), each node's
+        # earliest slot then the lowest of its subtree
+        p2 = 1 << max(S - 1, 1).bit_length()
+        self.heap_t = np.full(p2, np.inf, np.float64)
+        self.heap_s = np.zeros(2 * p2, np.int32)
+        self.heap_s[p2:] = np.arange(p2, dtype=np.int32)
+        for n in range(p2 - 1, 0, -1):
+            self.heap_s[n] = self.heap_s[2 * n]
         self.fifo_blk = np.zeros(n_blocks, np.int32)
         self.fifo_t = np.zeros(n_blocks, np.float64)
         self.blk_alive = np.zeros(n_blocks, np.int32)

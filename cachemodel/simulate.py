@@ -657,10 +657,11 @@ def check_progress(progress) -> None:
 
 # --- the simulator's own state, checked against the machine before it is allocated ---------------------
 
-#: Bytes of one wave slot of the event simulation (EventSimulator.__init__): its heap entry (12),
+#: Bytes of one wave slot of the event simulation (EventSimulator.__init__): its queue entry (a time and
+#: two tournament-tree nodes, 16; twice that where the slots are not a power of two),
 #: wave, instruction and phase (20), seven float64 clocks (56), a ready time per pc (64 x 8), the
 #: vmcnt wait parts (N_VM x 8) and two counters (16).
-SLOT_BYTES = 12 + 20 + 56 + 64 * 8 + N_VM * 8 + 16
+SLOT_BYTES = 16 + 20 + 56 + 64 * 8 + N_VM * 8 + 16
 #: Bytes of one L1 or scalar-cache line: tag, stamp and fill time (event model; the bound model's
 #: tag, stamp and dirty bit are fewer).
 LINE_BYTES = 24
