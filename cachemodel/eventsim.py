@@ -396,6 +396,298 @@ def _l2_access(line: wp.uint64, write: int, atomic: int, wmask: wp.uint64, t_arr
     return done, l2q, dq, dram
 
 
+# --- the memory path in native code -------------------------------------------------------------
+# The same arithmetic as the Warp functions above (_reserve, _find, _victim, _write_through_lookup,
+# _l2_access), in the same order, one operation a statement and no contraction into fused
+# multiply-adds (as Warp's generated code), on the raw arrays: Warp's indexing (stride products,
+# negative-index wraps, each array's strides and shape reloaded from the stack) costs more than the
+# cache model's own work. Maxima are Warp's (its float max: the first operand on ties).
+_NATIVE_MEMORY = """
+#pragma clang fp contract(off)
+    auto fmax_ = [](double a, double b) -> double { return (a >= b) ? a : ((b == b) ? b : a); };
+    const unsigned long long NO = 0xFFFFFFFFFFFFFFFFull;
+    long long* cn = cnt.data;
+    const long long* ci = cfi.data;
+    const double* cf = cff.data;
+    auto reserve = [&](long long* ring, long long* front, int r, double t, double bucket, int cap,
+                       double service) -> double {
+        int base = r * %(ring)d;
+        double inv = 1.0 / bucket;
+        double tb = t * inv;
+        long long b = (long long)floor(tb);
+        int first = 1;
+        while (true) {
+            int i = base + (int)(b & (long long)(%(ring)d - 1));
+            long long e = ring[i];
+            if ((e >> 16) != b)
+                e = b << 16;
+            int used = (int)(e & 0xFFFFll);
+            if (used < cap) {
+                double x = (double)b * bucket;
+                double y = (double)used * service;
+                double start = fmax_(t, x + y);
+                ring[i] = e + 1;
+                if (first == 0)
+                    front[r] = b;
+                return start;
+            }
+            if (first != 0) {
+                long long nb = b + 1;
+                b = nb > front[r] ? nb : front[r];
+                first = 0;
+            } else {
+                b = b + 1;
+            }
+        }
+    };
+    auto find = [&](const unsigned long long* tags, int base, int ways, unsigned long long ln) -> int {
+        for (int i = 0; i < ways; ++i)
+            if (tags[base + i] == ln)
+                return i;
+        return -1;
+    };
+    auto victim = [&](const unsigned long long* tags, const long long* stamps, int base, int ways) -> int {
+        int v = 0;
+        long long best = stamps[base];
+        for (int i = 0; i < ways; ++i) {
+            if (tags[base + i] == NO)
+                return i;
+            if (stamps[base + i] < best) {
+                best = stamps[base + i];
+                v = i;
+            }
+        }
+        return v;
+    };
+    // one line request at the L2 (_l2_access): done; l2q, dq, dram through the references
+    auto l2_access = [&](unsigned long long ln, int write, int atomic, unsigned long long wmask, double t_arrive,
+                         double& l2q, double& dq, int& dram) -> double {
+        const unsigned long long ones = 0xFFFFFFFFFFFFFFFFull;
+        int slices = (int)ci[%(CI_SLICES)d];
+        int s = 0;
+        {
+            unsigned long long g = ln >> (unsigned long long)(int)ci[%(CI_IL_SHIFT)d];
+            if (slices != 1) {
+                int sh = (int)ci[%(CI_SLICE_BITS)d];
+                while (sh < 64) {
+                    g = g ^ (g >> (unsigned long long)sh);
+                    sh = sh * 2;
+                }
+                s = (int)(g & (unsigned long long)(slices - 1));
+            }
+        }
+        slice_lines.data[s] = slice_lines.data[s] + 1;
+        double bucket = cf[%(CF_BUCKET)d];
+        double start = reserve(sl_tag.data, sl_front.data, s, t_arrive, bucket, (int)ci[%(CI_SLICE_CAP)d],
+                               cf[%(CF_SLICE_SERVICE)d]);
+        l2q = start - t_arrive;
+        double lat2 = cf[%(CF_LAT2)d];
+        double half = lat2 * 0.5;
+        int ways = (int)ci[%(CI_L2_WAYS)d];
+        int base = (int)(ln & (unsigned long long)(ci[%(CI_L2_SETS)d] - 1)) * ways;
+        long long clk = l2_clock.data[0] + 1;
+        l2_clock.data[0] = clk;
+        unsigned long long* tags = l2_tags.data;
+        unsigned long long* full = l2_full.data;
+        int w = find(tags, base, ways, ln);
+        int needs_data = 0;
+        if (write != 0 && atomic == 0) {
+            cn[%(C_L2_WRITES)d] += 1;
+            if (w < 0) {
+                cn[%(C_L2_WRITE_MISSES)d] += 1;
+                cn[%(C_L2_WALLOC)d] += 1;
+            }
+        } else {
+            cn[%(C_L2_READS)d] += 1;
+            needs_data = 1;
+            if (w < 0) {
+                cn[%(C_L2_READ_MISSES)d] += 1;
+            } else if (full[base + w] != ones) {
+                cn[%(C_L2_READ_MISSES)d] += 1;
+                cn[%(C_L2_PARTIAL)d] += 1;
+            }
+        }
+        dram = 0;
+        dq = 0.0;
+        double done = start + (lat2 - half);
+        double dram_service = cf[%(CF_DRAM_SERVICE)d];
+        int dcap = (int)ci[%(CI_DRAM_CAP)d];
+        if (w < 0) {
+            w = victim(tags, l2_stamps.data, base, ways);
+            if (tags[base + w] != NO) {
+                cn[%(C_L2_EVICT)d] += 1;
+                if (l2_dirty.data[base + w] != 0) {
+                    cn[%(C_L2_WB)d] += 1;
+                    cn[%(C_DRAM_WRITE_LINES)d] += 1;
+                    reserve(dr_tag.data, dr_front.data, 0, start, bucket, dcap, dram_service);
+                }
+            }
+            tags[base + w] = ln;
+            l2_dirty.data[base + w] = 0;
+            full[base + w] = 0;
+            l2_ready.data[base + w] = 0.0;
+        }
+        if (needs_data != 0 && full[base + w] != ones) {
+            cn[%(C_DRAM_READ_LINES)d] += 1;
+            double d0 = reserve(dr_tag.data, dr_front.data, 0, start, bucket, dcap, dram_service);
+            dq = d0 - start;
+            done = d0 + (cf[%(CF_LAT_MEM)d] - half);
+            dram = 1;
+            full[base + w] = ones;
+            l2_ready.data[base + w] = done;
+        } else if (needs_data != 0) {
+            done = fmax_(done, l2_ready.data[base + w]);
+        }
+        if (write != 0) {
+            l2_dirty.data[base + w] = 1;
+            full[base + w] = full[base + w] | wmask;
+        }
+        l2_stamps.data[base + w] = clk;
+        return done;
+    };
+"""
+
+_L2_ARGS = """cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
+               l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
+               l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint64),
+               l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
+               sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
+               dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
+               cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64)"""
+
+
+def _native_memory() -> str:
+    g = globals()
+    names = {k: g[k] for k in g if k.startswith(("CI_", "CF_", "C_"))}
+    return _NATIVE_MEMORY % dict(names, ring=BUCKET_RING)
+
+
+# The vector L1 requests of one wave instruction (the loop of the event kernel's step 3): the lines
+# q0..q1 through the CU's L1 port, the L1 and on a miss or a write the miss slots and the L2. Returns
+# when the last data is there (at least ``done``); bp: the parts of the request that set it (l1 queue,
+# l1, miss queue, l2 queue, l2, dram queue, dram); miss_n[0]: the L1 misses.
+@wp.func_native(_native_memory() + """
+    double* l1f = l1_free.data;
+    double* bs = busy.data;
+    long long* l1c = l1_clock.data;
+    double* mring = miss_ring.data;
+    int* mptr = miss_ptr.data;
+    double* bpo = bp.data;
+    double base_t = done;
+    double bp_l1_q = 0.0, bp_l1 = 0.0, bp_miss_q = 0.0, bp_l2_q = 0.0, bp_l2 = 0.0, bp_dram_q = 0.0,
+           bp_dram = 0.0;
+    long long misses = 0;
+    unsigned long long l1_mask = (unsigned long long)(l1_sets - 1);
+    for (long long q = q0; q < q1; ++q) {
+        unsigned long long ln = q_line.data[q];
+        double tq = fmax_(base_t, l1f[cu]);
+        l1f[cu] = tq + 1.0;
+        bs[cu * %(N_BUSY)d + %(B_L1)d] = bs[cu * %(N_BUSY)d + %(B_L1)d] + 1.0;
+        int lbase = (cu * l1_sets + (int)(ln & l1_mask)) * l1_ways;
+        long long clk = l1c[cu] + 1;
+        l1c[cu] = clk;
+        // _write_through_lookup at the L1
+        unsigned long long* tags = l1_tags.data;
+        long long* stamps = l1_stamps.data;
+        int hw = find(tags, lbase, l1_ways, ln);
+        double dq = tq + lat1;
+        int miss = 0;
+        if (is_write != 0) {
+            cn[%(C_L1_WRITES)d] += 1;
+            if (hw >= 0) {
+                stamps[lbase + hw] = clk;
+            } else {
+                cn[%(C_L1_WRITE_MISSES)d] += 1;
+                miss = 1;
+            }
+        } else {
+            cn[%(C_L1_READS)d] += 1;
+            if (hw >= 0) {
+                stamps[lbase + hw] = clk;
+                dq = fmax_(dq, l1_ready.data[lbase + hw]);
+            } else {
+                cn[%(C_L1_READ_MISSES)d] += 1;
+                cn[%(C_L1_FILLS)d] += 1;
+                int v = victim(tags, stamps, lbase, l1_ways);
+                if (tags[lbase + v] != NO)
+                    cn[%(C_L1_EVICT)d] += 1;
+                tags[lbase + v] = ln;
+                stamps[lbase + v] = clk;
+                hw = v;
+                miss = 1;
+            }
+        }
+        misses += miss;
+        double p_l1 = 0.0;
+        if (is_write == 0 && miss == 0)
+            p_l1 = dq - tq;
+        double p_miss_q = 0.0, p_l2_q = 0.0, p_l2 = 0.0, p_dram_q = 0.0, p_dram = 0.0;
+        if (is_write != 0 || miss != 0) {
+            int mi = cu * miss_limit + mptr[cu];
+            double tm = fmax_(tq, mring[mi]);
+            p_miss_q = tm - tq;
+            double l2q, drq;
+            int from_dram;
+            double t_arr = tm + lat2h;
+            double d2 = l2_access(ln, is_write, atomic, q_full.data[q], t_arr, l2q, drq, from_dram);
+            mring[mi] = d2;
+            int mp = mptr[cu] + 1;
+            if (mp == miss_limit)
+                mp = 0;
+            mptr[cu] = mp;
+            dq = d2;
+            if (is_write == 0)
+                l1_ready.data[lbase + hw] = d2;
+            p_l2_q = l2q;
+            p_dram_q = drq;
+            double a = d2 - tm;
+            double b = a - l2q;
+            if (from_dram != 0)
+                p_dram = b - drq;
+            else
+                p_l2 = b;
+        }
+        if (dq > done) {
+            done = dq;
+            bp_l1_q = tq - base_t;
+            bp_l1 = p_l1;
+            bp_miss_q = p_miss_q;
+            bp_l2_q = p_l2_q;
+            bp_l2 = p_l2;
+            bp_dram_q = p_dram_q;
+            bp_dram = p_dram;
+        }
+    }
+    bpo[0] = bp_l1_q;
+    bpo[1] = bp_l1;
+    bpo[2] = bp_miss_q;
+    bpo[3] = bp_l2_q;
+    bpo[4] = bp_l2;
+    bpo[5] = bp_dram_q;
+    bpo[6] = bp_dram;
+    miss_n.data[0] = misses;
+    return done;
+""" % dict(N_BUSY=N_BUSY, B_L1=B_L1, C_L1_WRITES=C_L1_WRITES, C_L1_WRITE_MISSES=C_L1_WRITE_MISSES,
+           C_L1_READS=C_L1_READS, C_L1_READ_MISSES=C_L1_READ_MISSES, C_L1_FILLS=C_L1_FILLS, C_L1_EVICT=C_L1_EVICT))
+def _l1_requests(q0: wp.int64, q1: wp.int64, q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint64),
+                 done: wp.float64, cu: int, is_write: int, atomic: int, lat1: wp.float64, lat2h: wp.float64,
+                 l1_sets: int, l1_ways: int, miss_limit: int,
+                 l1_free: wp.array(dtype=wp.float64), busy: wp.array(dtype=wp.float64),
+                 l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64),
+                 l1_clock: wp.array(dtype=wp.int64), l1_ready: wp.array(dtype=wp.float64),
+                 miss_ring: wp.array(dtype=wp.float64), miss_ptr: wp.array(dtype=wp.int32),
+                 cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
+                 l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
+                 l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint64),
+                 l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
+                 sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
+                 dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
+                 cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64),
+                 bp: wp.array(dtype=wp.float64), miss_n: wp.array(dtype=wp.int64)) -> wp.float64:
+    """The vector L1 requests q0..q1 of one wave instruction, from ``done`` (the TA's end) on."""
+    ...
+
+
 # The wave-slot queue: a tournament tree over the slots (``heap_t``: each slot's event time, +inf
 # while it is not queued, padded to ``p2``, a power of two; ``heap_s``: node ``n`` of ``2 * p2`` holds
 # the earliest (time, slot) of its subtree, node ``p2 + s`` is slot ``s``, node 1 the root). The
@@ -548,6 +840,8 @@ def _event_kernel(
     # per-wave records of the waves that ended in this call
     r_gid: wp.array(dtype=wp.int64), r_start: wp.array(dtype=wp.float64), r_end: wp.array(dtype=wp.float64),
     r_l1req: wp.array(dtype=wp.int64), r_l1miss: wp.array(dtype=wp.int64), r_n: wp.array(dtype=wp.int64),
+    # scratch: the parts and the L1 misses of one instruction's requests
+    rq_bp: wp.array(dtype=wp.float64), rq_miss: wp.array(dtype=wp.int64),
 ):
     cus = int(cfi[CI_CUS])
     occ = int(cfi[CI_OCC])
@@ -791,60 +1085,22 @@ def _event_kernel(
                             q = k_req[k]
                             q_end = k_req[k + wp.int64(1)]
                             s_l1req[slot] = s_l1req[slot] + (q_end - q)
-                            while q < q_end:
-                                line = q_line[q]
-                                tq = wp.max(base_t, l1_free[cu])
-                                l1_free[cu] = tq + wp.float64(1.0)
-                                busy[cu * N_BUSY + B_L1] = busy[cu * N_BUSY + B_L1] + wp.float64(1.0)
-                                lbase = (cu * int(l1_sets) + int(line & l1_mask)) * l1_ways
-                                clk = l1_clock[cu] + wp.int64(1)
-                                l1_clock[cu] = clk
-                                hw, dq, miss = _write_through_lookup(l1_tags, l1_stamps, l1_ready, lbase, l1_ways, line,
-                                                                     clk, is_write, tq + lat1, cnt, C_L1_READS)
-                                s_l1miss[slot] = s_l1miss[slot] + wp.int64(miss)
-                                p_l1 = zero
-                                if is_write == 0 and miss == 0:
-                                    p_l1 = dq - tq
-                                p_miss_q = zero
-                                p_l2_q = zero
-                                p_l2 = zero
-                                p_dram_q = zero
-                                p_dram = zero
-                                if is_write != 0 or miss != 0:
-                                    mi = cu * miss_limit + miss_ptr[cu]
-                                    tm = wp.max(tq, miss_ring[mi])
-                                    p_miss_q = tm - tq
-                                    atomic = int(0)
-                                    if kind == K_ATOMIC:
-                                        atomic = 1
-                                    d2, l2q, drq, from_dram = _l2_access(
-                                        line, is_write, atomic, q_full[q], tm + lat2h,
-                                        cfi, cff, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, sl_tag,
-                                        sl_front, dr_tag, dr_front, cnt, slice_lines)
-                                    miss_ring[mi] = d2
-                                    mp = miss_ptr[cu] + 1
-                                    if mp == miss_limit:
-                                        mp = 0
-                                    miss_ptr[cu] = mp
-                                    dq = d2
-                                    if is_write == 0:
-                                        l1_ready[lbase + hw] = d2
-                                    p_l2_q = l2q
-                                    p_dram_q = drq
-                                    if from_dram != 0:
-                                        p_dram = d2 - tm - l2q - drq
-                                    else:
-                                        p_l2 = d2 - tm - l2q
-                                if dq > done:
-                                    done = dq
-                                    bp_l1_q = tq - base_t
-                                    bp_l1 = p_l1
-                                    bp_miss_q = p_miss_q
-                                    bp_l2_q = p_l2_q
-                                    bp_l2 = p_l2
-                                    bp_dram_q = p_dram_q
-                                    bp_dram = p_dram
-                                q += wp.int64(1)
+                            atomic = int(0)
+                            if kind == K_ATOMIC:
+                                atomic = 1
+                            done = _l1_requests(q, q_end, q_line, q_full, done, cu, is_write, atomic, lat1, lat2h,
+                                                int(l1_sets), l1_ways, miss_limit, l1_free, busy, l1_tags,
+                                                l1_stamps, l1_clock, l1_ready, miss_ring, miss_ptr, cfi, cff,
+                                                l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, sl_tag,
+                                                sl_front, dr_tag, dr_front, cnt, slice_lines, rq_bp, rq_miss)
+                            s_l1miss[slot] = s_l1miss[slot] + rq_miss[0]
+                            bp_l1_q = rq_bp[0]
+                            bp_l1 = rq_bp[1]
+                            bp_miss_q = rq_bp[2]
+                            bp_l2_q = rq_bp[3]
+                            bp_l2 = rq_bp[4]
+                            bp_dram_q = rq_bp[5]
+                            bp_dram = rq_bp[6]
                             if is_load != 0:
                                 # a load the compiled code reads in pieces, each awaited before the next is
                                 # issued: every later piece finds its lines in the L1 (the first fetched them)
@@ -1356,6 +1612,8 @@ class EventSimulator:
         self.acc = f(N_CAUSES)
         self.vmc = f(N_VM)
         self.busy = f(cus * N_BUSY)
+        self._rq_bp = f(8)
+        self._rq_miss = np.zeros(1, np.int64)
         # the instructions of the waves fed (and still running)
         self._store = _InstructionStore(S)
         self._first_new = 0
@@ -1447,7 +1705,8 @@ class EventSimulator:
             cpu_array(self.cnt, wp.int64), cpu_array(self.slice_lines, wp.int64), cpu_array(self.acc, wp.float64),
             cpu_array(self.vmc, wp.float64), cpu_array(self.busy, wp.float64),
             cpu_array(out["gid"], wp.int64), cpu_array(out["start"], wp.float64), cpu_array(out["end"], wp.float64),
-            cpu_array(out["l1req"], wp.int64), cpu_array(out["l1miss"], wp.int64), cpu_array(out["n"], wp.int64)])
+            cpu_array(out["l1req"], wp.int64), cpu_array(out["l1miss"], wp.int64), cpu_array(out["n"], wp.int64),
+            cpu_array(self._rq_bp, wp.float64), cpu_array(self._rq_miss, wp.int64)])
         n = int(out["n"][0])
         for key in self._rec:
             self._rec[key].append(out[key][:n].copy())
