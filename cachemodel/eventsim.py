@@ -201,75 +201,6 @@ def l2_slice(line: np.ndarray, line_bytes: int, interleave_bytes: int, slices: i
     return s.astype(np.int64)
 
 
-@wp.func
-def _slice_of(line: wp.uint64, g_shift: int, bits: int, slices: int) -> int:
-    # g_shift = log2(interleave / line): the granule of a line. The xor of all its
-    # bits-wide groups, folded in log2(64 / bits) steps (prefix xor by doubling shifts).
-    g = line >> wp.uint64(g_shift)
-    if slices == 1:
-        return 0
-    sh = bits
-    while sh < 64:
-        g = g ^ (g >> wp.uint64(sh))
-        sh = sh * 2
-    return int(g & wp.uint64(slices - 1))
-
-
-@wp.func
-def _reserve(ring: wp.array(dtype=wp.int64), front: wp.array(dtype=wp.int64), r: int, t: wp.float64,
-             bucket: wp.float64, cap: int, service: wp.float64):
-    # The earliest bucket at or after t with room; the start is t, or the bucket's next free
-    # position when the request spills into a later bucket. A spill past a full bucket jumps
-    # to the resource's spill frontier (the buckets up to it filled in order), so a long
-    # queue costs one step, not one per bucket. A ring entry packs (bucket << 16) | lines.
-    base = r * BUCKET_RING
-    b = wp.int64(wp.floor(t * (wp.float64(1.0) / bucket)))
-    first = int(1)
-    while True:
-        i = base + int(b & wp.int64(BUCKET_RING - 1))
-        e = ring[i]
-        if (e >> wp.int64(16)) != b:
-            e = b << wp.int64(16)
-        used = int(e & wp.int64(0xFFFF))
-        if used < cap:
-            start = wp.max(t, wp.float64(b) * bucket + wp.float64(used) * service)
-            ring[i] = e + wp.int64(1)
-            if first == 0:
-                front[r] = b
-            return start
-        if first != 0:
-            b = wp.max(b + wp.int64(1), front[r])
-            first = 0
-        else:
-            b = b + wp.int64(1)
-    return t
-
-
-@wp.func
-def _find(tags: wp.array(dtype=wp.uint64), base: int, ways: int, line: wp.uint64) -> int:
-    i = int(0)
-    while i < ways:
-        if tags[base + i] == line:
-            return i
-        i += 1
-    return -1
-
-
-@wp.func
-def _victim(tags: wp.array(dtype=wp.uint64), stamps: wp.array(dtype=wp.int64), base: int, ways: int) -> int:
-    v = int(0)
-    best = stamps[base]
-    i = int(0)
-    while i < ways:
-        if tags[base + i] == NO_LINE:
-            return i
-        if stamps[base + i] < best:
-            best = stamps[base + i]
-            v = i
-        i += 1
-    return v
-
-
 # A write-through cache's counters (the vector L1's from C_L1_READS, the scalar caches' from
 # C_SC_READS) in this order, offsets from the first.
 WT_READS, WT_WRITES, WT_READ_MISSES, WT_WRITE_MISSES, WT_FILLS, WT_EVICT = range(6)
@@ -277,131 +208,18 @@ assert (C_L1_WRITES, C_L1_READ_MISSES, C_L1_WRITE_MISSES, C_L1_FILLS, C_L1_EVICT
     C_L1_READS + i for i in range(1, 6)) and C_SC_EVICT - C_SC_READS == WT_EVICT
 
 
-@wp.func
-def _write_through_lookup(tags: wp.array(dtype=wp.uint64), stamps: wp.array(dtype=wp.int64),
-                          ready: wp.array(dtype=wp.float64), base: int, ways: int, line: wp.uint64, clk: wp.int64,
-                          is_write: int, t_hit: wp.float64, cnt: wp.array(dtype=wp.int64), c0: int):
-    """One line request at a write-through cache that allocates on read misses only (a vector L1, a scalar cache).
-
-    The set's ways start at ``base``; ``c0`` is the cache's first counter.
-    Returns ``(way, data time, miss)``: the way the line is in (a read miss
-    allocates one, LRU), when a read hit's data is there (``t_hit``, or later
-    if its fill is still on the way; ``t_hit`` for the others), and whether the
-    request missed. Writes and misses go on to the L2.
-    """
-    hw = _find(tags, base, ways, line)
-    dq = t_hit
-    miss = int(0)
-    if is_write != 0:
-        cnt[c0 + WT_WRITES] = cnt[c0 + WT_WRITES] + wp.int64(1)
-        if hw >= 0:
-            stamps[base + hw] = clk
-        else:
-            cnt[c0 + WT_WRITE_MISSES] = cnt[c0 + WT_WRITE_MISSES] + wp.int64(1)
-            miss = 1
-    else:
-        cnt[c0 + WT_READS] = cnt[c0 + WT_READS] + wp.int64(1)
-        if hw >= 0:
-            stamps[base + hw] = clk
-            # a hit on a line still being filled waits for the fill
-            dq = wp.max(t_hit, ready[base + hw])
-        else:
-            cnt[c0 + WT_READ_MISSES] = cnt[c0 + WT_READ_MISSES] + wp.int64(1)
-            cnt[c0 + WT_FILLS] = cnt[c0 + WT_FILLS] + wp.int64(1)
-            v = _victim(tags, stamps, base, ways)
-            if tags[base + v] != NO_LINE:
-                cnt[c0 + WT_EVICT] = cnt[c0 + WT_EVICT] + wp.int64(1)
-            tags[base + v] = line
-            stamps[base + v] = clk
-            hw = v
-            miss = 1
-    return hw, dq, miss
-
-
-@wp.func
-def _l2_access(line: wp.uint64, write: int, atomic: int, wmask: wp.uint64, t_arrive: wp.float64,
-               cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
-               l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
-               l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint64),
-               l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
-               sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
-               dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
-               cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64)):
-    """One line request at the L2: returns (done, slice queue, dram queue, served by dram).
-
-    ``l2_full`` holds each line's byte mask: the bytes written or read from DRAM.
-    """
-    zero = wp.float64(0.0)
-    ones = wp.uint64(0xFFFFFFFFFFFFFFFF)
-    slices = int(cfi[CI_SLICES])
-    s = _slice_of(line, int(cfi[CI_IL_SHIFT]), int(cfi[CI_SLICE_BITS]), slices)
-    slice_lines[s] = slice_lines[s] + wp.int64(1)
-    bucket = cff[CF_BUCKET]
-    start = _reserve(sl_tag, sl_front, s, t_arrive, bucket, int(cfi[CI_SLICE_CAP]), cff[CF_SLICE_SERVICE])
-    l2q = start - t_arrive
-    lat2 = cff[CF_LAT2]
-    half = lat2 * wp.float64(0.5)
-    ways = int(cfi[CI_L2_WAYS])
-    base = int(line & wp.uint64(cfi[CI_L2_SETS] - wp.int64(1))) * ways
-    clk = l2_clock[0] + wp.int64(1)
-    l2_clock[0] = clk
-    w = _find(l2_tags, base, ways, line)
-    needs_data = int(0)
-    if write != 0 and atomic == 0:
-        cnt[C_L2_WRITES] = cnt[C_L2_WRITES] + wp.int64(1)
-        if w < 0:
-            cnt[C_L2_WRITE_MISSES] = cnt[C_L2_WRITE_MISSES] + wp.int64(1)
-            cnt[C_L2_WALLOC] = cnt[C_L2_WALLOC] + wp.int64(1)
-    else:
-        cnt[C_L2_READS] = cnt[C_L2_READS] + wp.int64(1)
-        needs_data = 1
-        if w < 0:
-            cnt[C_L2_READ_MISSES] = cnt[C_L2_READ_MISSES] + wp.int64(1)
-        elif l2_full[base + w] != ones:
-            # present but only partly written: the rest of the line comes from DRAM
-            cnt[C_L2_READ_MISSES] = cnt[C_L2_READ_MISSES] + wp.int64(1)
-            cnt[C_L2_PARTIAL] = cnt[C_L2_PARTIAL] + wp.int64(1)
-    dram = int(0)
-    dq = wp.float64(0.0)
-    done = start + (lat2 - half)
-    dram_service = cff[CF_DRAM_SERVICE]
-    dcap = int(cfi[CI_DRAM_CAP])
-    if w < 0:
-        w = _victim(l2_tags, l2_stamps, base, ways)
-        if l2_tags[base + w] != NO_LINE:
-            cnt[C_L2_EVICT] = cnt[C_L2_EVICT] + wp.int64(1)
-            if l2_dirty[base + w] != wp.uint8(0):
-                cnt[C_L2_WB] = cnt[C_L2_WB] + wp.int64(1)
-                cnt[C_DRAM_WRITE_LINES] = cnt[C_DRAM_WRITE_LINES] + wp.int64(1)
-                _reserve(dr_tag, dr_front, 0, start, bucket, dcap, dram_service)
-        l2_tags[base + w] = line
-        l2_dirty[base + w] = wp.uint8(0)
-        l2_full[base + w] = wp.uint64(0)
-        l2_ready[base + w] = zero
-    if needs_data != 0 and l2_full[base + w] != ones:
-        cnt[C_DRAM_READ_LINES] = cnt[C_DRAM_READ_LINES] + wp.int64(1)
-        d0 = _reserve(dr_tag, dr_front, 0, start, bucket, dcap, dram_service)
-        dq = d0 - start
-        done = d0 + (cff[CF_LAT_MEM] - half)
-        dram = 1
-        l2_full[base + w] = ones
-        l2_ready[base + w] = done
-    elif needs_data != 0:
-        # a hit on a line whose fill is still on its way waits for the fill
-        done = wp.max(done, l2_ready[base + w])
-    if write != 0:
-        l2_dirty[base + w] = wp.uint8(1)
-        l2_full[base + w] = l2_full[base + w] | wmask
-    l2_stamps[base + w] = clk
-    return done, l2q, dq, dram
-
-
 # --- the memory path in native code -------------------------------------------------------------
-# The same arithmetic as the Warp functions above (_reserve, _find, _victim, _write_through_lookup,
-# _l2_access), in the same order, one operation a statement and no contraction into fused
-# multiply-adds (as Warp's generated code), on the raw arrays: Warp's indexing (stride products,
-# negative-index wraps, each array's strides and shape reloaded from the stack) costs more than the
-# cache model's own work. Maxima are Warp's (its float max: the first operand on ties).
+# The event loop is native code on the raw arrays: Warp's indexing (stride products, negative-index
+# wraps, each of some 80 arrays' strides and shapes reloaded from the stack) cost more than the
+# model's own work. It is the Warp kernel it replaced statement for statement: one floating-point
+# operation a statement and no contraction into fused multiply-adds (as Warp's generated code),
+# maxima as Warp's float max (the first operand on ties), so every result is bit-identical.
+# reserve: the earliest bucket at or after t with room; the start is t, or the bucket's next free
+# position when the request spills into a later bucket. A spill past a full bucket jumps to the
+# resource's spill frontier (the buckets up to it filled in order), so a long queue costs one step,
+# not one per bucket. A ring entry packs (bucket << 16) | lines. l2_access: one line request at the
+# L2 (done; its slice queue, DRAM queue and whether DRAM served it), l2_full holding each line's
+# byte mask (the bytes written or read from DRAM).
 _NATIVE_MEMORY = """
 #pragma clang fp contract(off)
     auto fmax_ = [](double a, double b) -> double { return (a >= b) ? a : ((b == b) ? b : a); };
@@ -562,249 +380,564 @@ def _native_memory() -> str:
     return _NATIVE_MEMORY % dict(names, ring=BUCKET_RING)
 
 
-# The vector L1 requests of one wave instruction (the loop of the event kernel's step 3): the lines
-# q0..q1 through the CU's L1 port, the L1 and on a miss or a write the miss slots and the L2. Returns
-# when the last data is there (at least ``done``); bp: the parts of the request that set it (l1 queue,
-# l1, miss queue, l2 queue, l2, dram queue, dram); miss_n[0]: the L1 misses.
-@wp.func_native(_native_memory() + """
-    double* l1f = l1_free.data;
-    double* bs = busy.data;
-    long long* l1c = l1_clock.data;
-    double* mring = miss_ring.data;
-    int* mptr = miss_ptr.data;
-    double* bpo = bp.data;
-    double base_t = done;
-    double bp_l1_q = 0.0, bp_l1 = 0.0, bp_miss_q = 0.0, bp_l2_q = 0.0, bp_l2 = 0.0, bp_dram_q = 0.0,
-           bp_dram = 0.0;
-    long long misses = 0;
-    unsigned long long l1_mask = (unsigned long long)(l1_sets - 1);
-    for (long long q = q0; q < q1; ++q) {
-        unsigned long long ln = q_line.data[q];
-        double tq = fmax_(base_t, l1f[cu]);
-        l1f[cu] = tq + 1.0;
-        bs[cu * %(N_BUSY)d + %(B_L1)d] = bs[cu * %(N_BUSY)d + %(B_L1)d] + 1.0;
-        int lbase = (cu * l1_sets + (int)(ln & l1_mask)) * l1_ways;
-        long long clk = l1c[cu] + 1;
-        l1c[cu] = clk;
-        // _write_through_lookup at the L1
-        unsigned long long* tags = l1_tags.data;
-        long long* stamps = l1_stamps.data;
-        int hw = find(tags, lbase, l1_ways, ln);
-        double dq = tq + lat1;
-        int miss = 0;
+
+def _event_loop_source() -> str:
+    g = globals()
+    names = {k: g[k] for k in g if k.startswith(("CI_", "CF_", "C_", "A_", "V_", "B_", "PCC_", "K_", "SP_", "IS_",
+                                                   "F_", "N_"))}
+    return _native_memory() + _EVENT_LOOP % dict(names, MAX_PCS=MAX_PCS)
+
+
+_EVENT_LOOP = """
+    // ---- the event loop (the Warp kernel's body before it moved here, statement for statement) ----
+    const long long ALLW = (long long)0xFFFFFFFFFFFFFFFFull;
+    long long* IST = ist.data;
+    double* FAC = fac.data;
+    double* acc_ = acc.data;
+    double* vmc_ = vmc.data;
+    double* busy_ = busy.data;
+    double* heap_key = heap_t.data;
+    int* tree = heap_s.data;
+    const int p2 = (int)(heap_s.shape[0] / 2);
+    long long* s_wave_ = s_wave.data;
+    long long* s_k_ = s_k.data;
+    int* s_phase_ = s_phase.data;
+    int* s_upc_ = s_upc.data;
+    double* s_wait_t_ = s_wait_t.data;
+    double* s_start_ = s_start.data;
+    double* s_vm_ = s_vm.data;
+    double* s_vml_ = s_vml.data;
+    double* s_lg_ = s_lg.data;
+    double* s_lgl_ = s_lgl.data;
+    double* s_pc_ready_ = s_pc_ready.data;
+    double* s_parts_ = s_parts.data;
+    long long* s_l1req_ = s_l1req.data;
+    long long* s_l1miss_ = s_l1miss.data;
+    double* simd_free_ = simd_free.data;
+    double* salu_free_ = salu_free.data;
+    int* simd_waves_ = simd_waves.data;
+    const int* pc_kind_ = pc_kind.data;
+    const int* pc_space_ = pc_space.data;
+    const double* pc_cost_ = pc_cost.data;
+    const double* pc_ta_ = pc_ta.data;
+    const unsigned long long* pc_wait_ = pc_wait.data;
+    const int* k_pc_ = k_pc.data;
+    const long long* k_req_ = k_req.data;
+    const double* k_lds_ = k_lds.data;
+    const long long* w_kstart_ = w_kstart.data;
+    const long long* w_kend_ = w_kend.data;
+    const long long* w_gid_ = w_gid.data;
+    int cus = (int)ci[%(CI_CUS)d];
+    int occ = (int)ci[%(CI_OCC)d];
+    int simds = (int)ci[%(CI_SIMDS)d];
+    int wpw = (int)ci[%(CI_WPW)d];
+    int bpc = occ / wpw;
+    int n_blocks = cus * bpc;
+    unsigned long long l1_sets = (unsigned long long)ci[%(CI_L1_SETS)d];
+    int l1_ways = (int)ci[%(CI_L1_WAYS)d];
+    unsigned long long l1_mask = l1_sets - 1ull;
+    unsigned long long sc_sets = (unsigned long long)ci[%(CI_SC_SETS)d];
+    int sc_ways = (int)ci[%(CI_SC_WAYS)d];
+    unsigned long long sc_mask = sc_sets - 1ull;
+    int sc_share = (int)ci[%(CI_SC_SHARE)d];
+    int miss_limit = (int)ci[%(CI_MISS_LIMIT)d];
+    double valu_c = cf[%(CF_VALU)d];
+    double lat1 = cf[%(CF_LAT1)d];
+    double lat_sc = cf[%(CF_LAT_SC)d];
+    double lat2h = cf[%(CF_LAT2)d] * 0.5;
+    double lat_lds = cf[%(CF_LAT_LDS)d];
+    double ovh_c = cf[%(CF_OVERHEAD)d] * valu_c;
+    double ovh_s0 = cf[%(CF_OVERHEAD)d] * cf[%(CF_SHARE)d];
+    double ovh_s = ovh_s0 * valu_c;
+    const double zero = 0.0;
+
+    // The wave-slot queue: a tournament tree over the slots. heap_t: each slot's time (+inf while it
+    // is not queued); node n of heap_k / heap_s (2 * p2 of them, node 1 the root, node p2 + s slot s):
+    // the earliest (time, slot) of its subtree, its time as an order-preserving integer (t + 0.0 makes
+    // -0.0 +0.0, equal as doubles are; then the sign flip of the usual float-to-integer order), so a
+    // step to the root compares one 96-bit integer: (time, slot) as a binary heap orders them.
+    unsigned long long* node_k = heap_k.data;
+    auto order_key = [](double t) -> unsigned long long {
+        double c = t + 0.0;
+        unsigned long long b;
+        __builtin_memcpy(&b, &c, 8);
+        return (b >> 63) ? ~b : (b | 0x8000000000000000ull);
+    };
+    auto queue_set = [&](int slot, double t) {
+        heap_key[slot] = t;
+        unsigned __int128 cw = ((unsigned __int128)order_key(t) << 32) | (unsigned)slot;
+        int n = p2 + slot;
+        node_k[n] = (unsigned long long)(cw >> 32);
+        while (n > 1) {
+            int o = n ^ 1;
+            unsigned __int128 co = ((unsigned __int128)node_k[o] << 32) | (unsigned)tree[o];
+            cw = co < cw ? co : cw;
+            n >>= 1;
+            node_k[n] = (unsigned long long)(cw >> 32);
+            tree[n] = (int)(unsigned)cw;
+        }
+    };
+    auto push = [&](double t, int slot) {
+        queue_set(slot, t);
+        IST[%(IS_HEAP_N)d] = IST[%(IS_HEAP_N)d] + 1;
+    };
+    auto release_barrier = [&](double t, int base_slot, int slot) {
+        for (int i = 0; i < wpw; ++i) {
+            int o = base_slot + i;
+            if (o != slot && s_wave_[o] >= 0 && s_phase_[o] == 2) {
+                acc_[%(A_BARRIER)d] = acc_[%(A_BARRIER)d] + (t - s_wait_t_[o]);
+                s_phase_[o] = 0;
+                push(t, o);
+            }
+        }
+    };
+    auto vmcnt_wait = [&](int o, double wait) {
+        acc_[%(A_VMCNT_WAIT)d] = acc_[%(A_VMCNT_WAIT)d] + wait;
+        double tot = 0.0;
+        for (int q = 0; q < %(N_VM)d; ++q)
+            tot = tot + s_parts_[o + q];
+        if (tot > 0.0) {
+            for (int q = 0; q < %(N_VM)d; ++q) {
+                double x = wait * s_parts_[o + q];
+                vmc_[q] = vmc_[q] + x / tot;
+            }
+        } else {
+            vmc_[%(V_ORDER)d] = vmc_[%(V_ORDER)d] + wait;
+        }
+    };
+    auto simd_start = [&](double now, int simd, double v, double sc) -> double {
+        double s0 = now;
+        if (v > 0.0)
+            s0 = fmax_(s0, simd_free_[simd]);
+        if (sc > 0.0)
+            s0 = fmax_(s0, salu_free_[simd]);
+        return s0;
+    };
+    auto simd_reserve = [&](double s0, int simd, int cu, double v, double sc) {
+        if (v > 0.0) {
+            simd_free_[simd] = s0 + v;
+            busy_[cu * %(N_BUSY)d + %(B_SIMD)d] = busy_[cu * %(N_BUSY)d + %(B_SIMD)d] + v;
+        }
+        if (sc > 0.0) {
+            salu_free_[simd] = s0 + sc;
+            busy_[cu * %(N_BUSY)d + %(B_SALU)d] = busy_[cu * %(N_BUSY)d + %(B_SALU)d] + sc;
+        }
+    };
+    // _write_through_lookup: the way, when a read hit's data is there (dq), whether it missed
+    auto wt_lookup = [&](unsigned long long* tags, long long* stamps, double* ready, int base, int ways,
+                         unsigned long long ln, long long clk, int is_write, double t_hit, int c0,
+                         double& dq, int& miss) -> int {
+        int hw = find(tags, base, ways, ln);
+        dq = t_hit;
+        miss = 0;
         if (is_write != 0) {
-            cn[%(C_L1_WRITES)d] += 1;
+            cn[c0 + 1] += 1;
             if (hw >= 0) {
-                stamps[lbase + hw] = clk;
+                stamps[base + hw] = clk;
             } else {
-                cn[%(C_L1_WRITE_MISSES)d] += 1;
+                cn[c0 + 3] += 1;
                 miss = 1;
             }
         } else {
-            cn[%(C_L1_READS)d] += 1;
+            cn[c0 + 0] += 1;
             if (hw >= 0) {
-                stamps[lbase + hw] = clk;
-                dq = fmax_(dq, l1_ready.data[lbase + hw]);
+                stamps[base + hw] = clk;
+                dq = fmax_(t_hit, ready[base + hw]);
             } else {
-                cn[%(C_L1_READ_MISSES)d] += 1;
-                cn[%(C_L1_FILLS)d] += 1;
-                int v = victim(tags, stamps, lbase, l1_ways);
-                if (tags[lbase + v] != NO)
-                    cn[%(C_L1_EVICT)d] += 1;
-                tags[lbase + v] = ln;
-                stamps[lbase + v] = clk;
+                cn[c0 + 2] += 1;
+                cn[c0 + 4] += 1;
+                int v = victim(tags, stamps, base, ways);
+                if (tags[base + v] != NO)
+                    cn[c0 + 5] += 1;
+                tags[base + v] = ln;
+                stamps[base + v] = clk;
                 hw = v;
                 miss = 1;
             }
         }
-        misses += miss;
-        double p_l1 = 0.0;
-        if (is_write == 0 && miss == 0)
-            p_l1 = dq - tq;
-        double p_miss_q = 0.0, p_l2_q = 0.0, p_l2 = 0.0, p_dram_q = 0.0, p_dram = 0.0;
-        if (is_write != 0 || miss != 0) {
-            int mi = cu * miss_limit + mptr[cu];
-            double tm = fmax_(tq, mring[mi]);
-            p_miss_q = tm - tq;
-            double l2q, drq;
-            int from_dram;
-            double t_arr = tm + lat2h;
-            double d2 = l2_access(ln, is_write, atomic, q_full.data[q], t_arr, l2q, drq, from_dram);
-            mring[mi] = d2;
-            int mp = mptr[cu] + 1;
-            if (mp == miss_limit)
-                mp = 0;
-            mptr[cu] = mp;
-            dq = d2;
-            if (is_write == 0)
-                l1_ready.data[lbase + hw] = d2;
-            p_l2_q = l2q;
-            p_dram_q = drq;
-            double a = d2 - tm;
-            double b = a - l2q;
-            if (from_dram != 0)
-                p_dram = b - drq;
-            else
-                p_l2 = b;
+        return hw;
+    };
+
+    if (IST[%(IS_STARTED)d] == 0) {
+        for (int bb = 0; bb < bpc; ++bb) {
+            for (int cc = 0; cc < cus; ++cc) {
+                int j = (int)IST[%(IS_FIFO_TAIL)d] %% n_blocks;
+                fifo_blk.data[j] = cc * bpc + bb;
+                fifo_t.data[j] = zero;
+                IST[%(IS_FIFO_TAIL)d] = IST[%(IS_FIFO_TAIL)d] + 1;
+            }
         }
-        if (dq > done) {
-            done = dq;
-            bp_l1_q = tq - base_t;
-            bp_l1 = p_l1;
-            bp_miss_q = p_miss_q;
-            bp_l2_q = p_l2_q;
-            bp_l2 = p_l2;
-            bp_dram_q = p_dram_q;
-            bp_dram = p_dram;
+        IST[%(IS_STARTED)d] = 1;
+    }
+    int n_ret = 0;
+    while (true) {
+        int paused = 0;
+        while (IST[%(IS_FIFO_HEAD)d] < IST[%(IS_FIFO_TAIL)d]) {
+            long long wg = IST[%(IS_NEXT_WG)d];
+            long long g0 = wg * (long long)wpw;
+            if (g0 >= n_waves_avail) {
+                if (final_ == 0)
+                    paused = 1;
+                break;
+            }
+            long long rem = n_waves_avail - g0;
+            int n_w = (int)((long long)wpw < rem ? (long long)wpw : rem);
+            if (n_w < wpw && final_ == 0) {
+                paused = 1;
+                break;
+            }
+            int j = (int)IST[%(IS_FIFO_HEAD)d] %% n_blocks;
+            int blk = fifo_blk.data[j];
+            double t0 = fifo_t.data[j];
+            IST[%(IS_FIFO_HEAD)d] = IST[%(IS_FIFO_HEAD)d] + 1;
+            IST[%(IS_NEXT_WG)d] = wg + 1;
+            blk_alive.data[blk] = n_w;
+            blk_arrived.data[blk] = 0;
+            int cu = blk / bpc;
+            for (int i = 0; i < n_w; ++i) {
+                int slot = cu * occ + (blk %% bpc) * wpw + i;
+                int wi = first_new + (int)(g0 - first_new_gid) + i;
+                s_wave_[slot] = (long long)wi;
+                s_k_[slot] = w_kstart_[wi];
+                s_phase_[slot] = 0;
+                s_start_[slot] = t0;
+                s_vm_[slot] = t0;
+                s_vml_[slot] = t0;
+                s_lg_[slot] = t0;
+                s_lgl_[slot] = t0;
+                s_l1req_[slot] = 0;
+                s_l1miss_[slot] = 0;
+                int sd = cu * simds + (slot %% occ) %% simds;
+                simd_waves_[sd] = simd_waves_[sd] + 1;
+                for (int p = 0; p < %(MAX_PCS)d; ++p)
+                    s_pc_ready_[slot * %(MAX_PCS)d + p] = t0;
+                push(t0, slot);
+            }
+        }
+        if (paused != 0)
+            break;
+        if (IST[%(IS_HEAP_N)d] == 0)
+            break;
+        // the earliest (time, slot): it stays queued at its time until its next time is set below
+        int slot = tree[1];
+        double now = heap_key[slot];
+        int cu = slot / occ;
+        int local = slot %% occ;
+        int simd = cu * simds + local %% simds;
+        int blk = cu * bpc + local / wpw;
+        int wi = (int)s_wave_[slot];
+        double nxt = now;
+        int pushf = 1;
+        if (s_phase_[slot] == 1) {
+            int up = s_upc_[slot] * %(N_PCC)d;
+            double cw = pc_cost_[up + %(PCC_CU)d];
+            if (simd_waves_[simd] == 1)
+                cw = cw + pc_cost_[up + %(PCC_XU)d];
+            double s0 = simd_start(now, simd, pc_cost_[up + %(PCC_VU)d], pc_cost_[up + %(PCC_SU)d]);
+            acc_[%(A_SIMD_CONTENTION)d] = acc_[%(A_SIMD_CONTENTION)d] + (s0 - now);
+            simd_reserve(s0, simd, cu, pc_cost_[up + %(PCC_VU)d], pc_cost_[up + %(PCC_SU)d]);
+            acc_[%(A_ISSUE)d] = acc_[%(A_ISSUE)d] + cw;
+            nxt = s0 + cw;
+            s_phase_[slot] = 0;
+        } else {
+            long long k = s_k_[slot];
+            double pend = fmax_(s_vm_[slot], s_lg_[slot]);
+            if (k >= w_kend_[wi] && pend > now) {
+                if (s_vm_[slot] >= s_lg_[slot]) {
+                    acc_[%(A_VMCNT_WAIT)d] = acc_[%(A_VMCNT_WAIT)d] + (pend - now);
+                    vmc_[%(V_ORDER)d] = vmc_[%(V_ORDER)d] + (pend - now);
+                } else {
+                    acc_[%(A_LGKMCNT_WAIT)d] = acc_[%(A_LGKMCNT_WAIT)d] + (pend - now);
+                }
+                nxt = pend;
+            } else if (k >= w_kend_[wi]) {
+                pushf = 0;
+                r_gid.data[n_ret] = w_gid_[wi];
+                r_start.data[n_ret] = s_start_[slot];
+                r_end.data[n_ret] = now;
+                r_l1req.data[n_ret] = s_l1req_[slot];
+                r_l1miss.data[n_ret] = s_l1miss_[slot];
+                n_ret += 1;
+                s_wave_[slot] = -1;
+                simd_waves_[simd] = simd_waves_[simd] - 1;
+                cu_last.data[cu] = fmax_(cu_last.data[cu], now);
+                FAC[%(F_END)d] = fmax_(FAC[%(F_END)d], now);
+                blk_alive.data[blk] = blk_alive.data[blk] - 1;
+                if (blk_alive.data[blk] == 0) {
+                    int j = (int)IST[%(IS_FIFO_TAIL)d] %% n_blocks;
+                    fifo_blk.data[j] = blk;
+                    fifo_t.data[j] = now;
+                    IST[%(IS_FIFO_TAIL)d] = IST[%(IS_FIFO_TAIL)d] + 1;
+                } else if (blk_arrived.data[blk] > 0 && blk_arrived.data[blk] >= blk_alive.data[blk]) {
+                    release_barrier(now, cu * occ + (local / wpw) * wpw, slot);
+                    blk_arrived.data[blk] = 0;
+                }
+            } else {
+                int pc = k_pc_[k];
+                int kind = pc_kind_[pc];
+                int space = pc_space_[pc];
+                double dep = now;
+                int dep_lgkm = 0;
+                unsigned long long wm = pc_wait_[pc];
+                if (wm == 0xFFFFFFFFFFFFFFFFull) {
+                    if (s_lgl_[slot] > s_vml_[slot]) {
+                        dep = fmax_(now, s_lgl_[slot]);
+                        dep_lgkm = 1;
+                    } else {
+                        dep = fmax_(now, s_vml_[slot]);
+                    }
+                } else {
+                    while (wm != 0ull) {
+                        unsigned long long low = wm & (0ull - wm);
+                        int p = __builtin_popcountll(low - 1ull);
+                        if (s_pc_ready_[slot * %(MAX_PCS)d + p] > dep) {
+                            dep = s_pc_ready_[slot * %(MAX_PCS)d + p];
+                            dep_lgkm = 0;
+                            if (pc_space_[p] == %(SP_LDS)d)
+                                dep_lgkm = 1;
+                            if (pc_space_[p] == %(SP_SCALAR)d)
+                                dep_lgkm = 1;
+                        }
+                        wm = wm ^ low;
+                    }
+                }
+                if (dep > now) {
+                    if (dep_lgkm != 0)
+                        acc_[%(A_LGKMCNT_WAIT)d] = acc_[%(A_LGKMCNT_WAIT)d] + (dep - now);
+                    else
+                        vmcnt_wait(slot * %(N_VM)d, dep - now);
+                    nxt = dep;
+                } else {
+                    s_k_[slot] = k + 1;
+                    if (kind == %(K_BARRIER)d) {
+                        double s0 = fmax_(now, simd_free_[simd]);
+                        acc_[%(A_SIMD_CONTENTION)d] = acc_[%(A_SIMD_CONTENTION)d] + (s0 - now);
+                        cn[%(C_BARRIERS)d] += 1;
+                        blk_arrived.data[blk] = blk_arrived.data[blk] + 1;
+                        if (blk_arrived.data[blk] >= blk_alive.data[blk]) {
+                            release_barrier(s0, cu * occ + (local / wpw) * wpw, slot);
+                            blk_arrived.data[blk] = 0;
+                            nxt = s0;
+                        } else {
+                            s_phase_[slot] = 2;
+                            s_wait_t_[slot] = s0;
+                            pushf = 0;
+                        }
+                    } else {
+                        int is_load = (kind == %(K_LOAD)d || kind == %(K_ATOMIC)d) ? 1 : 0;
+                        int is_write = (kind == %(K_STORE)d || kind == %(K_ATOMIC)d) ? 1 : 0;
+                        int pco = pc * %(N_PCC)d;
+                        double c = pc_cost_[pco + %(PCC_CI)d] + ovh_c;
+                        if (simd_waves_[simd] == 1)
+                            c = c + pc_cost_[pco + %(PCC_XI)d];
+                        double cs = pc_cost_[pco + %(PCC_VI)d] + ovh_s;
+                        double ss = pc_cost_[pco + %(PCC_SI)d];
+                        double s0 = simd_start(now, simd, cs, ss);
+                        acc_[%(A_SIMD_CONTENTION)d] = acc_[%(A_SIMD_CONTENTION)d] + (s0 - now);
+                        simd_reserve(s0, simd, cu, cs, ss);
+                        acc_[%(A_ISSUE)d] = acc_[%(A_ISSUE)d] + c;
+                        double t = s0 + c;
+                        nxt = t;
+                        double done = t;
+                        double accept = t;
+                        if (kind != %(K_MARKER)d && (space == %(SP_GLOBAL)d || space == %(SP_SCRATCH)d)) {
+                            double* ta_free_ = ta_free.data;
+                            double m0 = fmax_(t, ta_free_[cu]);
+                            acc_[%(A_TA_QUEUE)d] = acc_[%(A_TA_QUEUE)d] + (m0 - t);
+                            double tac = pc_ta_[pc];
+                            ta_free_[cu] = m0 + tac;
+                            busy_[cu * %(N_BUSY)d + %(B_TA)d] = busy_[cu * %(N_BUSY)d + %(B_TA)d] + tac;
+                            accept = m0;
+                            double base_t = m0 + tac;
+                            done = base_t;
+                            double bp_ta = tac;
+                            double bp_l1_q = zero, bp_l1 = zero, bp_miss_q = zero, bp_l2_q = zero, bp_l2 = zero,
+                                   bp_dram_q = zero, bp_dram = zero;
+                            long long q = k_req_[k];
+                            long long q_end = k_req_[k + 1];
+                            s_l1req_[slot] = s_l1req_[slot] + (q_end - q);
+                            int atomic = kind == %(K_ATOMIC)d ? 1 : 0;
+                            double* l1f = l1_free.data;
+                            long long* l1c = l1_clock.data;
+                            double* mring = miss_ring.data;
+                            int* mptr = miss_ptr.data;
+                            while (q < q_end) {
+                                unsigned long long ln = q_line.data[q];
+                                double tq = fmax_(base_t, l1f[cu]);
+                                l1f[cu] = tq + 1.0;
+                                busy_[cu * %(N_BUSY)d + %(B_L1)d] = busy_[cu * %(N_BUSY)d + %(B_L1)d] + 1.0;
+                                int lbase = (cu * (int)l1_sets + (int)(ln & l1_mask)) * l1_ways;
+                                long long clk = l1c[cu] + 1;
+                                l1c[cu] = clk;
+                                double dq;
+                                int miss;
+                                int hw = wt_lookup(l1_tags.data, l1_stamps.data, l1_ready.data, lbase, l1_ways, ln,
+                                                   clk, is_write, tq + lat1, %(C_L1_READS)d, dq, miss);
+                                s_l1miss_[slot] = s_l1miss_[slot] + (long long)miss;
+                                double p_l1 = zero;
+                                if (is_write == 0 && miss == 0)
+                                    p_l1 = dq - tq;
+                                double p_miss_q = zero, p_l2_q = zero, p_l2 = zero, p_dram_q = zero, p_dram = zero;
+                                if (is_write != 0 || miss != 0) {
+                                    int mi = cu * miss_limit + mptr[cu];
+                                    double tm = fmax_(tq, mring[mi]);
+                                    p_miss_q = tm - tq;
+                                    double l2q, drq;
+                                    int from_dram;
+                                    double t_arr = tm + lat2h;
+                                    double d2 = l2_access(ln, is_write, atomic, q_full.data[q], t_arr, l2q, drq,
+                                                          from_dram);
+                                    mring[mi] = d2;
+                                    int mp = mptr[cu] + 1;
+                                    if (mp == miss_limit)
+                                        mp = 0;
+                                    mptr[cu] = mp;
+                                    dq = d2;
+                                    if (is_write == 0)
+                                        l1_ready.data[lbase + hw] = d2;
+                                    p_l2_q = l2q;
+                                    p_dram_q = drq;
+                                    double a = d2 - tm;
+                                    double b = a - l2q;
+                                    if (from_dram != 0)
+                                        p_dram = b - drq;
+                                    else
+                                        p_l2 = b;
+                                }
+                                if (dq > done) {
+                                    done = dq;
+                                    bp_l1_q = tq - base_t;
+                                    bp_l1 = p_l1;
+                                    bp_miss_q = p_miss_q;
+                                    bp_l2_q = p_l2_q;
+                                    bp_l2 = p_l2;
+                                    bp_dram_q = p_dram_q;
+                                    bp_dram = p_dram;
+                                }
+                                q += 1;
+                            }
+                            if (is_load != 0) {
+                                double rtx = pc_cost_[pc * %(N_PCC)d + %(PCC_RTX)d];
+                                done = done + rtx;
+                                bp_l1 = bp_l1 + rtx;
+                            }
+                            double own = done;
+                            double chain = fmax_(s_vm_[slot], done);
+                            s_vm_[slot] = chain;
+                            if (is_load != 0) {
+                                cn[%(C_LOADS)d] += 1;
+                                FAC[%(F_LOAD_LAT)d] = FAC[%(F_LOAD_LAT)d] + (own - accept);
+                                s_vml_[slot] = chain;
+                                s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
+                                int ov = slot * %(N_VM)d;
+                                s_parts_[ov + %(V_TA)d] = bp_ta;
+                                s_parts_[ov + %(V_L1_QUEUE)d] = bp_l1_q;
+                                s_parts_[ov + %(V_L1)d] = bp_l1;
+                                s_parts_[ov + %(V_MISS_QUEUE)d] = bp_miss_q;
+                                s_parts_[ov + %(V_L2_QUEUE)d] = bp_l2_q;
+                                s_parts_[ov + %(V_L2)d] = bp_l2;
+                                s_parts_[ov + %(V_DRAM_QUEUE)d] = bp_dram_q;
+                                s_parts_[ov + %(V_DRAM)d] = bp_dram;
+                                s_parts_[ov + %(V_ORDER)d] = chain - own;
+                            }
+                            done = chain;
+                        } else if (kind != %(K_MARKER)d && space == %(SP_LDS)d) {
+                            double* lds_free_ = lds_free.data;
+                            double l0 = fmax_(t, lds_free_[cu]);
+                            acc_[%(A_LDS_QUEUE)d] = acc_[%(A_LDS_QUEUE)d] + (l0 - t);
+                            double lc = k_lds_[k];
+                            lds_free_[cu] = l0 + lc;
+                            busy_[cu * %(N_BUSY)d + %(B_LDS)d] = busy_[cu * %(N_BUSY)d + %(B_LDS)d] + lc;
+                            accept = l0;
+                            double own = l0 + lc;
+                            if (is_load != 0)
+                                own = own + lat_lds;
+                            double chain = fmax_(s_lg_[slot], own);
+                            s_lg_[slot] = chain;
+                            if (is_load != 0) {
+                                s_lgl_[slot] = chain;
+                                s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
+                            }
+                            done = chain;
+                        } else if (kind != %(K_MARKER)d && space == %(SP_SCALAR)d) {
+                            double* sc_free_ = sc_free.data;
+                            double sc0 = fmax_(t, sc_free_[cu]);
+                            acc_[%(A_SCALAR_QUEUE)d] = acc_[%(A_SCALAR_QUEUE)d] + (sc0 - t);
+                            accept = sc0;
+                            long long q = k_req_[k];
+                            long long q_end = k_req_[k + 1];
+                            sc_free_[cu] = sc0 + (double)(q_end - q);
+                            busy_[cu * %(N_BUSY)d + %(B_SCALAR)d] = busy_[cu * %(N_BUSY)d + %(B_SCALAR)d] +
+                                (double)(q_end - q);
+                            int inst = cu / sc_share;
+                            double own = sc0;
+                            double tq = sc0;
+                            while (q < q_end) {
+                                unsigned long long ln = q_line.data[q];
+                                tq = tq + 1.0;
+                                int sbase = (inst * (int)sc_sets + (int)(ln & sc_mask)) * sc_ways;
+                                long long clk = sc_clock.data[inst] + 1;
+                                sc_clock.data[inst] = clk;
+                                double dq;
+                                int miss;
+                                int hw = wt_lookup(sc_tags.data, sc_stamps.data, sc_ready.data, sbase, sc_ways, ln,
+                                                   clk, is_write, tq + lat_sc, %(C_SC_READS)d, dq, miss);
+                                if (is_write != 0 || miss != 0) {
+                                    double l2q, drq;
+                                    int from_dram;
+                                    double ta = tq + cf[%(CF_TA1)d];
+                                    double t_arr = ta + lat2h;
+                                    double d2 = l2_access(ln, is_write, 0, q_full.data[q], t_arr, l2q, drq,
+                                                          from_dram);
+                                    dq = d2;
+                                    if (is_write == 0)
+                                        sc_ready.data[sbase + hw] = d2;
+                                }
+                                own = fmax_(own, dq);
+                                q += 1;
+                            }
+                            double chain = fmax_(s_lg_[slot], own);
+                            s_lg_[slot] = chain;
+                            if (is_load != 0) {
+                                s_lgl_[slot] = chain;
+                                s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
+                            }
+                            done = chain;
+                        }
+                        if (kind != %(K_MARKER)d) {
+                            nxt = accept;
+                            double vops = pc_cost_[pc * %(N_PCC)d + %(PCC_CU)d];
+                            if (vops > zero) {
+                                if (is_load != 0) {
+                                    if (done > accept) {
+                                        if (space == %(SP_LDS)d || space == %(SP_SCALAR)d)
+                                            acc_[%(A_LGKMCNT_WAIT)d] = acc_[%(A_LGKMCNT_WAIT)d] + (done - accept);
+                                        else
+                                            vmcnt_wait(slot * %(N_VM)d, done - accept);
+                                    }
+                                    s_phase_[slot] = 1;
+                                    s_upc_[slot] = pc;
+                                    nxt = fmax_(done, accept);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        if (pushf != 0) {
+            queue_set(slot, nxt);
+        } else {
+            queue_set(slot, __builtin_inf());
+            IST[%(IS_HEAP_N)d] = IST[%(IS_HEAP_N)d] - 1;
         }
     }
-    bpo[0] = bp_l1_q;
-    bpo[1] = bp_l1;
-    bpo[2] = bp_miss_q;
-    bpo[3] = bp_l2_q;
-    bpo[4] = bp_l2;
-    bpo[5] = bp_dram_q;
-    bpo[6] = bp_dram;
-    miss_n.data[0] = misses;
-    return done;
-""" % dict(N_BUSY=N_BUSY, B_L1=B_L1, C_L1_WRITES=C_L1_WRITES, C_L1_WRITE_MISSES=C_L1_WRITE_MISSES,
-           C_L1_READS=C_L1_READS, C_L1_READ_MISSES=C_L1_READ_MISSES, C_L1_FILLS=C_L1_FILLS, C_L1_EVICT=C_L1_EVICT))
-def _l1_requests(q0: wp.int64, q1: wp.int64, q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint64),
-                 done: wp.float64, cu: int, is_write: int, atomic: int, lat1: wp.float64, lat2h: wp.float64,
-                 l1_sets: int, l1_ways: int, miss_limit: int,
-                 l1_free: wp.array(dtype=wp.float64), busy: wp.array(dtype=wp.float64),
-                 l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64),
-                 l1_clock: wp.array(dtype=wp.int64), l1_ready: wp.array(dtype=wp.float64),
-                 miss_ring: wp.array(dtype=wp.float64), miss_ptr: wp.array(dtype=wp.int32),
-                 cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
-                 l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
-                 l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint64),
-                 l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
-                 sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
-                 dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
-                 cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64),
-                 bp: wp.array(dtype=wp.float64), miss_n: wp.array(dtype=wp.int64)) -> wp.float64:
-    """The vector L1 requests q0..q1 of one wave instruction, from ``done`` (the TA's end) on."""
-    ...
-
-
-# The wave-slot queue: a tournament tree over the slots (``heap_t``: each slot's event time, +inf
-# while it is not queued, padded to ``p2``, a power of two; ``heap_s``: node ``n`` of ``2 * p2`` holds
-# the earliest (time, slot) of its subtree, node ``p2 + s`` is slot ``s``, node 1 the root). The
-# order is (time, slot), as a binary heap of the same entries pops them: every slot is queued at
-# most once, so the earliest entry is unique and the pops are those of any priority queue. Setting
-# a slot's time walks its leaf's path to the root (log2(p2) branch-free steps on the raw arrays).
-_QUEUE_SET = """
-    double* key = heap_t.data;
-    int* tree = heap_s.data;
-    key[slot] = t;
-    int w = slot;
-    double kw = t;
-    int n = p2 + slot;
-    while (n > 1) {
-        int o = tree[n ^ 1];
-        double ko = key[o];
-        // branch-free: which of the two comes first is data, not a predictable branch
-        long long m = -(long long)((int)(ko < kw) | ((int)(ko == kw) & (int)(o < w)));
-#if !defined(__CUDA_ARCH__) && !defined(__CUDACC_RTC__)
-        __asm__("" : "+r"(m));  // keeps the compiler from turning the masks back into a branch
-#endif
-        w = (int)(((long long)o & m) | ((long long)w & ~m));
-        long long bo, bw;
-        __builtin_memcpy(&bo, &ko, 8);
-        __builtin_memcpy(&bw, &kw, 8);
-        bw = (bo & m) | (bw & ~m);
-        __builtin_memcpy(&kw, &bw, 8);
-        n >>= 1;
-        tree[n] = w;
-    }
+    r_n.data[0] = (long long)n_ret;
 """
 
 
-@wp.func_native(_QUEUE_SET)
-def _queue_set(heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), p2: int, slot: int,
-               t: wp.float64):
-    """Set ``slot``'s time in the wave-slot queue (+inf takes it out)."""
-    ...
-
-
-@wp.func
-def _heap_push(heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), ist: wp.array(dtype=wp.int64),
-               t: wp.float64, slot: int):
-    """Queue ``slot`` (not queued) at time ``t``; ties by slot, so the order stays deterministic."""
-    _queue_set(heap_t, heap_s, heap_s.shape[0] / 2, slot, t)
-    ist[IS_HEAP_N] = ist[IS_HEAP_N] + wp.int64(1)
-
-
-@wp.func
-def _release_barrier(t: wp.float64, base_slot: int, wpw: int, slot: int, s_wave: wp.array(dtype=wp.int64),
-                     s_phase: wp.array(dtype=wp.int32), s_wait_t: wp.array(dtype=wp.float64),
-                     acc: wp.array(dtype=wp.float64), heap_t: wp.array(dtype=wp.float64),
-                     heap_s: wp.array(dtype=wp.int32), ist: wp.array(dtype=wp.int64)):
-    """At time ``t``, wake the waves of the workgroup at ``base_slot`` (but ``slot``) that wait at its barrier."""
-    i = int(0)
-    while i < wpw:
-        o = base_slot + i
-        if o != slot and s_wave[o] >= wp.int64(0) and s_phase[o] == PH_BARRIER:
-            acc[A_BARRIER] = acc[A_BARRIER] + (t - s_wait_t[o])
-            s_phase[o] = PH_ISSUE
-            _heap_push(heap_t, heap_s, ist, t, o)
-        i += 1
-
-
-@wp.func
-def _vmcnt_wait(acc: wp.array(dtype=wp.float64), vmc: wp.array(dtype=wp.float64), s_parts: wp.array(dtype=wp.float64),
-                o: int, wait: wp.float64):
-    """Charge a wait on vmcnt, split over where the wave's latest vector load spent its time.
-
-    That load's parts are ``s_parts[o:o + N_VM]``; a wave with no such time
-    waits in vmcnt order only.
-    """
-    acc[A_VMCNT_WAIT] = acc[A_VMCNT_WAIT] + wait
-    tot = wp.float64(0.0)
-    q = int(0)
-    while q < N_VM:
-        tot = tot + s_parts[o + q]
-        q += 1
-    if tot > wp.float64(0.0):
-        q = int(0)
-        while q < N_VM:
-            vmc[q] = vmc[q] + wait * s_parts[o + q] / tot
-            q += 1
-    else:
-        vmc[V_ORDER] = vmc[V_ORDER] + wait
-
-
-@wp.func
-def _simd_start(now: wp.float64, simd: int, v: wp.float64, sc: wp.float64, simd_free: wp.array(dtype=wp.float64),
-                salu_free: wp.array(dtype=wp.float64)):
-    """When a block of ``v`` vector-ALU and ``sc`` scalar-ALU cycles can start on its SIMD.
-
-    Once the units it uses are free.
-    """
-    s0 = now
-    if v > wp.float64(0.0):
-        s0 = wp.max(s0, simd_free[simd])
-    if sc > wp.float64(0.0):
-        s0 = wp.max(s0, salu_free[simd])
-    return s0
-
-
-@wp.func
-def _simd_reserve(s0: wp.float64, simd: int, cu: int, v: wp.float64, sc: wp.float64,
-                  simd_free: wp.array(dtype=wp.float64), salu_free: wp.array(dtype=wp.float64),
-                  busy: wp.array(dtype=wp.float64)):
-    # the block holds each unit it uses from s0 for its cycles there
-    if v > wp.float64(0.0):
-        simd_free[simd] = s0 + v
-        busy[cu * N_BUSY + B_SIMD] = busy[cu * N_BUSY + B_SIMD] + v
-    if sc > wp.float64(0.0):
-        salu_free[simd] = s0 + sc
-        busy[cu * N_BUSY + B_SALU] = busy[cu * N_BUSY + B_SALU] + sc
-
-
-@wp.kernel(enable_backward=False, module="cachemodel_eventsim")
-def _event_kernel(
+@wp.func_native(_event_loop_source())
+def _event_loop(
     cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
     # pc tables
     pc_kind: wp.array(dtype=wp.int32), pc_space: wp.array(dtype=wp.int32), pc_cost: wp.array(dtype=wp.float64),
@@ -813,10 +946,10 @@ def _event_kernel(
     k_pc: wp.array(dtype=wp.int32), k_req: wp.array(dtype=wp.int64), k_lds: wp.array(dtype=wp.float64),
     q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint64),
     w_kstart: wp.array(dtype=wp.int64), w_kend: wp.array(dtype=wp.int64), w_gid: wp.array(dtype=wp.int64),
-    first_new: int, first_new_gid: wp.int64, n_waves_avail: wp.int64, final: int,
+    first_new: int, first_new_gid: wp.int64, n_waves_avail: wp.int64, final_: int,
     # persistent state
     ist: wp.array(dtype=wp.int64), fac: wp.array(dtype=wp.float64),
-    heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32),
+    heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), heap_k: wp.array(dtype=wp.uint64),
     fifo_blk: wp.array(dtype=wp.int32), fifo_t: wp.array(dtype=wp.float64),
     blk_alive: wp.array(dtype=wp.int32), blk_arrived: wp.array(dtype=wp.int32),
     s_wave: wp.array(dtype=wp.int64), s_k: wp.array(dtype=wp.int64), s_phase: wp.array(dtype=wp.int32),
@@ -840,367 +973,59 @@ def _event_kernel(
     # per-wave records of the waves that ended in this call
     r_gid: wp.array(dtype=wp.int64), r_start: wp.array(dtype=wp.float64), r_end: wp.array(dtype=wp.float64),
     r_l1req: wp.array(dtype=wp.int64), r_l1miss: wp.array(dtype=wp.int64), r_n: wp.array(dtype=wp.int64),
-    # scratch: the parts and the L1 misses of one instruction's requests
-    rq_bp: wp.array(dtype=wp.float64), rq_miss: wp.array(dtype=wp.int64),
 ):
-    cus = int(cfi[CI_CUS])
-    occ = int(cfi[CI_OCC])
-    simds = int(cfi[CI_SIMDS])
-    wpw = int(cfi[CI_WPW])
-    bpc = occ / wpw
-    n_blocks = cus * bpc
-    l1_sets = wp.uint64(cfi[CI_L1_SETS])
-    l1_ways = int(cfi[CI_L1_WAYS])
-    l1_mask = l1_sets - wp.uint64(1)
-    sc_sets = wp.uint64(cfi[CI_SC_SETS])
-    sc_ways = int(cfi[CI_SC_WAYS])
-    sc_mask = sc_sets - wp.uint64(1)
-    sc_share = int(cfi[CI_SC_SHARE])
-    miss_limit = int(cfi[CI_MISS_LIMIT])
-    valu_c = cff[CF_VALU]
-    lat1 = cff[CF_LAT1]
-    lat_sc = cff[CF_LAT_SC]
-    lat2h = cff[CF_LAT2] * wp.float64(0.5)
-    lat_lds = cff[CF_LAT_LDS]
-    zero = wp.float64(0.0)
-    p2 = heap_s.shape[0] / 2
-    if ist[IS_STARTED] == wp.int64(0):
-        # every block free at time 0, block-major so workgroup i goes to CU i mod cus
-        bb = int(0)
-        while bb < bpc:
-            cc = int(0)
-            while cc < cus:
-                j = int(ist[IS_FIFO_TAIL]) % n_blocks
-                fifo_blk[j] = cc * bpc + bb
-                fifo_t[j] = zero
-                ist[IS_FIFO_TAIL] = ist[IS_FIFO_TAIL] + wp.int64(1)
-                cc += 1
-            bb += 1
-        ist[IS_STARTED] = wp.int64(1)
-    n_ret = int(0)
-    while True:
-        # --- dispatch: free blocks take the next workgroups, in the order they became free
-        paused = int(0)
-        while ist[IS_FIFO_HEAD] < ist[IS_FIFO_TAIL]:
-            wg = ist[IS_NEXT_WG]
-            g0 = wg * wp.int64(wpw)
-            if g0 >= n_waves_avail:
-                if final == 0:
-                    paused = 1
-                break
-            n_w = int(wp.min(wp.int64(wpw), n_waves_avail - g0))
-            if n_w < wpw and final == 0:
-                paused = 1
-                break
-            j = int(ist[IS_FIFO_HEAD]) % n_blocks
-            blk = fifo_blk[j]
-            t0 = fifo_t[j]
-            ist[IS_FIFO_HEAD] = ist[IS_FIFO_HEAD] + wp.int64(1)
-            ist[IS_NEXT_WG] = wg + wp.int64(1)
-            blk_alive[blk] = n_w
-            blk_arrived[blk] = 0
-            cu = blk / bpc
-            i = int(0)
-            while i < n_w:
-                slot = cu * occ + (blk % bpc) * wpw + i
-                wi = first_new + int(g0 - first_new_gid) + i
-                s_wave[slot] = wp.int64(wi)
-                s_k[slot] = w_kstart[wi]
-                s_phase[slot] = PH_ISSUE
-                s_start[slot] = t0
-                s_vm[slot] = t0
-                s_vml[slot] = t0
-                s_lg[slot] = t0
-                s_lgl[slot] = t0
-                s_l1req[slot] = wp.int64(0)
-                s_l1miss[slot] = wp.int64(0)
-                sd = cu * simds + (slot % occ) % simds
-                simd_waves[sd] = simd_waves[sd] + 1
-                p = int(0)
-                while p < MAX_PCS:
-                    s_pc_ready[slot * MAX_PCS + p] = t0
-                    p += 1
-                _heap_push(heap_t, heap_s, ist, t0, slot)
-                i += 1
-        if paused != 0:
-            break
-        if ist[IS_HEAP_N] == wp.int64(0):
-            break
-        # --- the earliest (time, slot): it stays queued at its time until its next time is set below
-        # (nothing is taken from the queue meanwhile, so the order is that of popping it here)
-        slot = int(heap_s[1])
-        now = heap_t[slot]
-        cu = slot / occ
-        local = slot % occ
-        simd = cu * simds + local % simds
-        blk = cu * bpc + local / wpw
-        wi = int(s_wave[slot])
-        nxt = now
-        push = int(1)
-        if s_phase[slot] == PH_VALU:
-            # a load's use part (its consumer: the box test after a node fetch), now that its data is back
-            up = int(s_upc[slot]) * N_PCC
-            cw = pc_cost[up + PCC_CU]
-            if simd_waves[simd] == 1:
-                cw = cw + pc_cost[up + PCC_XU]  # a dependency stall no other wave of the SIMD hides
-            s0 = _simd_start(now, simd, pc_cost[up + PCC_VU], pc_cost[up + PCC_SU], simd_free, salu_free)
-            acc[A_SIMD_CONTENTION] = acc[A_SIMD_CONTENTION] + (s0 - now)
-            _simd_reserve(s0, simd, cu, pc_cost[up + PCC_VU], pc_cost[up + PCC_SU], simd_free, salu_free, busy)
-            acc[A_ISSUE] = acc[A_ISSUE] + cw
-            nxt = s0 + cw
-            s_phase[slot] = PH_ISSUE
-        else:
-            k = s_k[slot]
-            pend = wp.max(s_vm[slot], s_lg[slot])
-            if k >= w_kend[wi] and pend > now:
-                # s_endpgm: the wave's slot is released when its accesses have completed
-                if s_vm[slot] >= s_lg[slot]:
-                    acc[A_VMCNT_WAIT] = acc[A_VMCNT_WAIT] + (pend - now)
-                    vmc[V_ORDER] = vmc[V_ORDER] + (pend - now)
-                else:
-                    acc[A_LGKMCNT_WAIT] = acc[A_LGKMCNT_WAIT] + (pend - now)
-                nxt = pend
-            elif k >= w_kend[wi]:
-                # the wave ends
-                push = 0
-                r_gid[n_ret] = w_gid[wi]
-                r_start[n_ret] = s_start[slot]
-                r_end[n_ret] = now
-                r_l1req[n_ret] = s_l1req[slot]
-                r_l1miss[n_ret] = s_l1miss[slot]
-                n_ret += 1
-                s_wave[slot] = wp.int64(-1)
-                simd_waves[simd] = simd_waves[simd] - 1
-                cu_last[cu] = wp.max(cu_last[cu], now)
-                fac[F_END] = wp.max(fac[F_END], now)
-                blk_alive[blk] = blk_alive[blk] - 1
-                if blk_alive[blk] == 0:
-                    j = int(ist[IS_FIFO_TAIL]) % n_blocks
-                    fifo_blk[j] = blk
-                    fifo_t[j] = now
-                    ist[IS_FIFO_TAIL] = ist[IS_FIFO_TAIL] + wp.int64(1)
-                elif blk_arrived[blk] > 0 and blk_arrived[blk] >= blk_alive[blk]:
-                    # the waves still running were all waiting for this one
-                    _release_barrier(now, cu * occ + (local / wpw) * wpw, wpw, slot, s_wave, s_phase, s_wait_t, acc,
-                                     heap_t, heap_s, ist)
-                    blk_arrived[blk] = 0
-            else:
-                pc = k_pc[k]
-                kind = pc_kind[pc]
-                space = pc_space[pc]
-                # 1. dependencies
-                dep = now
-                dep_lgkm = int(0)
-                wm = pc_wait[pc]
-                if wm == wp.uint64(0xFFFFFFFFFFFFFFFF):
-                    if s_lgl[slot] > s_vml[slot]:
-                        dep = wp.max(now, s_lgl[slot])
-                        dep_lgkm = 1
-                    else:
-                        dep = wp.max(now, s_vml[slot])
-                else:
-                    while wm != wp.uint64(0):
-                        low = wm & (wp.uint64(0) - wm)
-                        p = wp.bit_count(low - wp.uint64(1))
-                        if s_pc_ready[slot * MAX_PCS + p] > dep:
-                            dep = s_pc_ready[slot * MAX_PCS + p]
-                            dep_lgkm = 0
-                            if pc_space[p] == SP_LDS:
-                                dep_lgkm = 1
-                            if pc_space[p] == SP_SCALAR:
-                                dep_lgkm = 1
-                        wm = wm ^ low
-                if dep > now:
-                    if dep_lgkm != 0:
-                        acc[A_LGKMCNT_WAIT] = acc[A_LGKMCNT_WAIT] + (dep - now)
-                    else:
-                        _vmcnt_wait(acc, vmc, s_parts, slot * N_VM, dep - now)
-                    # come back when the data is there (the event order stays the time order)
-                    nxt = dep
-                else:
-                    s_k[slot] = k + wp.int64(1)
-                    if kind == K_BARRIER:
-                        # barrier: s_barrier after the wave's issue slot
-                        s0 = wp.max(now, simd_free[simd])
-                        acc[A_SIMD_CONTENTION] = acc[A_SIMD_CONTENTION] + (s0 - now)
-                        cnt[C_BARRIERS] = cnt[C_BARRIERS] + wp.int64(1)
-                        blk_arrived[blk] = blk_arrived[blk] + 1
-                        if blk_arrived[blk] >= blk_alive[blk]:
-                            # the last to arrive releases the others (and itself)
-                            _release_barrier(s0, cu * occ + (local / wpw) * wpw, wpw, slot, s_wave, s_phase, s_wait_t,
-                                             acc, heap_t, heap_s, ist)
-                            blk_arrived[blk] = 0
-                            nxt = s0
-                        else:
-                            s_phase[slot] = PH_BARRIER
-                            s_wait_t[slot] = s0
-                            push = 0
-                    else:
-                        # 2. address computation and overhead on the SIMD
-                        is_load = 0
-                        if kind == K_LOAD:
-                            is_load = 1
-                        if kind == K_ATOMIC:
-                            is_load = 1
-                        is_write = 0
-                        if kind == K_STORE:
-                            is_write = 1
-                        if kind == K_ATOMIC:
-                            is_write = 1
-                        # the issue part: the wave's instructions in order, one a turn (c cycles of its time);
-                        # its vector and scalar ALU work (cs, ss) keep the SIMD's units from other waves; of the
-                        # fitted overhead only the VALU share does
-                        pco = pc * N_PCC
-                        c = pc_cost[pco + PCC_CI] + cff[CF_OVERHEAD] * valu_c
-                        if simd_waves[simd] == 1:
-                            c = c + pc_cost[pco + PCC_XI]  # a dependency stall no other wave of the SIMD hides
-                        cs = pc_cost[pco + PCC_VI] + cff[CF_OVERHEAD] * cff[CF_SHARE] * valu_c
-                        ss = pc_cost[pco + PCC_SI]
-                        s0 = _simd_start(now, simd, cs, ss, simd_free, salu_free)
-                        acc[A_SIMD_CONTENTION] = acc[A_SIMD_CONTENTION] + (s0 - now)
-                        _simd_reserve(s0, simd, cu, cs, ss, simd_free, salu_free, busy)
-                        acc[A_ISSUE] = acc[A_ISSUE] + c
-                        t = s0 + c
-                        nxt = t
-                        done = t
-                        accept = t
-                        if kind != K_MARKER and (space == SP_GLOBAL or space == SP_SCRATCH):
-                            # 3. texture addresser, then the L1 one line per cycle
-                            m0 = wp.max(t, ta_free[cu])
-                            acc[A_TA_QUEUE] = acc[A_TA_QUEUE] + (m0 - t)
-                            tac = pc_ta[pc]
-                            ta_free[cu] = m0 + tac
-                            busy[cu * N_BUSY + B_TA] = busy[cu * N_BUSY + B_TA] + tac
-                            accept = m0
-                            base_t = m0 + tac
-                            done = base_t
-                            bp_ta = tac
-                            bp_l1_q = zero
-                            bp_l1 = zero
-                            bp_miss_q = zero
-                            bp_l2_q = zero
-                            bp_l2 = zero
-                            bp_dram_q = zero
-                            bp_dram = zero
-                            q = k_req[k]
-                            q_end = k_req[k + wp.int64(1)]
-                            s_l1req[slot] = s_l1req[slot] + (q_end - q)
-                            atomic = int(0)
-                            if kind == K_ATOMIC:
-                                atomic = 1
-                            done = _l1_requests(q, q_end, q_line, q_full, done, cu, is_write, atomic, lat1, lat2h,
-                                                int(l1_sets), l1_ways, miss_limit, l1_free, busy, l1_tags,
-                                                l1_stamps, l1_clock, l1_ready, miss_ring, miss_ptr, cfi, cff,
-                                                l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, sl_tag,
-                                                sl_front, dr_tag, dr_front, cnt, slice_lines, rq_bp, rq_miss)
-                            s_l1miss[slot] = s_l1miss[slot] + rq_miss[0]
-                            bp_l1_q = rq_bp[0]
-                            bp_l1 = rq_bp[1]
-                            bp_miss_q = rq_bp[2]
-                            bp_l2_q = rq_bp[3]
-                            bp_l2 = rq_bp[4]
-                            bp_dram_q = rq_bp[5]
-                            bp_dram = rq_bp[6]
-                            if is_load != 0:
-                                # a load the compiled code reads in pieces, each awaited before the next is
-                                # issued: every later piece finds its lines in the L1 (the first fetched them)
-                                rtx = pc_cost[pc * N_PCC + PCC_RTX]
-                                done = done + rtx
-                                bp_l1 = bp_l1 + rtx
-                            # vmcnt: in order over loads and stores
-                            own = done
-                            chain = wp.max(s_vm[slot], done)
-                            s_vm[slot] = chain
-                            if is_load != 0:
-                                cnt[C_LOADS] = cnt[C_LOADS] + wp.int64(1)
-                                fac[F_LOAD_LAT] = fac[F_LOAD_LAT] + (own - accept)
-                                s_vml[slot] = chain
-                                s_pc_ready[slot * MAX_PCS + pc] = chain
-                                ov = slot * N_VM
-                                s_parts[ov + V_TA] = bp_ta
-                                s_parts[ov + V_L1_QUEUE] = bp_l1_q
-                                s_parts[ov + V_L1] = bp_l1
-                                s_parts[ov + V_MISS_QUEUE] = bp_miss_q
-                                s_parts[ov + V_L2_QUEUE] = bp_l2_q
-                                s_parts[ov + V_L2] = bp_l2
-                                s_parts[ov + V_DRAM_QUEUE] = bp_dram_q
-                                s_parts[ov + V_DRAM] = bp_dram
-                                s_parts[ov + V_ORDER] = chain - own
-                            done = chain
-                        elif kind != K_MARKER and space == SP_LDS:
-                            # LDS: the CU's LDS serialises the conflict cycles
-                            l0 = wp.max(t, lds_free[cu])
-                            acc[A_LDS_QUEUE] = acc[A_LDS_QUEUE] + (l0 - t)
-                            lc = k_lds[k]
-                            lds_free[cu] = l0 + lc
-                            busy[cu * N_BUSY + B_LDS] = busy[cu * N_BUSY + B_LDS] + lc
-                            accept = l0
-                            own = l0 + lc
-                            if is_load != 0:
-                                own = own + lat_lds
-                            chain = wp.max(s_lg[slot], own)
-                            s_lg[slot] = chain
-                            if is_load != 0:
-                                s_lgl[slot] = chain
-                                s_pc_ready[slot * MAX_PCS + pc] = chain
-                            done = chain
-                        elif kind != K_MARKER and space == SP_SCALAR:
-                            # scalar loads: the CU group's scalar cache, one line per cycle
-                            sc0 = wp.max(t, sc_free[cu])
-                            acc[A_SCALAR_QUEUE] = acc[A_SCALAR_QUEUE] + (sc0 - t)
-                            accept = sc0
-                            q = k_req[k]
-                            q_end = k_req[k + wp.int64(1)]
-                            sc_free[cu] = sc0 + wp.float64(q_end - q)
-                            busy[cu * N_BUSY + B_SCALAR] = busy[cu * N_BUSY + B_SCALAR] + wp.float64(q_end - q)
-                            inst = cu / sc_share
-                            own = sc0
-                            tq = sc0
-                            while q < q_end:
-                                line = q_line[q]
-                                tq = tq + wp.float64(1.0)
-                                sbase = (inst * int(sc_sets) + int(line & sc_mask)) * sc_ways
-                                clk = sc_clock[inst] + wp.int64(1)
-                                sc_clock[inst] = clk
-                                hw, dq, miss = _write_through_lookup(sc_tags, sc_stamps, sc_ready, sbase, sc_ways, line,
-                                                                     clk, is_write, tq + lat_sc, cnt, C_SC_READS)
-                                if is_write != 0 or miss != 0:
-                                    d2, l2q, drq, from_dram = _l2_access(
-                                        line, is_write, 0, q_full[q], tq + cff[CF_TA1] + lat2h, cfi, cff, l2_tags,
-                                        l2_stamps,
-                                        l2_dirty, l2_full, l2_clock, l2_ready, sl_tag, sl_front, dr_tag, dr_front, cnt,
-                                        slice_lines)
-                                    dq = d2
-                                    if is_write == 0:
-                                        sc_ready[sbase + hw] = d2
-                                own = wp.max(own, dq)
-                                q += wp.int64(1)
-                            chain = wp.max(s_lg[slot], own)
-                            s_lg[slot] = chain
-                            if is_load != 0:
-                                s_lgl[slot] = chain
-                                s_pc_ready[slot * MAX_PCS + pc] = chain
-                            done = chain
-                        if kind != K_MARKER:
-                            nxt = accept
-                            vops = pc_cost[pc * N_PCC + PCC_CU]
-                            if vops > zero:
-                                if is_load != 0:
-                                    # 4. the load's own VALU work waits for its data
-                                    if done > accept:
-                                        if space == SP_LDS or space == SP_SCALAR:
-                                            acc[A_LGKMCNT_WAIT] = acc[A_LGKMCNT_WAIT] + (done - accept)
-                                        else:
-                                            _vmcnt_wait(acc, vmc, s_parts, slot * N_VM, done - accept)
-                                    s_phase[slot] = PH_VALU
-                                    s_upc[slot] = pc
-                                    nxt = wp.max(done, accept)
-        if push != 0:
-            _queue_set(heap_t, heap_s, p2, slot, nxt)
-        else:
-            _queue_set(heap_t, heap_s, p2, slot, wp.float64(wp.inf))
-            ist[IS_HEAP_N] = ist[IS_HEAP_N] - wp.int64(1)
-    r_n[0] = wp.int64(n_ret)
+    """The event loop (see the module's docstring): pops and simulates events until the queue is empty or a free
+    block needs a workgroup not fed yet."""
+    ...
+
+
+@wp.kernel(enable_backward=False, module="cachemodel_eventsim")
+def _event_kernel(
+    cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
+    # pc tables
+    pc_kind: wp.array(dtype=wp.int32), pc_space: wp.array(dtype=wp.int32), pc_cost: wp.array(dtype=wp.float64),
+    pc_ta: wp.array(dtype=wp.float64), pc_wait: wp.array(dtype=wp.uint64),
+    # the instruction store of this call
+    k_pc: wp.array(dtype=wp.int32), k_req: wp.array(dtype=wp.int64), k_lds: wp.array(dtype=wp.float64),
+    q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint64),
+    w_kstart: wp.array(dtype=wp.int64), w_kend: wp.array(dtype=wp.int64), w_gid: wp.array(dtype=wp.int64),
+    first_new: int, first_new_gid: wp.int64, n_waves_avail: wp.int64, final: int,
+    # persistent state
+    ist: wp.array(dtype=wp.int64), fac: wp.array(dtype=wp.float64),
+    heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), heap_k: wp.array(dtype=wp.uint64),
+    fifo_blk: wp.array(dtype=wp.int32), fifo_t: wp.array(dtype=wp.float64),
+    blk_alive: wp.array(dtype=wp.int32), blk_arrived: wp.array(dtype=wp.int32),
+    s_wave: wp.array(dtype=wp.int64), s_k: wp.array(dtype=wp.int64), s_phase: wp.array(dtype=wp.int32),
+    s_upc: wp.array(dtype=wp.int32), s_wait_t: wp.array(dtype=wp.float64), s_start: wp.array(dtype=wp.float64),
+    s_vm: wp.array(dtype=wp.float64), s_vml: wp.array(dtype=wp.float64), s_lg: wp.array(dtype=wp.float64),
+    s_lgl: wp.array(dtype=wp.float64), s_pc_ready: wp.array(dtype=wp.float64), s_parts: wp.array(dtype=wp.float64),
+    s_l1req: wp.array(dtype=wp.int64), s_l1miss: wp.array(dtype=wp.int64),
+    simd_free: wp.array(dtype=wp.float64), salu_free: wp.array(dtype=wp.float64), simd_waves: wp.array(dtype=wp.int32),
+    ta_free: wp.array(dtype=wp.float64), l1_free: wp.array(dtype=wp.float64),
+    lds_free: wp.array(dtype=wp.float64), sc_free: wp.array(dtype=wp.float64),
+    miss_ring: wp.array(dtype=wp.float64), miss_ptr: wp.array(dtype=wp.int32), cu_last: wp.array(dtype=wp.float64),
+    l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64), l1_clock: wp.array(dtype=wp.int64),
+    sc_tags: wp.array(dtype=wp.uint64), sc_stamps: wp.array(dtype=wp.int64), sc_clock: wp.array(dtype=wp.int64),
+    l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64), l2_dirty: wp.array(dtype=wp.uint8),
+    l2_full: wp.array(dtype=wp.uint64), l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
+    l1_ready: wp.array(dtype=wp.float64), sc_ready: wp.array(dtype=wp.float64),
+    sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
+    dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
+    cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64), acc: wp.array(dtype=wp.float64),
+    vmc: wp.array(dtype=wp.float64), busy: wp.array(dtype=wp.float64),
+    # per-wave records of the waves that ended in this call
+    r_gid: wp.array(dtype=wp.int64), r_start: wp.array(dtype=wp.float64), r_end: wp.array(dtype=wp.float64),
+    r_l1req: wp.array(dtype=wp.int64), r_l1miss: wp.array(dtype=wp.int64), r_n: wp.array(dtype=wp.int64),
+):
+    _event_loop(cfi, cff, pc_kind, pc_space, pc_cost, pc_ta, pc_wait, k_pc, k_req, k_lds, q_line, q_full, w_kstart,
+                w_kend, w_gid, first_new, first_new_gid, n_waves_avail, final, ist, fac, heap_t, heap_s, heap_k,
+                fifo_blk, fifo_t, blk_alive, blk_arrived, s_wave, s_k, s_phase, s_upc, s_wait_t, s_start, s_vm,
+                s_vml, s_lg, s_lgl, s_pc_ready, s_parts, s_l1req, s_l1miss, simd_free, salu_free, simd_waves,
+                ta_free, l1_free, lds_free, sc_free, miss_ring, miss_ptr, cu_last, l1_tags, l1_stamps, l1_clock,
+                sc_tags, sc_stamps, sc_clock, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, l1_ready,
+                sc_ready, sl_tag, sl_front, dr_tag, dr_front, cnt, slice_lines, acc, vmc, busy, r_gid, r_start,
+                r_end, r_l1req, r_l1miss, r_n)
+
 
 @wp.kernel(enable_backward=False, module="cachemodel_eventsim_cov")
 def _coverage_kernel(ks: wp.array(dtype=wp.int64), ev_start: wp.array(dtype=wp.int64),
@@ -1566,6 +1391,8 @@ class EventSimulator:
         self.heap_s[p2:] = np.arange(p2, dtype=np.int32)
         for n in range(p2 - 1, 0, -1):
             self.heap_s[n] = self.heap_s[2 * n]
+        # each node's time as the kernel orders it (+inf: 0x7FF0... with the sign bit set)
+        self.heap_k = np.full(2 * p2, 0xFFF0000000000000, np.uint64)
         self.fifo_blk = np.zeros(n_blocks, np.int32)
         self.fifo_t = np.zeros(n_blocks, np.float64)
         self.blk_alive = np.zeros(n_blocks, np.int32)
@@ -1612,8 +1439,6 @@ class EventSimulator:
         self.acc = f(N_CAUSES)
         self.vmc = f(N_VM)
         self.busy = f(cus * N_BUSY)
-        self._rq_bp = f(8)
-        self._rq_miss = np.zeros(1, np.int64)
         # the instructions of the waves fed (and still running)
         self._store = _InstructionStore(S)
         self._first_new = 0
@@ -1679,7 +1504,7 @@ class EventSimulator:
             cpu_array(st["w_kstart"], wp.int64), cpu_array(st["w_kend"], wp.int64), cpu_array(st["w_gid"], wp.int64),
             int(first_new), wp.int64(first_new_gid), wp.int64(self.n_waves_fed), int(bool(final)),
             cpu_array(self.ist, wp.int64), cpu_array(self.fac, wp.float64), cpu_array(self.heap_t, wp.float64),
-            cpu_array(self.heap_s, wp.int32), cpu_array(self.fifo_blk, wp.int32), cpu_array(self.fifo_t, wp.float64),
+            cpu_array(self.heap_s, wp.int32), cpu_array(self.heap_k, wp.uint64), cpu_array(self.fifo_blk, wp.int32), cpu_array(self.fifo_t, wp.float64),
             cpu_array(self.blk_alive, wp.int32), cpu_array(self.blk_arrived, wp.int32),
             cpu_array(self.s_wave, wp.int64), cpu_array(self.s_k, wp.int64), cpu_array(self.s_phase, wp.int32),
             cpu_array(self.s_upc, wp.int32), cpu_array(self.s_wait_t, wp.float64),
@@ -1705,8 +1530,7 @@ class EventSimulator:
             cpu_array(self.cnt, wp.int64), cpu_array(self.slice_lines, wp.int64), cpu_array(self.acc, wp.float64),
             cpu_array(self.vmc, wp.float64), cpu_array(self.busy, wp.float64),
             cpu_array(out["gid"], wp.int64), cpu_array(out["start"], wp.float64), cpu_array(out["end"], wp.float64),
-            cpu_array(out["l1req"], wp.int64), cpu_array(out["l1miss"], wp.int64), cpu_array(out["n"], wp.int64),
-            cpu_array(self._rq_bp, wp.float64), cpu_array(self._rq_miss, wp.int64)])
+            cpu_array(out["l1req"], wp.int64), cpu_array(out["l1miss"], wp.int64), cpu_array(out["n"], wp.int64)])
         n = int(out["n"][0])
         for key in self._rec:
             self._rec[key].append(out[key][:n].copy())
