@@ -173,7 +173,7 @@ N_FAC = 4
 # integer config (cfi)
 (CI_CUS, CI_OCC, CI_SIMDS, CI_WPW, CI_L1_SETS, CI_L1_WAYS, CI_SC_SETS, CI_SC_WAYS, CI_SC_SHARE,
  CI_L2_SETS, CI_L2_WAYS, CI_SLICES, CI_IL_SHIFT, CI_MISS_LIMIT, CI_DRAM_CAP, CI_SLICE_CAP, CI_LINE_BYTES,
- CI_SLICE_BITS) = range(18)
+ CI_SLICE_BITS, CI_WAITED) = range(19)
 N_CFI = 20
 # float config (cff)
 (CF_VALU, CF_ADDR_OPS, CF_OVERHEAD, CF_LAT1, CF_LAT_SC, CF_LAT2, CF_LAT_MEM, CF_LAT_LDS, CF_BUCKET,
@@ -450,6 +450,8 @@ _EVENT_LOOP = """
     double ovh_s0 = cf[%(CF_OVERHEAD)d] * cf[%(CF_SHARE)d];
     double ovh_s = ovh_s0 * valu_c;
     const double zero = 0.0;
+    // the pcs some instruction waits for (Instr.waits_for): only their ready times are ever read
+    const unsigned long long waited = (unsigned long long)ci[%(CI_WAITED)d];
 
     // The wave-slot queue: a tournament tree over the slots. heap_t: each slot's time (+inf while it
     // is not queued); node n of heap_k / heap_s (2 * p2 of them, node 1 the root, node p2 + s slot s):
@@ -610,7 +612,8 @@ _EVENT_LOOP = """
                 int sd = cu * simds + (slot %% occ) %% simds;
                 simd_waves_[sd] = simd_waves_[sd] + 1;
                 for (int p = 0; p < %(MAX_PCS)d; ++p)
-                    s_pc_ready_[slot * %(MAX_PCS)d + p] = t0;
+                    if ((waited >> p) & 1ull)
+                        s_pc_ready_[slot * %(MAX_PCS)d + p] = t0;
                 push(t0, slot);
             }
         }
@@ -828,7 +831,8 @@ _EVENT_LOOP = """
                                 cn[%(C_LOADS)d] += 1;
                                 FAC[%(F_LOAD_LAT)d] = FAC[%(F_LOAD_LAT)d] + (own - accept);
                                 s_vml_[slot] = chain;
-                                s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
+                                if ((waited >> pc) & 1ull)
+                                    s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
                                 int ov = slot * %(N_VM)d;
                                 s_parts_[ov + %(V_TA)d] = bp_ta;
                                 s_parts_[ov + %(V_L1_QUEUE)d] = bp_l1_q;
@@ -856,7 +860,8 @@ _EVENT_LOOP = """
                             s_lg_[slot] = chain;
                             if (is_load != 0) {
                                 s_lgl_[slot] = chain;
-                                s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
+                                if ((waited >> pc) & 1ull)
+                                    s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
                             }
                             done = chain;
                         } else if (kind != %(K_MARKER)d && space == %(SP_SCALAR)d) {
@@ -900,7 +905,8 @@ _EVENT_LOOP = """
                             s_lg_[slot] = chain;
                             if (is_load != 0) {
                                 s_lgl_[slot] = chain;
-                                s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
+                                if ((waited >> pc) & 1ull)
+                                    s_pc_ready_[slot * %(MAX_PCS)d + pc] = chain;
                             }
                             done = chain;
                         }
@@ -1376,6 +1382,9 @@ class EventSimulator:
                     m |= 1 << p
                 wait[ins.pc] = np.uint64(m)
         self.pc_wait = wait
+        # the pcs some instruction waits for (the kernel keeps the ready times of these only), as int64 bits
+        waited = np.bitwise_or.reduce(wait[wait != WAIT_DEFAULT], initial=np.uint64(0))
+        self.cfi[CI_WAITED] = np.array([waited], np.uint64).view(np.int64)[0]
         self.is_cached = np.isin(space, [Space.GLOBAL, Space.SCRATCH, Space.SCALAR])
         # state
         S = cus * occupancy
