@@ -65,3 +65,23 @@ def test_notebook_is_a_study_shipped_with_outputs(path):
 
 def test_the_five_studies_are_there():
     assert {p.stem for p in NOTEBOOKS} == set(EXPECT)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_shipped_outputs_are_those_of_the_code_beside_them(path):
+    """Each notebook prints the code version of the modules it ran; it must be today's for those modules.
+
+    A change of code (not of comments or docstrings) in any module a notebook
+    used, or of the data the code reads, makes its shipped outputs stale: rerun
+    ``python notebooks/run_all.py``.
+    """
+    from simt_raycast import codeversion
+
+    nb = nbformat.read(path, as_version=4)
+    version, files = codeversion.parse_stamp(_text(nb))
+    missing = [f for f in files if not (codeversion.ROOT / f).is_file()]
+    assert not missing, f"{path.name} ran modules that no longer exist: {missing}; rerun notebooks/run_all.py"
+    assert version == codeversion.code_version(files), (
+        f"{path.name} was executed with code {version}, but its modules are now {codeversion.code_version(files)}: "
+        "rerun python notebooks/run_all.py")
+    assert "simt_raycast/experiment.py" in files  # the stamp saw the notebook's own work
