@@ -14,6 +14,7 @@ traversal runs, trace files, experiments and the command line. Typical use::
 
 from cachemodel import FURY_X, RX_480, load_hardware, simulate
 
+from . import codeversion
 from .accel import Accel, build_accel
 from .catalogue import list_scenes, load_scene, scene_dir
 from .experiment import compare
@@ -26,7 +27,7 @@ from .variants import VARIANTS, StackOverflowError, TraversalResult, Variant, ge
 __version__ = "0.1.0"
 
 __all__ = [
-    "Accel", "Camera", "EmbreeReference", "FURY_X", "Hits", "RX_480", "RaySet", "Scene", "SceneError",
+    "Accel", "Camera", "codeversion", "EmbreeReference", "FURY_X", "Hits", "RX_480", "RaySet", "Scene", "SceneError",
     "StackOverflowError", "TraversalResult", "VARIANTS", "Variant", "build_accel", "compare", "compare_hits", "get_variant",
     "list_scenes", "load_hardware", "load_mesh", "load_scene", "load_trace", "make_rays", "reference_for", "run",
     "save_trace", "scene_dir", "simulate",

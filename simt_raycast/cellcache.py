@@ -100,19 +100,13 @@ _CODE_VERSION: list = []
 
 
 def code_version() -> str:
-    """Package version and a hash of the simulator's source (every .py of the three packages, and the
-    shipped calibration): any change of the code that computes a result changes every key."""
+    """The version of the code that computes a cell (:func:`simt_raycast.codeversion.code_version` over every
+    module of the three packages and the data they read, taken once a process): any change of code changes
+    every key, an edited comment or docstring none."""
     if not _CODE_VERSION:
-        import simt_raycast
+        from . import codeversion
 
-        root = Path(__file__).resolve().parent.parent
-        h = hashlib.sha256()
-        for pkg in ("simt_raycast", "kernels", "cachemodel"):
-            for f in sorted((root / pkg).rglob("*")):
-                if f.suffix in (".py", ".toml") and "__pycache__" not in f.parts:
-                    h.update(str(f.relative_to(root)).encode())
-                    h.update(f.read_bytes())
-        _CODE_VERSION.append(f"{simt_raycast.__version__}+{h.hexdigest()[:12]}")
+        _CODE_VERSION.append(codeversion.code_version())
     return _CODE_VERSION[0]
 
 

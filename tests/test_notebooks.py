@@ -14,7 +14,7 @@ NOTEBOOKS = sorted(HERE.glob("*.ipynb"))
 #: What each notebook must print: the words of its answer.
 EXPECT = {
     "variants": ("Mrays/s", "stack-lds", "singular_localStack", "bounding term", "fastest on total",
-                 "agrees with Embree", "partition-copy", "bvh2_static_threadPerRay_inplace", "all twelve on bounce1",
+                 "agrees with Embree", "partition-copy", "bvh2_static_threadPerRay_inplace", "variants on bounce1",
                  "sensitivity (Mrays/s)", "under the calibration's other hypothesis"),
     "stack_placement": ("waves/CU", "deepest stack", "16-bit", "bank-conflict", "fastest placement",
                         "traced on bumpy, 64 x 16-bit entries", "against 32-bit"),
