@@ -257,9 +257,9 @@ def main(argv=None) -> int:
         figures = [f for f in FIGURES if f.name == "trace-dump"] + figures  # simulate reads its file
 
     date = datetime.date.today().isoformat()
-    mode = "quick" if args.quick else "full"
-    report = {"date": date, "mode": mode, "command": "python bench/readme_figures.py" + (" --quick" if args.quick
-                                                                                        else ""),
+    mode = "quick" if args.quick else ("partial" if args.only else "full")
+    report = {"date": date, "mode": mode, "command": "python bench/readme_figures.py"
+              + (" --quick" if args.quick else "") + (f" --only {args.only}" if args.only else ""),
               "machine": machine(), "figures": []}
     scratch = Path(tempfile.mkdtemp(prefix="readme-figures."))
     failed = 0
