@@ -1365,7 +1365,6 @@ class EventSimulator:
         # pc tables
         kind = program.table("kind").astype(np.int32)
         space = program.table("space").astype(np.int32)
-        size = program.table("size").astype(np.int64)
         self.pc_kind, self.pc_space = kind, space
         self.pc_cost = issue_costs(program, gpu)
         # TA: every vector memory instruction of the access, each taking the wave's lane addresses at

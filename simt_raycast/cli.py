@@ -502,7 +502,6 @@ def cmd_trace_dump(args) -> int:
 
 
 def _gpu_and_calibration(args):
-    from cachemodel.hardware import load_hardware
     from cachemodel.timing import load_calibration
 
     if args.calibration is not None:
@@ -940,7 +939,7 @@ def _variant_params(args) -> dict:
 def cmd_table(args) -> int:
     from cachemodel.atomicio import atomic_write
 
-    from .table import METRICS, check_metrics, measure
+    from .table import METRICS, check_metrics
     from .variants import VARIANTS, get_variant, split_params
 
     out = check_output_path(args.out, "--out") if args.out else None

@@ -20,7 +20,6 @@ figure and :func:`compare` refuses a request the machine cannot hold.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from dataclasses import dataclass, field

@@ -18,12 +18,10 @@ import dataclasses
 import math
 import numbers
 import zlib
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from .rayset import (GEN_CHUNK, ORDERS, RAY_KINDS, Hits, RaySet, check_seed, check_size, constant, is_kind,
-                     lengths)
+from .rayset import (GEN_CHUNK, ORDERS, RAY_KINDS, Hits, RaySet, check_seed, check_size, constant, is_kind)
 from .reference import EmbreeReference, reference_for
 from .scenes import Camera, Scene
 

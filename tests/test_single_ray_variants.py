@@ -17,7 +17,7 @@ from simt_raycast.layout import default_treelet_nodes, treelet_record_ends
 from simt_raycast.rays import make_rays
 from simt_raycast.reference import EmbreeReference, compare_hits
 from simt_raycast.tracefile import load_trace
-from simt_raycast.variants import VARIANTS, run, variant_stats
+from simt_raycast.variants import run, variant_stats
 
 FILE_SCENES = ("teapot", "bunny", "sponza", "conference")
 NEW = ("stackless", "implicit", "implicit-stack-lds")
@@ -147,7 +147,6 @@ def test_stackless_trace_invariants(treelet_nodes, triangle_layout):
 @pytest.mark.parametrize("entry_bytes", [4, 2])
 def test_implicit_stack_lds_trace_invariants(entry_bytes):
     acc = accel_of("interior")
-    nodes = acc.nodes
     rays = make_rays(acc.scene, "bounce1", 40, 30, seed=5)
     tn, entries = 211, 48
     # the earlier configuration: the bvh2-64 layout, the deferred references in the LDS array beside the stack
