@@ -8,8 +8,8 @@ hardware description and calibration, the timing model and the code version
 where it ran. The record holds what each command prints from it:
 
 * ``metrics``: the sweep's columns (:data:`RESULT_COLUMNS`);
-* ``row``: the line of ``simt-raycast run`` (:meth:`~simt_raycast.experiment.Run.row`);
-* ``cell``, ``label``, ``fill``: the sums of a table cell (:class:`~simt_raycast.table.Cell`), its row's
+* ``row``: the line of ``simt-raycast run`` (:meth:`~simt_raycast.cellrun.Run.row`);
+* ``cell``, ``label``, ``fill``: the sums of a table cell (:class:`~simt_raycast.tablecell.Cell`), its row's
   label and how the dispatch fills the GPU model (:func:`~simt_raycast.experiment.dispatch_fill`);
 * ``sim``, ``embree``, ``variant_stats``: what ``run --json`` writes of the run;
 * ``inputs``, ``key``, ``worker``, ``elapsed_s``.
@@ -35,6 +35,9 @@ import math
 import os
 import time
 from pathlib import Path
+
+from .daskclient import ClusterError, connect
+from .tablecell import Cell
 
 #: Metrics of a cell's result (the sweep's columns), in column order.
 RESULT_COLUMNS = ("n_rays", "mrays_per_s", "simd_efficiency", "uniform_instruction_share", "lines_per_request",
@@ -178,7 +181,6 @@ def record_of(run, spec, *, elapsed_s: float = 0.0, key: str | None = None, inpu
     import socket
 
     from .experiment import dispatch_fill
-    from .table import Cell
     from .variants import variant_stats
 
     cell = dataclasses.asdict(Cell.of_run(run))
@@ -222,8 +224,6 @@ def check_full(rec: dict):
     for part, kind in FULL_PARTS.items():
         if not isinstance(rec.get(part), kind):
             return f"no {part} (a result written for a sweep only)"
-    from .table import Cell
-
     try:
         Cell.from_dict(rec["cell"])
     except (TypeError, ValueError) as exc:
@@ -425,11 +425,9 @@ def run_records(specs, *, cache: CellCache | None = None, workers: int | None = 
 def _run_on_dask(specs, todo, keys, keep, *, scheduler, workers, on_ray_set, progress, say) -> None:
     from distributed import as_completed
 
-    from .sweep import SweepError, _connect
-
     try:
-        client, cluster = _connect(None if scheduler == "local" else scheduler, workers, False)
-    except SweepError as exc:
+        client, cluster = connect(None if scheduler == "local" else scheduler, workers, False)
+    except ClusterError as exc:
         raise ValueError(str(exc)) from None
     seen: set = set()
     try:

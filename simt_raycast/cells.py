@@ -34,6 +34,10 @@ import time
 import traceback
 from dataclasses import dataclass
 
+from cachemodel.host import machine_memory_bytes
+
+from .footprint import cell_peak_bytes
+
 #: Relative cost of a ray of each family (CPU time of a cell on Sponza at 512x384), for scheduling only.
 FAMILY_COST = {"stack": 1.0, "stackless": 1.6, "stream": 7.0, "partition": 14.0, "mbvh": 4.0, "drst": 7.0}
 
@@ -58,7 +62,7 @@ class CellSpec:
         keep_per_ray: keep the run's per-ray results (see :func:`~simt_raycast.experiment.compare`).
         setting: the label of the parameter setting when a comparison runs several, else "".
         memory: an estimate of the peak bytes of a worker process running the cell
-            (:func:`~simt_raycast.experiment.cell_peak_bytes`), for scheduling; 0 if unknown.
+            (:func:`~simt_raycast.footprint.cell_peak_bytes`), for scheduling; 0 if unknown.
     """
 
     scene: object
@@ -170,7 +174,7 @@ class Workspace:
         return rays, hits
 
     def run(self, spec: CellSpec, progress=None, threads: int = 2, on_ray_set=None):
-        """Run one cell: its :class:`~simt_raycast.experiment.Run`.
+        """Run one cell: its :class:`~simt_raycast.cellrun.Run`.
 
         Args:
             spec: the cell.
@@ -180,7 +184,7 @@ class Workspace:
         """
         import dataclasses
 
-        from .experiment import run_one
+        from .cellrun import run_one
 
         acc = self.accel(spec)
         rays, hits = self.rays(spec, on_ray_set)
@@ -224,10 +228,9 @@ DEFAULT_MEMORY_BUDGET = 2 << 30
 
 def cell_memory(spec: CellSpec) -> int:
     """An estimate of the peak resident bytes of a worker process running ``spec`` (its ``memory``, else
-    the largest of its family, see :func:`simt_raycast.experiment.cell_peak_bytes`)."""
+    the largest of its family, see :func:`simt_raycast.footprint.cell_peak_bytes`)."""
     if spec.memory:
         return int(spec.memory)
-    from .experiment import cell_peak_bytes
     from .variants import get_variant
 
     w, h = spec.resolution
@@ -238,7 +241,6 @@ def cell_memory(spec: CellSpec) -> int:
 def memory_budget(budget: int | None = None) -> int:
     """The bytes a command's processes may use together: ``budget`` (default :data:`DEFAULT_MEMORY_BUDGET`),
     at most the machine's."""
-    from .experiment import machine_memory_bytes
 
     return int(min(DEFAULT_MEMORY_BUDGET if budget is None else budget, machine_memory_bytes()))
 
@@ -280,7 +282,7 @@ def plan_workers(specs, workers: int | None = None, memory: int | None = None) -
 
 def run_cells(specs, *, workers: int | None = None, progress=None, on_result=None, on_ray_set=None,
               workspace=None, keep: bool = True, timings: dict | None = None, memory: int | None = None) -> list:
-    """Run cells and return their :class:`~simt_raycast.experiment.Run` objects in the order of ``specs``.
+    """Run cells and return their :class:`~simt_raycast.cellrun.Run` objects in the order of ``specs``.
 
     Args:
         specs: :class:`CellSpec` objects.

@@ -623,7 +623,9 @@ def _trace_labels(paths, programs) -> list:
 
 def _check_simulate_memory(reader, step: int) -> None:
     """Refuse, before the work, a --chunk-lanes whose slices (and the file's chunks) the machine cannot hold."""
-    from .experiment import BYTES_PER_SLICE_LANE, machine_memory_bytes
+    from cachemodel.host import machine_memory_bytes
+
+    from .footprint import BYTES_PER_SLICE_LANE
 
     biggest = max((hi - lo for lo, hi, _ in reader.chunks), default=0)
     lanes = min(step, reader.n_lanes) + biggest
@@ -866,7 +868,7 @@ def cmd_calibrate(args) -> int:
 
 def _add_study_parsers(sub, fmt) -> None:
     """The study commands: table, picture, sweep."""
-    from .table import METRICS
+    from .tablecell import METRICS
 
     p = sub.add_parser("table", formatter_class=fmt,
                        help="the measurements' layout: per scene, variants by total and each ray type")
@@ -939,7 +941,8 @@ def _variant_params(args) -> dict:
 def cmd_table(args) -> int:
     from cachemodel.atomicio import atomic_write
 
-    from .table import METRICS, check_metrics
+    from .table import check_metrics
+    from .tablecell import METRICS
     from .variants import VARIANTS, get_variant, split_params
 
     out = check_output_path(args.out, "--out") if args.out else None

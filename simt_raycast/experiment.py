@@ -35,11 +35,13 @@ from cachemodel.timing import Calibration
 
 from .accel import Accel, build_accel
 from .catalogue import as_scene, check_scene_arg
+from .cellrun import Run, run_one
+from .footprint import BASE_BYTES, BYTES_PER_KEPT_RAY, BYTES_PER_RAY, BYTES_PER_SLICE_LANE, cell_peak_bytes
 from .pipeline import DEFAULT_CHUNK_LANES, HitCheckSink, SimulatorSink, head_of, stream_run
-from .rays import DEFAULT_ORDER, DEFAULT_RESOLUTION, ORDERS, RAY_KINDS, Hits, make_rays, parse_resolution
+from .rays import DEFAULT_ORDER, DEFAULT_RESOLUTION, ORDERS, RAY_KINDS, make_rays, parse_resolution
 from .rayset import check_seed
-from .reference import HitComparison, reference_for, reference_hits
-from .variants import VARIANTS, TraversalResult, get_variant, param_grid, split_params
+from .reference import reference_for, reference_hits
+from .variants import VARIANTS, get_variant, param_grid, split_params
 
 #: Ray types of :func:`compare` and ``simt-raycast run`` unless asked otherwise.
 DEFAULT_KINDS = ("primary", "ao", "bounce1")
@@ -97,95 +99,6 @@ def underfill_warning(labelled, hardware: str) -> str | None:
             f"{UNDERFILL_WAVES_PER_SLOT} waves a resident wave slot (fewest: {lab}, {f['waves']:,} waves for "
             f"{f['resident_wave_slots']:,} slots): their rates are those of a partly idle GPU; use a higher "
             "--resolution")
-
-#: Bytes a ray costs while its set is traced, beyond the events of a slice: the
-#: ray set (directions, and origins for secondary rays: 28 B; constant fields
-#: are stride-0 views), Embree's hits (8 B), the previous generation kept while
-#: the next is made (28 + 8 B) and Embree's and the generator's temporaries.
-#: Measured peak on Sponza bounce 1 (see README, "Memory") stays below this.
-BYTES_PER_RAY = 110
-#: Bytes a ray costs in each kept run: hits (tri, t) and four int32 counters.
-BYTES_PER_KEPT_RAY = 24
-#: Bytes of a slice per lane: its events (up to about 100 a ray on the shared
-#: scenes, 15 B each, held by the traversal and a second worker's copy) and the
-#: simulator's per-event temporaries. Measured: slices of 65,536 lanes on Sponza
-#: and Conference at 1024x768 add 0.4-0.7 GB over the rest (~7,000 B a lane).
-BYTES_PER_SLICE_LANE = 8_000
-#: The interpreter, Warp, Embree's BVH and the scene: a fixed cost.
-BASE_BYTES = 400 << 20
-
-#: A worker process running one cell (see :func:`cell_peak_bytes`), beyond its ray set and its event
-#: simulation's instruction store: the interpreter, Warp and the kernels, the scene, its trees and
-#: Embree's, a slice of 65,536 lanes' events and the simulator's temporaries. Measured on Sponza at
-#: 512x384 (bounce 1, every variant): 430 to 470 MiB a worker beyond the store, ray set included.
-WORKER_BYTES = 430 << 20
-#: Bytes the event simulation's instruction store holds a resident wave (its remaining wave
-#: instructions, 20 B each, and their line requests, 16 B each), by family: the most measured over
-#: the variants of the family on Sponza bounce-1 rays at 512x384 (the store's peak over the
-#: resident waves and the piece being fed), times 1.25 for the deeper second and third bounces
-#: (partition-inplace on bounce 2 peaked at 1.25 GB a worker, 1.0 GB on bounce 1). Deeper trees give more.
-STORE_BYTES_PER_WAVE = {"stack": 33_000, "stackless": 116_000, "stream": 229_000, "partition": 476_000,
-                        "mbvh": 128_000, "drst": 209_000}
-#: The store holds the resident waves and the piece being fed: measured 1.5 to 1.7 times the resident ones.
-STORE_WAVES_PER_RESIDENT = 1.7
-
-
-def cell_peak_bytes(family: str, resident_waves: int, n_rays: int) -> int:
-    """An estimate of the peak resident bytes of a worker process running one cell.
-
-    Args:
-        family: the variant's family name (:data:`STORE_BYTES_PER_WAVE`; another takes the largest).
-        resident_waves: the waves the GPU model holds at once (CUs x the kernel's waves a CU).
-        n_rays: the cell's rays (at most).
-
-    Returns:
-        :data:`WORKER_BYTES`, the ray set at :data:`BYTES_PER_RAY` and the instruction store.
-    """
-    per_wave = STORE_BYTES_PER_WAVE.get(family, max(STORE_BYTES_PER_WAVE.values()))
-    waves = min(int(resident_waves) * STORE_WAVES_PER_RESIDENT, -(-int(n_rays) // 64) + int(resident_waves))
-    return int(WORKER_BYTES + BYTES_PER_RAY * int(n_rays) + per_wave * waves)
-
-
-@dataclass(frozen=True, eq=False)
-class Run:
-    """One variant on one ray set: its traversal, its check against Embree and its simulation.
-
-    ``traversal`` holds the run's hits and per-ray counters (the whole ray set,
-    joined from its slices) with ``events=None``: the events went to the
-    simulator slice by slice. It is None when :func:`compare` ran with
-    ``keep_per_ray=False``.
-    """
-
-    kind: str
-    variant: str
-    traversal: TraversalResult | None
-    check: HitComparison
-    sim: SimulationResult
-    stats: dict = field(default_factory=dict)  #: the variant's statistics (TraversalResult.stats), whole run
-    #: the values of the parameters given as lists that this run took (``"workgroup_size=128"``), else ""
-    setting: str = ""
-
-    @property
-    def label(self) -> str:
-        """The variant's name, and its setting where the comparison ran several."""
-        return f"{self.variant} {self.setting}" if self.setting else self.variant
-
-    def row(self) -> dict:
-        """The headline numbers, flat, for tables and plots."""
-        m, t = self.sim.memory, self.sim.timing
-        return {"rays": self.kind, "variant": self.variant, "setting": self.setting, "count": self.sim.n_lanes,
-                "simd_efficiency": self.sim.simd_efficiency,
-                "uniform_instruction_share": self.sim.uniform_instruction_share,
-                "lines_per_request": self.sim.lines_per_request,
-                "l1_hit_rate": m.l1.hit_rate if m.l1.accesses else float("nan"),
-                "l2_hit_rate": m.l2.hit_rate if m.l2.accesses else float("nan"),
-                "bank_conflict_rate": self.sim.bank_conflict_rate, "waves_per_cu": self.sim.occupancy,
-                "occupancy_set_by": self.sim.kernel.get("occupancy_set_by", ""),
-                # a ray set without rays has no rate and no bounding term (NaN and None, never infinity)
-                "bound": t.bound if self.sim.n_lanes else None,
-                "mrays_per_s": t.mrays_per_s if self.sim.n_lanes else float("nan"),
-                "embree_unexplained": self.check.n_unexplained}
-
 
 @dataclass(frozen=True, eq=False)
 class Comparison:
@@ -464,22 +377,6 @@ def compare(scene="bumpy", *, variants=None, kinds=DEFAULT_KINDS, resolution=Non
                      workspace=Workspace(plan.accel, leaf_size),
                      on_result=None if on_run is None else (lambda _i, r: on_run(r)))
     return Comparison(scene=plan.scene.name, accel=plan.accel, gpu=plan.gpu, runs=runs, resolution=plan.resolution)
-
-
-def run_one(variant, kind: str, accel, rays, ref_hits: Hits, *, gpu: GpuConfig = FURY_X,
-            calibration: Calibration | None = None, timing: str = "event", chunk_lanes: int = DEFAULT_CHUNK_LANES,
-            keep_per_ray: bool = True, progress=None, threads: int = 2, **params) -> Run:
-    """One variant over one ray set, streamed into a simulator and checked against ``ref_hits``.
-
-    ``threads`` (1 or 2) launch the traversal; they never change a result.
-    """
-    head = head_of(variant, accel, len(rays), **params)
-    sim = Simulator(head.program, gpu, calibration=calibration, timing=timing)
-    check = HitCheckSink(ref_hits, rays, accel.scene.triangles)
-    streamed = stream_run(head.variant, accel, rays, (SimulatorSink(sim), check), chunk_lanes=chunk_lanes,
-                          keep_per_ray=keep_per_ray, progress=progress, head=head, threads=threads)
-    return Run(kind=kind, variant=head.variant.name, traversal=streamed.traversal, check=check.check,
-               sim=sim.result(), stats=streamed.stats)
 
 
 def configurations(variants) -> list:

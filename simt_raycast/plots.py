@@ -24,7 +24,7 @@ def _check_comparison(comparison) -> None:
 
 def _check_runs(runs) -> list:
     """``runs`` as a non-empty list of Runs that kept their per-ray results (TypeError / ValueError)."""
-    from .experiment import Run
+    from .cellrun import Run
 
     try:
         runs = list(runs)
@@ -105,7 +105,7 @@ PIXEL_METRICS = {
 
 
 def per_ray(run, metric: str) -> np.ndarray:
-    """One value per ray (dispatch order) of a :class:`~simt_raycast.experiment.Run`.
+    """One value per ray (dispatch order) of a :class:`~simt_raycast.cellrun.Run`.
 
     Args:
         run: the run (its ``traversal`` per-ray counters and its ``sim.per_wave`` statistics).
@@ -161,7 +161,7 @@ def pixel_picture(runs, rays, metric: str = "nodes", axes=None, titles=None):
     """Per-pixel images of one metric for one or more runs of the same rays, on one colour scale.
 
     Args:
-        runs: runs (:class:`~simt_raycast.experiment.Run`) of ``rays``, drawn side by side.
+        runs: runs (:class:`~simt_raycast.cellrun.Run`) of ``rays``, drawn side by side.
         rays: their ray set.
         metric: a key of :data:`PIXEL_METRICS`.
         axes: as many Axes as runs (default: a new figure).

@@ -30,17 +30,15 @@ cell, its inputs and its metrics as columns.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import itertools
 import os
-import signal
-import threading
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import cellcache as _cellcache
+from .daskclient import ClusterError, connect
 
 #: Top-level keys of a sweep file and their defaults, those of ``simt-raycast run`` and ``compare()``
 #: (each may also be a list: an axis).
@@ -483,52 +481,6 @@ def read_cell(path: Path, key: str):
     return _cellcache.read_record(path, key, _cellcache.check_metrics)
 
 
-def _connect(scheduler, workers, in_process):
-    import logging
-
-    from distributed import Client, LocalCluster
-
-    if scheduler:
-        try:
-            return Client(scheduler), None
-        except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
-            raise SweepError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler there ({exc})") from None
-    if in_process:
-        # One worker thread in this process: the traversal keeps per-process trace buffers,
-        # so two runs must not share a process; nothing to spawn, so it starts in a second.
-        cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0",
-                               silence_logs=logging.ERROR)
-    else:
-        n = (os.cpu_count() or 1) if workers is None else int(workers)
-        if n < 1:
-            raise SweepError(f"--workers must be at least 1, got {n}")
-        # one single-threaded worker process per core (see above why one thread a process)
-        with _sigint_ignored():
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                   silence_logs=logging.ERROR)
-    return Client(cluster), cluster
-
-
-@contextlib.contextmanager
-def _sigint_ignored():
-    """Ignore SIGINT while worker processes are started, so that they inherit its being ignored.
-
-    A terminal's Ctrl-C goes to the whole process group: without this every worker
-    process would print its own KeyboardInterrupt traceback while the client, which
-    alone handles the interruption, closes the cluster (and with it the workers).
-    A Python process whose parent ignores SIGINT keeps ignoring it, and asyncio
-    then installs no handler of its own.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield  # only the main thread may change signal handlers; workers then keep the default
-        return
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old)
-
-
 def run_sweep(spec: SweepSpec, out, *, scheduler: str | None = None, workers: int | None = None,
               in_process: bool = False, dry_run: bool = False, progress: bool = False, log=None,
               on_result=None, on_failure=None) -> SweepSummary:
@@ -594,7 +546,10 @@ def run_sweep(spec: SweepSpec, out, *, scheduler: str | None = None, workers: in
         from cachemodel.simulate import write_json
         from distributed import as_completed
 
-        client, cluster = _connect(scheduler, workers, in_process)
+        try:
+            client, cluster = connect(scheduler, workers, in_process)
+        except ClusterError as exc:
+            raise SweepError(str(exc)) from None
         try:
             summary.dashboard = client.dashboard_link
             try:

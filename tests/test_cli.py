@@ -255,7 +255,7 @@ def test_bad_scenes_are_one_line(workdir, capsys):
 
 
 def test_a_slice_beyond_the_machine_is_refused_before_simulating(dumped, workdir, capsys, monkeypatch):
-    monkeypatch.setattr("simt_raycast.experiment.machine_memory_bytes", lambda: 1 << 20)
+    monkeypatch.setattr("cachemodel.host.machine_memory_bytes", lambda: 1 << 20)
     _one_line_error(capsys, ["simulate", str(dumped), "--no-progress"], "would need about",
                     "use a smaller --chunk-lanes")
 

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 import simt_raycast as sr
+from cachemodel.host import machine_memory_bytes
 from cachemodel.simulate import simulate
 from simt_raycast.experiment import (DEFAULT_KINDS, REAL_SCENE_RESOLUTION, compare, default_resolution,
-                                     dispatch_fill, machine_memory_bytes, memory_estimate)
+                                     dispatch_fill, memory_estimate)
 from simt_raycast.rays import DEFAULT_ORDER, DEFAULT_RESOLUTION
 from simt_raycast.variants import run
 

@@ -10,7 +10,8 @@ import pytest
 
 from simt_raycast.cli import main
 from simt_raycast.experiment import compare
-from simt_raycast.table import METRICS, MARK, Cell, VariantTable, measure
+from simt_raycast.table import MARK, VariantTable, measure
+from simt_raycast.tablecell import METRICS, Cell
 from simt_raycast.variants import VARIANTS, register_variant, unregister_variant
 
 RES = (32, 24)
