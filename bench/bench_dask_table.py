@@ -17,7 +17,6 @@ take no less than its longest cell, nor less than the sum of its cells over N.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -26,6 +25,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchargs import table_parser
 
 
 def run_table(address: str, cache: Path, args) -> tuple:
@@ -47,11 +48,7 @@ def cell_seconds(cache: Path) -> list:
 def main(argv=None) -> int:
     from distributed import LocalCluster
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scene", default="sponza")
-    ap.add_argument("--resolution", default="256x192")
-    ap.add_argument("--rays", default="primary,bounce1")
-    ap.add_argument("--variants", default="all")
+    ap = table_parser(__doc__, resolution="256x192", rays="primary,bounce1")
     ap.add_argument("--workers", default="1,2", help="comma-separated LocalCluster sizes")
     args = ap.parse_args(argv)
     counts = [int(x) for x in args.workers.split(",")]

@@ -34,7 +34,6 @@ GiB, default 2, for every run's summed RSS).
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -46,6 +45,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+from benchargs import table_parser
 
 
 def _tree(pid: int) -> list:
@@ -117,11 +118,7 @@ class Measured:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", default="sponza")
-    ap.add_argument("--variants", default="all")
-    ap.add_argument("--rays", default="primary,ao,bounce1,bounce2,bounce3")
-    ap.add_argument("--resolution", default="512x384")
+    ap = table_parser(__doc__, scene_option="--scenes")
     ap.add_argument("--skip", default="", help="comma-separated parts to skip: serial, resume, dask")
     ap.add_argument("--dask-workers", default="1,2", help="comma-separated LocalCluster sizes for the dask part")
     ap.add_argument("--wall-limit", type=float, default=180.0, help="seconds the parallel table may take")

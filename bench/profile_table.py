@@ -28,13 +28,14 @@ comes from one script.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import importlib
 import json
 import subprocess
 import sys
 import time
+
+from benchargs import table_parser
 
 
 _ACTIVE: list = []  # the stages being timed, innermost last
@@ -88,11 +89,7 @@ STAGES = {
                                        ("cachemodel.replay", "ReplayResult.depth_counts")],
 }
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scene", default="sponza")
-    ap.add_argument("--resolution", default="512x384")
-    ap.add_argument("--rays", default="primary,ao,bounce1,bounce2,bounce3")
-    ap.add_argument("--variants", default="all")
+    ap = table_parser(__doc__)
     ap.add_argument("--json", help="also write the profile as JSON")
     args = ap.parse_args(argv)
     imp = subprocess.run([sys.executable, "-c", "import time; import simt_raycast.cli; print(time.process_time())"],

@@ -81,6 +81,20 @@ def _cli(*args) -> list:
     return CLI + list(args) + ["--no-progress"]
 
 
+def _scaled(command: str, full: tuple, quick: tuple, *args) -> tuple:
+    """A command in its full and its quick form, which differ only in their ``(scene, resolution)``.
+
+    Args:
+        command: the ``simt-raycast`` subcommand.
+        full, quick: ``(scene, resolution)`` of the README's command and of its ``--quick`` stand-in.
+        *args: the rest of the command line, the same in both.
+
+    Returns:
+        ``(argv, quick)`` for :class:`Figure`.
+    """
+    return tuple(_cli(command, "--scene", scene, "--resolution", res, *args) for scene, res in (full, quick))
+
+
 def _notebook(name: str) -> list:
     return [sys.executable, str(Path(__file__).resolve()), "--run-notebook", str(ROOT / "notebooks" / f"{name}.ipynb")]
 
@@ -92,38 +106,27 @@ ALL_RAYS = "primary,ao,bounce1,bounce2,bounce3"
 FIGURES = [
     Figure("main-job", "Memory table: 584 MiB, 15 s", _cli("run"), _cli("run", "--resolution", "32x24")),
     Figure("example", "An example: 18 s / 17 s, 0.75 GiB (Memory table: 749 MiB, 17 s)",
-           _cli("run", "--scene", "sponza", "--resolution", "512x384", "--rays", "primary,ao,bounce1,bounce2",
-                "--variants", STACKS),
-           _cli("run", "--scene", "bumpy", "--resolution", "32x24", "--rays", "primary,ao,bounce1,bounce2",
-                "--variants", STACKS)),
+           *_scaled("run", ("sponza", "512x384"), ("bumpy", "32x24"), "--rays", "primary,ao,bounce1,bounce2",
+                    "--variants", STACKS)),
     Figure("table", "Studies: 2.6 min, 2.1 GB (Memory table: 2.1 GB, 156 to 254 s)",
            _cli("table", "--scenes", "sponza", "--variants", "all", "--resolution", "256x192"),
            _cli("table", "--scenes", "bumpy", "--variants", "all", "--resolution", "16x16")),
     Figure("picture", "Studies: 4 s, 0.65 GB",
-           _cli("picture", "--scene", "sponza", "--variant", "stack-lds,stack-scratch", "--rays", "bounce1",
-                "--metric", "l1_misses", "--resolution", "256x192", "--out", "b1.png"),
-           _cli("picture", "--scene", "bumpy", "--variant", "stack-lds,stack-scratch", "--rays", "bounce1",
-                "--metric", "l1_misses", "--resolution", "32x24", "--out", "b1.png")),
+           *_scaled("picture", ("sponza", "256x192"), ("bumpy", "32x24"), "--variant", "stack-lds,stack-scratch",
+                    "--rays", "bounce1", "--metric", "l1_misses", "--out", "b1.png")),
     Figure("partition-copy", "Memory table: 1.7 GB, 44 s",
-           _cli("run", "--scene", "sponza", "--variants", "partition-copy", "--rays", "bounce1",
-                "--resolution", "512x384"),
-           _cli("run", "--scene", "bumpy", "--variants", "partition-copy", "--rays", "bounce1",
-                "--resolution", "32x24")),
+           *_scaled("run", ("sponza", "512x384"), ("bumpy", "32x24"), "--variants", "partition-copy", "--rays",
+                    "bounce1")),
     Figure("sponza-1024", "Memory table: 987 MiB, 104 s",
-           _cli("run", "--scene", "sponza", "--resolution", "1024x768", "--rays", ALL_RAYS, "--variants", STACKS),
-           _cli("run", "--scene", "bumpy", "--resolution", "64x48", "--rays", ALL_RAYS, "--variants", STACKS)),
+           *_scaled("run", ("sponza", "1024x768"), ("bumpy", "64x48"), "--rays", ALL_RAYS, "--variants", STACKS)),
     Figure("conference-1024", "Memory table: 923 MiB, 85 s",
-           _cli("run", "--scene", "conference", "--resolution", "1024x768", "--rays", ALL_RAYS, "--variants",
-                STACKS),
-           _cli("run", "--scene", "interior", "--resolution", "64x48", "--rays", ALL_RAYS, "--variants", STACKS)),
+           *_scaled("run", ("conference", "1024x768"), ("interior", "64x48"), "--rays", ALL_RAYS, "--variants",
+                    STACKS)),
     Figure("sponza-4096", "Memory table: 1.53 GiB, 371 s",
-           _cli("run", "--scene", "sponza", "--resolution", "4096x4096", "--variants", "stack-lds"),
-           _cli("run", "--scene", "bumpy", "--resolution", "128x96", "--variants", "stack-lds")),
+           *_scaled("run", ("sponza", "4096x4096"), ("bumpy", "128x96"), "--variants", "stack-lds")),
     Figure("trace-dump", "Memory table: 493 MiB, 13 s (an 826 MB file)",
-           _cli("trace-dump", "--scene", "sponza", "--rays", "bounce1", "--resolution", "1024x768",
-                "--out", "sponza_b1.npz"),
-           _cli("trace-dump", "--scene", "bumpy", "--rays", "bounce1", "--resolution", "64x48",
-                "--out", "sponza_b1.npz")),
+           *_scaled("trace-dump", ("sponza", "1024x768"), ("bumpy", "64x48"), "--rays", "bounce1", "--out",
+                    "sponza_b1.npz")),
     Figure("simulate", "Memory table: 710 MiB, 20 s (of the trace-dump file)",
            _cli("simulate", "sponza_b1.npz"), _cli("simulate", "sponza_b1.npz")),
     Figure("calibrate", "Memory table: 578 MiB, 12 s (Sponza, 1024x768)",
