@@ -602,12 +602,18 @@ def write_json(path, data: dict) -> Path:
     return Path(path)
 
 
-def json_safe(obj):
-    """``obj`` with every non-finite float replaced by None and numpy scalars made Python numbers."""
+def json_safe(obj, *, str_keys: bool = False):
+    """``obj`` with every non-finite float replaced by None and numpy scalars made Python numbers.
+
+    Args:
+        obj: a dict, list or tuple (nested) or a scalar.
+        str_keys: make every dict key a string, as JSON writes it: for a record that is compared or
+            hashed before it is written, so that it equals what is read back.
+    """
     if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
+        return {(str(k) if str_keys else k): json_safe(v, str_keys=str_keys) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
+        return [json_safe(v, str_keys=str_keys) for v in obj]
     if isinstance(obj, np.generic):
         obj = obj.item()
     if isinstance(obj, float) and not math.isfinite(obj):

@@ -36,6 +36,8 @@ import os
 import time
 from pathlib import Path
 
+from cachemodel.simulate import json_safe
+
 from .daskclient import ClusterError, connect
 from .tablecell import Cell
 
@@ -147,33 +149,18 @@ def spec_inputs(spec) -> dict:
 # --------------------------------------------------------------------------- records
 
 
-def jsonable(x):
-    """``x`` with every float NaN or infinity as None and numpy scalars as Python numbers (JSON as written)."""
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def metrics_of(run, elapsed_s: float = 0.0) -> dict:
     """The sweep's columns (:data:`RESULT_COLUMNS`) of a run."""
     row = run.row()
     d = run.sim.to_dict()
-    return jsonable({"n_rays": int(row["count"]), "mrays_per_s": row["mrays_per_s"],
-                     "simd_efficiency": row["simd_efficiency"],
-                     "uniform_instruction_share": row["uniform_instruction_share"],
-                     "lines_per_request": row["lines_per_request"],
-                     "l1_hit_rate": row["l1_hit_rate"], "l2_hit_rate": row["l2_hit_rate"],
-                     "bank_conflict_rate": row["bank_conflict_rate"], "waves_per_cu": int(row["waves_per_cu"]),
-                     "bound": row["bound"], "dram_read_bytes": int(d["dram"]["read_bytes"]),
-                     "embree_unexplained": int(row["embree_unexplained"]), "elapsed_s": float(elapsed_s)})
+    return json_safe({"n_rays": int(row["count"]), "mrays_per_s": row["mrays_per_s"],
+                      "simd_efficiency": row["simd_efficiency"],
+                      "uniform_instruction_share": row["uniform_instruction_share"],
+                      "lines_per_request": row["lines_per_request"],
+                      "l1_hit_rate": row["l1_hit_rate"], "l2_hit_rate": row["l2_hit_rate"],
+                      "bank_conflict_rate": row["bank_conflict_rate"], "waves_per_cu": int(row["waves_per_cu"]),
+                      "bound": row["bound"], "dram_read_bytes": int(d["dram"]["read_bytes"]),
+                      "embree_unexplained": int(row["embree_unexplained"]), "elapsed_s": float(elapsed_s)})
 
 
 def record_of(run, spec, *, elapsed_s: float = 0.0, key: str | None = None, inputs: dict | None = None) -> dict:
@@ -184,13 +171,13 @@ def record_of(run, spec, *, elapsed_s: float = 0.0, key: str | None = None, inpu
     from .variants import variant_stats
 
     cell = dataclasses.asdict(Cell.of_run(run))
-    return jsonable({"key": key or cell_key(spec_ident(spec)), "inputs": inputs or spec_inputs(spec),
-                     "kind": run.kind, "variant": run.variant, "setting": run.setting, "label": run.label,
-                     "metrics": metrics_of(run, elapsed_s), "row": run.row(), "cell": cell,
-                     "fill": dispatch_fill(run.sim),
-                     "sim": run.sim.to_dict(), "embree": run.check.summary(),
-                     "variant_stats": dict(run.stats, **variant_stats(run.sim.program, run.sim)),
-                     "worker": socket.gethostname(), "elapsed_s": float(elapsed_s)})
+    return json_safe({"key": key or cell_key(spec_ident(spec)), "inputs": inputs or spec_inputs(spec),
+                      "kind": run.kind, "variant": run.variant, "setting": run.setting, "label": run.label,
+                      "metrics": metrics_of(run, elapsed_s), "row": run.row(), "cell": cell,
+                      "fill": dispatch_fill(run.sim),
+                      "sim": run.sim.to_dict(), "embree": run.check.summary(),
+                      "variant_stats": dict(run.stats, **variant_stats(run.sim.program, run.sim)),
+                      "worker": socket.gethostname(), "elapsed_s": float(elapsed_s)}, str_keys=True)
 
 
 def check_metrics(rec: dict):
