@@ -126,6 +126,14 @@ def _is_dp(op: str) -> bool:
     return "_f64" in op
 
 
+#: (test of a VALU mnemonic, its issue class), the first that matches wins: the order matters (a DP
+#: multiply is also DP, a lane move is no arithmetic); a VALU instruction none matches is ``valu``.
+_VALU_RULES = ((_LANE.match, "valu_lane"), (_DP_MUL.match, "valu_dp_mul"), (_SHIFT64.match, "valu_shift64"),
+               (_MAD64.match, "valu_mad64"), (_is_dp, "valu_dp"), (_DIV32.match, "valu_div"),
+               (_TRANS.match, "valu_trans"), (_MUL32.match, "valu_mul32"),
+               (lambda op: op.startswith("v_fma_f32"), "valu_fma32"))
+
+
 def classify(op: str, args: str = "") -> str:
     """The issue class of one instruction (a name of :data:`cachemodel.program.ISSUE_CLASSES`).
 
@@ -134,25 +142,7 @@ def classify(op: str, args: str = "") -> str:
     ``cbranch_taken``.
     """
     if op.startswith("v_"):
-        if _LANE.match(op):
-            return "valu_lane"
-        if _DP_MUL.match(op):
-            return "valu_dp_mul"
-        if _SHIFT64.match(op):
-            return "valu_shift64"
-        if _MAD64.match(op):
-            return "valu_mad64"
-        if _is_dp(op):
-            return "valu_dp"
-        if _DIV32.match(op):
-            return "valu_div"
-        if _TRANS.match(op):
-            return "valu_trans"
-        if _MUL32.match(op):
-            return "valu_mul32"
-        if op.startswith("v_fma_f32"):
-            return "valu_fma32"
-        return "valu"
+        return next((cls for test, cls in _VALU_RULES if test(op)), "valu")
     if op.startswith("ds_"):
         return "lds"
     m = _VMEM.match(op)
