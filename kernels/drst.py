@@ -69,18 +69,16 @@ from __future__ import annotations
 import warp as wp
 
 from . import resources
-from .intersect import intersect_leaves, ray_box
-from .lane_record import LaneRec, begin, record, record_barrier, record_guard, record_waves
+from .intersect import RayPre, intersect_leaves, ray_box
+from .lane_record import LaneRec
 from .range_stacks import (BAR_INIT, FETCH_NODE, FETCH_TRI, FIRST_ATOM, HIT_WRITE, INIT_HIT, LIST_INIT_G,  # noqa: F401
                            LIST_INIT_L, LREAD_G, LREAD_L, POP, PREFIX_A, PUSH_ROOT, RAY_READ, RESET_INIT, TMAX_WRITE,
-                           count_nonempty, keep_hit, open_lane, own_pcs, read_range, write_ranges)
+                           keep_hit, own_pcs, push_range)
 from . import range_stacks
 from .range_stacks import RangeScratch
 from .range_stacks import program as range_stack_program
-from .ray_streaming import (COUNTER_BYTES, MAX_GROUP, STACK_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW,
-                            StreamOut, StreamParams, count_visit, finish_packet, packet_lanes, record_leaf_triangles,
-                            record_packet_start, record_pop_fetch, start_rays)
-from .stack_traversal import NODE_BYTES, Bvh2Arrays, Rays, hit_children
+from .ray_streaming import StreamOut, StreamParams, record_leaf_triangles
+from .stack_traversal import NODE_BYTES, Bvh2Arrays, Node, Rays, hit_children
 
 #: Buckets: one a traversal order (module docstring).
 BUCKETS = 3
@@ -121,132 +119,48 @@ def make_scratch(n_wg: int, list_cap: int, stack_cap: int, chunk: int, device) -
     return range_stacks.make_scratch(BUCKETS, n_wg, list_cap, stack_cap, chunk, device)
 
 
-def _make_kernel(traced: bool):
-    @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
-    def drst_traverse(rays: Rays, bvh: Bvh2Arrays, p: StreamParams, rb: LaneRec, s: RangeScratch, out: StreamOut,
-                      wg_per_thread: int):
-        # traced: one thread runs every workgroup of the launch in order (kernels.lane_record)
-        t_first = wp.tid() * wg_per_thread
-        n_wg = (p.n_rays + p.group - 1) // p.group
-        cursor = wp.int64(0)
-        cb_cap = p.list_cap // 3  # entries of one bucket
-        for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
-            wg, r0, nl, lane0 = packet_lanes(p, tid)
-            if wp.static(traced):
-                begin(rb, lane0, cursor)
-            A = tid * p.list_cap
-            SB = tid * p.stack_cap
-            LB = tid * MAX_GROUP
-            # the root's range: bucket 0, entries 0 .. nl - 1
-            start_rays(rays, s.pre, s.best_t, s.best_tri, out.nodes, out.tris, s.arena, A, r0, nl)
-            if wp.static(traced):
-                record_packet_start(rb, p, wg, lane0, nl)
-            s.st_node[SB] = 0
-            s.st_slot[SB] = 0
-            s.st_first[SB] = 0
-            s.st_cnt[SB] = nl
-            sp = int(1)
-            max_sp = int(1)
-            top = wp.vec4i(nl, 0, 0, 0)  # each bucket's top (the last unused): every lane keeps them alike
-            max_used = nl
-            visit = int(0)
-            nw = (nl + 63) // 64
-            status = int(STATUS_OK)
-            while sp > 0 and status == STATUS_OK:
-                sp -= 1
-                node = s.st_node[SB + sp]
-                b = s.st_slot[SB + sp]
-                first = s.st_first[SB + sp]
-                cnt = s.st_cnt[SB + sp]
-                top[b] = first  # popping a range truncates its bucket to the range's start
-                depth = bvh.depth[node]
-                par = visit % 2
-                visit += 1
-                cbase = p.count_off + par * COUNTER_BYTES
-                if wp.static(traced):
-                    record_pop_fetch(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), FETCH_NODE,
-                                     p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
-                count_visit(out, depth, cnt)
-                nd = bvh.nodes[node]
-                ref0 = nd.link[0]
-                ref1 = nd.link[1]
-                # every bucket's new range may take all cnt rays
-                fits = wp.max(wp.max(top[0], top[1]), top[2]) + cnt <= cb_cap
-                m = wp.where(fits, cnt, 0)
-                if wp.static(traced):
-                    record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
-                read_range(rb, wp.static(traced), p, s.arena, s.l_rid, A, LB, b * cb_cap + first, m, wg, lane0, depth)
-                n = wp.vec4i(0, 0, 0, 0)  # the rays joining each bucket (the last unused)
-                for j in range(m):
-                    rid = s.l_rid[LB + j]
-                    r = r0 + rid
-                    live, pre, tmin, best = open_lane(rays, s.pre, s.best_t, s.best_tri, out.nodes, s.l_pos, BUCKETS,
-                                                      LB + j, r, p.any_hit)
-                    if not live:
-                        continue  # the ray is done: it leaves every bucket
-                    e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
-                    e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
-                    hit0, hit1, n_leaf0, n_leaf1 = hit_children(nd, e0, e1)
-                    found = int(-1)
-                    if n_leaf0 + n_leaf1 > 0:
-                        best, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - ref0, n_leaf0, -1 - ref1,
-                                                               n_leaf1, tmin, best, p.any_hit)
-                        out.tris[r] = out.tris[r] + tested
-                        if wp.static(traced):
-                            record_leaf_triangles(rb, j, FETCH_TRI, p.tri_base, -1 - ref0, n_leaf0, -1 - ref1,
-                                                  tested, depth + 1)
-                    if found >= 0:
-                        keep_hit(rb, wp.static(traced), p, j, lane0 + rid, depth + 1, s.best_t, s.best_tri, r, best,
-                                 found)
-                        if p.any_hit != 0:
-                            continue
-                    in0 = hit0 and ref0 >= 0 and e0 <= best
-                    in1 = hit1 and ref1 >= 0 and e1 <= best
-                    right_first = e1 < e0  # this ray's order: the nearer entry first, ties to the left
-                    joins = wp.vec3i(wp.where(in0 and not (in1 and right_first), 1, 0), wp.where(in1, 1, 0),
-                                     wp.where(in0 and in1 and right_first, 1, 0))
-                    for k in range(BUCKETS):
-                        if joins[k] != 0:
-                            s.l_pos[BUCKETS * (LB + j) + k] = n[k]
-                            n[k] = n[k] + 1
-                            if wp.static(traced):
-                                record(rb, j, ATOM_B0 + k, wp.uint64(cbase + 4 * k), depth)
-                if wp.static(traced):
-                    record_barrier(rb, p.barriers, nw, BAR_A, depth)
-                    record_waves(rb, nw, COUNT_READ, wp.uint64(cbase), depth)
-                # the new ranges, at each bucket's top (written over the range just read, if it is its bucket)
-                write_ranges(rb, wp.static(traced), p, s.arena, s.l_rid, s.l_pos, A, LB, m, BUCKETS, cb_cap, top, W0_L,
-                             wg, depth)
-                pushes = count_nonempty(n, BUCKETS)
-                if not fits or sp + pushes > p.stack_cap:
-                    status = STATUS_OVERFLOW
-                    pushes = 0
-                if wp.static(traced):
-                    record(rb, 0, RESET, wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
-                if pushes > 0:
-                    # (left, 2), (right, 1), (left, 0): popped in the reverse order
-                    for k in range(3):
-                        b = 2 - k
-                        n_b = n[b]
-                        if n_b > 0:
-                            if wp.static(traced):
-                                record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                            s.st_node[SB + sp] = wp.where(b == 1, ref1, ref0)
-                            s.st_slot[SB + sp] = b
-                            s.st_first[SB + sp] = top[b]
-                            s.st_cnt[SB + sp] = n_b
-                            sp += 1
-                    max_sp = wp.max(max_sp, sp)
-                    top = top + n
-                    max_used = wp.max(max_used, top[0] + top[1] + top[2])
-                if wp.static(traced):
-                    record_barrier(rb, p.barriers, nw, BAR_B, depth)
-            cursor = finish_packet(rb, wp.static(traced), out, tid, max_used, s.best_tri, s.best_t, bvh.tri_ids, r0, nl,
-                                   status, max_sp, nl, lane0, cursor)
-
-    return drst_traverse
+@wp.func
+def lane_joins(rb: LaneRec, traced: bool, p: StreamParams, bvh: Bvh2Arrays, s: RangeScratch, out: StreamOut, nd: Node,
+               pre: RayPre, tmin: float, best: float, j: int, r: int, slot: int, depth: int):
+    """Lane ``j``'s tests of ray ``r`` (ray slot ``slot``) against binary node ``nd``: its two boxes, the
+    triangles of the leaf children it enters, a closer hit, and the buckets it joins, one a traversal
+    order (kernels.range_stacks.make_kernel)."""
+    ref0 = nd.link[0]
+    ref1 = nd.link[1]
+    e0 = ray_box(pre, nd.lo0, nd.hi0, tmin, best)
+    e1 = ray_box(pre, nd.lo1, nd.hi1, tmin, best)
+    hit0, hit1, n_leaf0, n_leaf1 = hit_children(nd, e0, e1)
+    found = int(-1)
+    if n_leaf0 + n_leaf1 > 0:
+        best, found, tested = intersect_leaves(pre, bvh.tri_xyz, -1 - ref0, n_leaf0, -1 - ref1, n_leaf1, tmin, best,
+                                               p.any_hit)
+        out.tris[r] = out.tris[r] + tested
+        if traced:
+            record_leaf_triangles(rb, j, FETCH_TRI, p.tri_base, -1 - ref0, n_leaf0, -1 - ref1, tested, depth + 1)
+    if found >= 0:
+        keep_hit(rb, traced, p, j, slot, depth + 1, s.best_t, s.best_tri, r, best, found)
+        if p.any_hit != 0:
+            return wp.vec4i(0, 0, 0, 0)  # the ray is done: it leaves every bucket
+    in0 = hit0 and ref0 >= 0 and e0 <= best
+    in1 = hit1 and ref1 >= 0 and e1 <= best
+    right_first = e1 < e0  # this ray's order: the nearer entry first, ties to the left
+    return wp.vec4i(wp.where(in0 and not (in1 and right_first), 1, 0), wp.where(in1, 1, 0),
+                    wp.where(in0 and in1 and right_first, 1, 0), 0)
 
 
-#: The kernel with and without recording, compiled from the one source above.
-KERNEL_TRACED = _make_kernel(True)
-KERNEL_PLAIN = _make_kernel(False)
+@wp.func
+def push_children(rb: LaneRec, traced: bool, pc: int, p: StreamParams, rays: Rays, s: RangeScratch, nd: Node, sb: int,
+                  sp: int, lb: int, r0: int, top: wp.vec4i, n: wp.vec4i, depth: int):
+    """Lane 0 pushes the non-empty buckets' tasks, (left, 2), (right, 1), (left, 0): popped in the reverse order.
+    Returns the new stack pointer."""
+    for k in range(BUCKETS):
+        b = BUCKETS - 1 - k
+        if n[b] > 0:
+            sp = push_range(rb, traced, pc, p, s, sb, sp, wp.where(b == 1, nd.link[1], nd.link[0]), b, top[b], n[b],
+                            depth)
+    return sp
+
+
+#: The kernel with and without recording: kernels.range_stacks' one kernel on the binary tree.
+KERNEL_TRACED = range_stacks.make_kernel(True, Bvh2Arrays, BUCKETS, NODE_BYTES, lane_joins, push_children)
+KERNEL_PLAIN = range_stacks.make_kernel(False, Bvh2Arrays, BUCKETS, NODE_BYTES, lane_joins, push_children)

@@ -59,17 +59,15 @@ from __future__ import annotations
 import warp as wp
 
 from . import resources
-from .intersect import ray_box, ray_triangle_at
-from .lane_record import LaneRec, begin, record, record_barrier, record_guard, record_waves
+from .intersect import RayPre, ray_box, ray_triangle_at
+from .lane_record import LaneRec, record
 from .range_stacks import (BAR_INIT, FETCH_NODE, FETCH_TRI, FIRST_ATOM, HIT_WRITE, INIT_HIT, LIST_INIT_G,  # noqa: F401
                            LIST_INIT_L, LREAD_G, LREAD_L, POP, PREFIX_A, PUSH_ROOT, RAY_READ, RESET_INIT, TMAX_WRITE,
-                           count_nonempty, keep_hit, open_lane, own_pcs, read_range, write_ranges)
+                           keep_hit, own_pcs, push_range)
 from . import range_stacks
 from .range_stacks import RangeScratch
 from .range_stacks import program as range_stack_program
-from .ray_streaming import (COUNTER_BYTES, MAX_GROUP, STACK_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, StreamOut,
-                            StreamParams, count_visit, finish_packet, packet_lanes, record_packet_start,
-                            record_pop_fetch, start_rays)
+from .ray_streaming import StreamOut, StreamParams
 from .stack_traversal import TRI_BYTES, Rays
 
 NODE4_BYTES = 128  #: see simt_raycast.layout.Bvh4Layout
@@ -148,156 +146,76 @@ def slot_hi(nd: Node4, c: int):
     return wp.vec3(nd.hi_x[c], nd.hi_y[c], nd.hi_z[c])
 
 
-def _make_kernel(traced: bool):
-    @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
-    def mbvh_traverse(rays: Rays, bvh: Bvh4Arrays, p: StreamParams, rb: LaneRec, s: RangeScratch, out: StreamOut,
-                      wg_per_thread: int):
-        # traced: one thread runs every workgroup of the launch in order (kernels.lane_record)
-        t_first = wp.tid() * wg_per_thread
-        n_wg = (p.n_rays + p.group - 1) // p.group
-        cursor = wp.int64(0)
-        cap = p.list_cap // SLOTS  # entries of one ray stack
-        for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
-            wg, r0, nl, lane0 = packet_lanes(p, tid)
-            if wp.static(traced):
-                begin(rb, lane0, cursor)
-            A = tid * p.list_cap
-            SB = tid * p.stack_cap
-            LB = tid * MAX_GROUP
-            # the root's task: ray stack 0, entries 0 .. nl - 1
-            start_rays(rays, s.pre, s.best_t, s.best_tri, out.nodes, out.tris, s.arena, A, r0, nl)
-            if wp.static(traced):
-                record_packet_start(rb, p, wg, lane0, nl)
-            s.st_node[SB] = 0
-            s.st_slot[SB] = 0
-            s.st_first[SB] = 0
-            s.st_cnt[SB] = nl
-            sp = int(1)
-            max_sp = int(1)
-            top = wp.vec4i(nl, 0, 0, 0)  # each ray stack's top: every lane keeps them alike
-            max_used = nl
-            visit = int(0)
-            nw = (nl + 63) // 64
-            status = int(STATUS_OK)
-            while sp > 0 and status == STATUS_OK:
-                sp -= 1
-                node = s.st_node[SB + sp]
-                L = s.st_slot[SB + sp]
-                first = s.st_first[SB + sp]
-                cnt = s.st_cnt[SB + sp]
-                top[L] = first  # popping a task truncates its ray stack to the task's start
-                depth = bvh.depth[node]
-                par = visit % 2
-                visit += 1
-                cbase = p.count_off + par * COUNTER_BYTES
-                if wp.static(traced):
-                    record_pop_fetch(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), FETCH_NODE,
-                                     p.node_base + wp.uint64(node) * wp.uint64(NODE4_BYTES), depth)
-                count_visit(out, depth, cnt)
-                nd = bvh.nodes[node]
-                tmax_top = wp.max(wp.max(top[0], top[1]), wp.max(top[2], top[3]))
-                fits = tmax_top + cnt <= cap
-                m = wp.where(fits, cnt, 0)
-                if wp.static(traced):
-                    record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
-                read_range(rb, wp.static(traced), p, s.arena, s.l_rid, A, LB, L * cap + first, m, wg, lane0, depth)
-                n = wp.vec4i(0, 0, 0, 0)  # the rays joining each child's range
-                for j in range(m):
-                    rid = s.l_rid[LB + j]
-                    r = r0 + rid
-                    live, pre, tmin, best = open_lane(rays, s.pre, s.best_t, s.best_tri, out.nodes, s.l_pos, SLOTS,
-                                                      LB + j, r, p.any_hit)
-                    if not live:
-                        continue  # the ray is done: it joins no child
-                    ent = wp.vec4(-1.0, -1.0, -1.0, -1.0)
-                    n_leaf = wp.vec4i(0, 0, 0, 0)
-                    for c in range(SLOTS):
-                        ent[c] = ray_box(pre, slot_lo(nd, c), slot_hi(nd, c), tmin, best)
-                        if ent[c] >= 0.0 and nd.ref[c] < 0:
-                            n_leaf[c] = nd.cnt[c]
-                    n_tri = n_leaf[0] + n_leaf[1] + n_leaf[2] + n_leaf[3]
-                    found = int(-1)
-                    # one run over the hit leaf children's triangles, slot order
-                    kk = int(0)
-                    c = int(0)
-                    done = bool(False)
-                    while kk < n_tri and not done:
-                        while n_leaf[c] == 0:
-                            c += 1
-                        for q in range(n_leaf[c]):
-                            ti = -1 - nd.ref[c] + q
-                            out.tris[r] = out.tris[r] + 1
-                            if wp.static(traced):
-                                record(rb, j, FETCH_TRI, p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES),
-                                       depth + 1)
-                            t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
-                            kk += 1
-                            if t >= 0.0:
-                                best = t
-                                found = ti
-                                if p.any_hit != 0:
-                                    done = True
-                                    break
-                        c += 1
-                    if found >= 0:
-                        keep_hit(rb, wp.static(traced), p, j, lane0 + rid, depth + 1, s.best_t, s.best_tri, r, best,
-                                 found)
-                        if p.any_hit != 0:
-                            continue
-                    for c in range(SLOTS):
-                        if ent[c] >= 0.0 and nd.ref[c] >= 0 and ent[c] <= best:
-                            s.l_pos[SLOTS * (LB + j) + c] = n[c]
-                            n[c] = n[c] + 1
-                            if wp.static(traced):
-                                record(rb, j, ATOM0 + c, wp.uint64(cbase + 4 * c), depth)
-                if wp.static(traced):
-                    record_barrier(rb, p.barriers, nw, BAR_A, depth)
-                    record_waves(rb, nw, COUNT_READ, wp.uint64(cbase), depth)
-                # the children's ranges at their stacks' tops (over the range just read, in its own stack)
-                write_ranges(rb, wp.static(traced), p, s.arena, s.l_rid, s.l_pos, A, LB, m, SLOTS, cap, top, W0_L, wg,
-                             depth)
-                pushes = count_nonempty(n, SLOTS)
-                if not fits or sp + pushes > p.stack_cap:
-                    status = STATUS_OVERFLOW
-                    pushes = 0
-                if wp.static(traced):
-                    record(rb, 0, RESET, wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
-                if pushes > 0:
-                    # lane 0 orders the children along its ray (the task's first), nearest on top
-                    d = rays.direction[r0 + s.l_rid[LB]]
-                    key = wp.vec4(0.0, 0.0, 0.0, 0.0)
-                    for c in range(SLOTS):
-                        key[c] = wp.dot(slot_lo(nd, c) + slot_hi(nd, c), d)
-                    for i in range(SLOTS):
-                        # the i-th push: the child with the i-th largest key (ties: the higher slot first)
-                        best_c = int(-1)
-                        for c in range(SLOTS):
-                            if n[c] > 0:
-                                rank = int(0)
-                                for c2 in range(SLOTS):
-                                    if n[c2] > 0 and (key[c2] > key[c] or (key[c2] == key[c] and c2 > c)):
-                                        rank += 1
-                                if rank == i:
-                                    best_c = c
-                        if best_c >= 0:
-                            if wp.static(traced):
-                                record(rb, 0, PUSH, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-                            s.st_node[SB + sp] = nd.ref[best_c]
-                            s.st_slot[SB + sp] = best_c
-                            s.st_first[SB + sp] = top[best_c]
-                            s.st_cnt[SB + sp] = n[best_c]
-                            sp += 1
-                    max_sp = wp.max(max_sp, sp)
-                    top = top + n
-                    max_used = wp.max(max_used, top[0] + top[1] + top[2] + top[3])
-                if wp.static(traced):
-                    record_barrier(rb, p.barriers, nw, BAR_B, depth)
-            cursor = finish_packet(rb, wp.static(traced), out, tid, max_used, s.best_tri, s.best_t, bvh.tri_ids, r0, nl,
-                                   status, max_sp, nl, lane0, cursor)
-
-    return mbvh_traverse
+@wp.func
+def lane_joins(rb: LaneRec, traced: bool, p: StreamParams, bvh: Bvh4Arrays, s: RangeScratch, out: StreamOut,
+               nd: Node4, pre: RayPre, tmin: float, best: float, j: int, r: int, slot: int, depth: int):
+    """Lane ``j``'s tests of ray ``r`` (ray slot ``slot``) against 4-wide node ``nd``: its four boxes, one
+    run over the triangles of the leaf children it enters (slot order), a closer hit, and the inner
+    children whose ranges it joins (kernels.range_stacks.make_kernel)."""
+    ent = wp.vec4(-1.0, -1.0, -1.0, -1.0)
+    n_leaf = wp.vec4i(0, 0, 0, 0)
+    for c in range(SLOTS):
+        ent[c] = ray_box(pre, slot_lo(nd, c), slot_hi(nd, c), tmin, best)
+        if ent[c] >= 0.0 and nd.ref[c] < 0:
+            n_leaf[c] = nd.cnt[c]
+    n_tri = n_leaf[0] + n_leaf[1] + n_leaf[2] + n_leaf[3]
+    found = int(-1)
+    kk = int(0)
+    c = int(0)
+    done = bool(False)
+    while kk < n_tri and not done:
+        while n_leaf[c] == 0:
+            c += 1
+        for q in range(n_leaf[c]):
+            ti = -1 - nd.ref[c] + q
+            out.tris[r] = out.tris[r] + 1
+            if traced:
+                record(rb, j, FETCH_TRI, p.tri_base + wp.uint64(ti) * wp.uint64(TRI_BYTES), depth + 1)
+            t = ray_triangle_at(pre, bvh.tri_xyz, ti, tmin, best)
+            kk += 1
+            if t >= 0.0:
+                best = t
+                found = ti
+                if p.any_hit != 0:
+                    done = True
+                    break
+        c += 1
+    if found >= 0:
+        keep_hit(rb, traced, p, j, slot, depth + 1, s.best_t, s.best_tri, r, best, found)
+        if p.any_hit != 0:
+            return wp.vec4i(0, 0, 0, 0)  # the ray is done: it joins no child
+    joins = wp.vec4i(0, 0, 0, 0)
+    for c in range(SLOTS):
+        if ent[c] >= 0.0 and nd.ref[c] >= 0 and ent[c] <= best:
+            joins[c] = 1
+    return joins
 
 
-#: The kernel with and without recording, compiled from the one source above.
-KERNEL_TRACED = _make_kernel(True)
-KERNEL_PLAIN = _make_kernel(False)
+@wp.func
+def push_children(rb: LaneRec, traced: bool, pc: int, p: StreamParams, rays: Rays, s: RangeScratch, nd: Node4, sb: int,
+                  sp: int, lb: int, r0: int, top: wp.vec4i, n: wp.vec4i, depth: int):
+    """Lane 0 orders the children along its ray (the task's first) and pushes the non-empty ones, nearest
+    on top. Returns the new stack pointer."""
+    d = rays.direction[r0 + s.l_rid[lb]]
+    key = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    for c in range(SLOTS):
+        key[c] = wp.dot(slot_lo(nd, c) + slot_hi(nd, c), d)
+    for i in range(SLOTS):
+        # the i-th push: the child with the i-th largest key (ties: the higher slot first)
+        best_c = int(-1)
+        for c in range(SLOTS):
+            if n[c] > 0:
+                rank = int(0)
+                for c2 in range(SLOTS):
+                    if n[c2] > 0 and (key[c2] > key[c] or (key[c2] == key[c] and c2 > c)):
+                        rank += 1
+                if rank == i:
+                    best_c = c
+        if best_c >= 0:
+            sp = push_range(rb, traced, pc, p, s, sb, sp, nd.ref[best_c], best_c, top[best_c], n[best_c], depth)
+    return sp
+
+
+#: The kernel with and without recording: kernels.range_stacks' one kernel on the 4-wide tree.
+KERNEL_TRACED = range_stacks.make_kernel(True, Bvh4Arrays, SLOTS, NODE4_BYTES, lane_joins, push_children)
+KERNEL_PLAIN = range_stacks.make_kernel(False, Bvh4Arrays, SLOTS, NODE4_BYTES, lane_joins, push_children)

@@ -6,10 +6,12 @@ binary node, or four ray stacks of a 4-wide node), pop a task (node, slot, first
 read its range, test each lane's ray against the node's children, append the ray to the
 ranges of the children it enters and push one task per non-empty range. They differ in the
 node and in the order of the pushes; this module holds their common program counters, the
-program they declare and the Warp functions of their shared steps.
+program they declare and their one kernel (:func:`make_kernel`), to which each module gives
+its node layout, the lane's tests of a node's children and the order of the pushes.
 """
 
-from __future__ import annotations
+# No ``from __future__ import annotations``: make_kernel's kernel takes its family's node
+# arrays (a closure variable) as an argument type, which Warp needs as the type itself.
 
 import warp as wp
 
@@ -17,10 +19,12 @@ from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, 
 
 from . import resources
 from .intersect import RayPre
-from .lane_record import LaneRec, record
+from .lane_record import LaneRec, begin, record, record_barrier, record_guard, record_waves
 from .ray_streaming import (APPEND_VALU_OPS, BAR_INIT, COUNTER_BYTES, FETCH_NODE, INIT_HIT, LIST_ENTRY_BYTES, LIST_INIT_G,
-                            LIST_INIT_L, MAX_GROUP, POP, PUSH_ROOT, RESET_INIT, STACK_ENTRY_BYTES, StreamParams, list_addr,
-                            list_pc, packet_start_rows, record_hit, write_entry)
+                            LIST_INIT_L, MAX_GROUP, POP, PUSH_ROOT, RESET_INIT, STACK_ENTRY_BYTES, STATUS_OK,
+                            STATUS_OVERFLOW, StreamOut, StreamParams, count_visit, finish_packet, list_addr, list_pc,
+                            packet_lanes, packet_start_rows, record_hit, record_packet_start, record_pop_fetch,
+                            start_rays, write_entry)
 from .stack_traversal import HIT_BYTES, RAY_BYTES, TRI_BYTES, Rays
 
 # Program counters shared by both kernels; INIT_HIT .. FETCH_NODE are those of kernels.ray_streaming.
@@ -204,3 +208,141 @@ def count_nonempty(n: wp.vec4i, slots: int):
         if n[c] > 0:
             pushes += 1
     return pushes
+
+
+@wp.func
+def push_range(rb: LaneRec, traced: bool, pc: int, p: StreamParams, s: RangeScratch, sb: int, sp: int, node: int,
+               slot: int, first: int, cnt: int, depth: int):
+    """Lane 0 pushes the task (``node``, range ``first .. first + cnt - 1`` of slot ``slot``) at stack entry
+    ``sp`` of the stack at ``sb``; with ``traced`` it records the store at ``pc``. Returns the new ``sp``."""
+    if traced:
+        record(rb, 0, pc, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
+    s.st_node[sb + sp] = node
+    s.st_slot[sb + sp] = slot
+    s.st_first[sb + sp] = first
+    s.st_cnt[sb + sp] = cnt
+    return sp + 1
+
+
+def make_kernel(traced: bool, arrays, slots: int, node_bytes: int, lane_joins, push_children):
+    """The range-stack kernel of one family, with (``traced``) or without recording.
+
+    Each workgroup of the launch runs one packet (a thread runs ``wg_per_thread`` of them in
+    order when traced, kernels.lane_record): it pops a task, reads its range, lets each lane's
+    ray join the ranges of the children it enters, writes the new ranges and pushes a task
+    for each non-empty one, until the stack is empty or memory runs out (``STATUS_OVERFLOW``).
+
+    Args:
+        traced: record every lane's events.
+        arrays: the node layout's Warp struct (``nodes``, ``depth``, ``tri_xyz``, ``tri_ids``).
+        slots: ranges of a workgroup (buckets or ray stacks), at most 4.
+        node_bytes: bytes of one node record (its fetch's address).
+        lane_joins: ``@wp.func (rb, traced, p, bvh, s, out, nd, pre, tmin, best, j, r, slot, depth)``: lane
+            ``j`` tests ray ``r`` (ray slot ``slot``) against node ``nd``'s children, runs its hit leaves
+            and keeps a closer hit; returns the ranges it joins (a ``wp.vec4i`` of 0 and 1, all 0
+            once the ray is done).
+        push_children: ``@wp.func (rb, traced, pc, p, rays, s, nd, sb, sp, lb, r0, top, n, depth)``:
+            lane 0 pushes the non-empty ranges (``n[k]`` rays from ``top[k]`` of slot ``k``) in the
+            family's order, at pc ``pc`` (:func:`push_range`); returns the new stack pointer.
+    """
+    bar_a, count_read, w0_l, reset, push, bar_b = own_pcs(slots)
+
+    @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
+    def range_stack_traverse(rays: Rays, bvh: arrays, p: StreamParams, rb: LaneRec, s: RangeScratch, out: StreamOut,
+                             wg_per_thread: int):
+        # traced: one thread runs every workgroup of the launch in order (kernels.lane_record)
+        t_first = wp.tid() * wg_per_thread
+        n_wg = (p.n_rays + p.group - 1) // p.group
+        cursor = wp.int64(0)
+        cap = p.list_cap // wp.static(slots)  # entries of one slot's ranges
+        for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
+            wg, r0, nl, lane0 = packet_lanes(p, tid)
+            if wp.static(traced):
+                begin(rb, lane0, cursor)
+            A = tid * p.list_cap
+            SB = tid * p.stack_cap
+            LB = tid * MAX_GROUP
+            # the root's task: slot 0, entries 0 .. nl - 1
+            start_rays(rays, s.pre, s.best_t, s.best_tri, out.nodes, out.tris, s.arena, A, r0, nl)
+            if wp.static(traced):
+                record_packet_start(rb, p, wg, lane0, nl)
+            s.st_node[SB] = 0
+            s.st_slot[SB] = 0
+            s.st_first[SB] = 0
+            s.st_cnt[SB] = nl
+            sp = int(1)
+            max_sp = int(1)
+            top = wp.vec4i(nl, 0, 0, 0)  # each slot's top (the last unused): every lane keeps them alike
+            max_used = nl
+            visit = int(0)
+            nw = (nl + 63) // 64
+            status = int(STATUS_OK)
+            while sp > 0 and status == STATUS_OK:
+                sp -= 1
+                node = s.st_node[SB + sp]
+                b = s.st_slot[SB + sp]
+                first = s.st_first[SB + sp]
+                cnt = s.st_cnt[SB + sp]
+                top[b] = first  # popping a task truncates its slot's ranges to the task's start
+                depth = bvh.depth[node]
+                par = visit % 2
+                visit += 1
+                cbase = p.count_off + par * COUNTER_BYTES
+                if wp.static(traced):
+                    record_pop_fetch(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), FETCH_NODE,
+                                     p.node_base + wp.uint64(node) * wp.uint64(wp.static(node_bytes)), depth)
+                count_visit(out, depth, cnt)
+                nd = bvh.nodes[node]
+                # every slot's new range may take all cnt rays
+                highest = top[0]
+                for k in range(1, wp.static(slots)):
+                    highest = wp.max(highest, top[k])
+                fits = highest + cnt <= cap
+                m = wp.where(fits, cnt, 0)
+                if wp.static(traced):
+                    record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
+                read_range(rb, wp.static(traced), p, s.arena, s.l_rid, A, LB, b * cap + first, m, wg, lane0, depth)
+                n = wp.vec4i(0, 0, 0, 0)  # the rays joining each slot's new range
+                for j in range(m):
+                    rid = s.l_rid[LB + j]
+                    r = r0 + rid
+                    live, pre, tmin, best = open_lane(rays, s.pre, s.best_t, s.best_tri, out.nodes, s.l_pos,
+                                                      wp.static(slots), LB + j, r, p.any_hit)
+                    if not live:
+                        continue  # the ray is done: it joins no range
+                    joins = lane_joins(rb, wp.static(traced), p, bvh, s, out, nd, pre, tmin, best, j, r, lane0 + rid,
+                                       depth)
+                    for k in range(wp.static(slots)):
+                        if joins[k] != 0:
+                            s.l_pos[wp.static(slots) * (LB + j) + k] = n[k]
+                            n[k] = n[k] + 1
+                            if wp.static(traced):
+                                record(rb, j, FIRST_ATOM + k, wp.uint64(cbase + 4 * k), depth)
+                if wp.static(traced):
+                    record_barrier(rb, p.barriers, nw, wp.static(bar_a), depth)
+                    record_waves(rb, nw, wp.static(count_read), wp.uint64(cbase), depth)
+                # the new ranges at their slots' tops (over the range just read, if it is its slot's)
+                write_ranges(rb, wp.static(traced), p, s.arena, s.l_rid, s.l_pos, A, LB, m, wp.static(slots), cap, top,
+                             wp.static(w0_l), wg, depth)
+                pushes = count_nonempty(n, wp.static(slots))
+                if not fits or sp + pushes > p.stack_cap:
+                    status = STATUS_OVERFLOW
+                    pushes = 0
+                if wp.static(traced):
+                    record(rb, 0, wp.static(reset), wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
+                if pushes > 0:
+                    sp = push_children(rb, wp.static(traced), wp.static(push), p, rays, s, nd, SB, sp, LB, r0, top, n,
+                                       depth)
+                    max_sp = wp.max(max_sp, sp)
+                    top = top + n
+                    used = int(0)
+                    for k in range(wp.static(slots)):
+                        used += top[k]
+                    max_used = wp.max(max_used, used)
+                if wp.static(traced):
+                    record_barrier(rb, p.barriers, nw, wp.static(bar_b), depth)
+            cursor = finish_packet(rb, wp.static(traced), out, tid, max_used, s.best_tri, s.best_t, bvh.tri_ids, r0, nl,
+                                   status, max_sp, nl, lane0, cursor)
+
+    return range_stack_traverse
+
