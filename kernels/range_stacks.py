@@ -19,12 +19,11 @@ from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, 
 
 from . import resources
 from .intersect import RayPre
-from .lane_record import LaneRec, begin, record, record_barrier, record_guard, record_waves
+from .lane_record import LaneRec, record, record_barrier, record_guard, record_waves
 from .ray_streaming import (APPEND_VALU_OPS, BAR_INIT, COUNTER_BYTES, FETCH_NODE, INIT_HIT, LIST_ENTRY_BYTES, LIST_INIT_G,
                             LIST_INIT_L, MAX_GROUP, POP, PUSH_ROOT, RESET_INIT, STACK_ENTRY_BYTES, STATUS_OK,
-                            STATUS_OVERFLOW, StreamOut, StreamParams, count_visit, finish_packet, list_addr, list_pc,
-                            packet_lanes, packet_start_rows, record_hit, record_packet_start, record_pop_fetch,
-                            start_rays, write_entry)
+                            STATUS_OVERFLOW, StreamOut, StreamParams, finish_packet, list_addr, list_pc, open_packet,
+                            open_visit, packet_start_rows, push_task, record_hit, write_entry)
 from .stack_traversal import HIT_BYTES, RAY_BYTES, TRI_BYTES, Rays
 
 # Program counters shared by both kernels; INIT_HIT .. FETCH_NODE are those of kernels.ray_streaming.
@@ -215,13 +214,19 @@ def push_range(rb: LaneRec, traced: bool, pc: int, p: StreamParams, s: RangeScra
                slot: int, first: int, cnt: int, depth: int):
     """Lane 0 pushes the task (``node``, range ``first .. first + cnt - 1`` of slot ``slot``) at stack entry
     ``sp`` of the stack at ``sb``; with ``traced`` it records the store at ``pc``. Returns the new ``sp``."""
-    if traced:
-        record(rb, 0, pc, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-    s.st_node[sb + sp] = node
-    s.st_slot[sb + sp] = slot
-    s.st_first[sb + sp] = first
-    s.st_cnt[sb + sp] = cnt
-    return sp + 1
+    return push_task(rb, traced, pc, p, sb, sp, depth, s.st_node, s.st_slot, s.st_first, s.st_cnt, node, slot, first,
+                     cnt)
+
+
+@wp.func
+def pop_range(s: RangeScratch, sb: int, sp: int):
+    """The task on top of the stack at ``sb`` of ``sp`` entries.
+
+    Returns:
+        ``(sp - 1, node, slot, first, count)``: the stack without it, and the task.
+    """
+    t = sp - 1
+    return t, s.st_node[sb + t], s.st_slot[sb + t], s.st_first[sb + t], s.st_cnt[sb + t]
 
 
 def make_kernel(traced: bool, arrays, slots: int, node_bytes: int, lane_joins, push_children):
@@ -256,21 +261,13 @@ def make_kernel(traced: bool, arrays, slots: int, node_bytes: int, lane_joins, p
         cursor = wp.int64(0)
         cap = p.list_cap // wp.static(slots)  # entries of one slot's ranges
         for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
-            wg, r0, nl, lane0 = packet_lanes(p, tid)
-            if wp.static(traced):
-                begin(rb, lane0, cursor)
+            wg, r0, nl, lane0 = open_packet(rb, wp.static(traced), p, rays, s.pre, s.best_t, s.best_tri, out, s.arena,
+                                            tid, cursor)
             A = tid * p.list_cap
             SB = tid * p.stack_cap
             LB = tid * MAX_GROUP
-            # the root's task: slot 0, entries 0 .. nl - 1
-            start_rays(rays, s.pre, s.best_t, s.best_tri, out.nodes, out.tris, s.arena, A, r0, nl)
-            if wp.static(traced):
-                record_packet_start(rb, p, wg, lane0, nl)
-            s.st_node[SB] = 0
-            s.st_slot[SB] = 0
-            s.st_first[SB] = 0
-            s.st_cnt[SB] = nl
-            sp = int(1)
+            # the root's task: slot 0, entries 0 .. nl - 1 (recorded with the packet's start)
+            sp = push_range(rb, False, PUSH_ROOT, p, s, SB, 0, 0, 0, 0, nl, 0)
             max_sp = int(1)
             top = wp.vec4i(nl, 0, 0, 0)  # each slot's top (the last unused): every lane keeps them alike
             max_used = nl
@@ -278,20 +275,11 @@ def make_kernel(traced: bool, arrays, slots: int, node_bytes: int, lane_joins, p
             nw = (nl + 63) // 64
             status = int(STATUS_OK)
             while sp > 0 and status == STATUS_OK:
-                sp -= 1
-                node = s.st_node[SB + sp]
-                b = s.st_slot[SB + sp]
-                first = s.st_first[SB + sp]
-                cnt = s.st_cnt[SB + sp]
+                sp, node, b, first, cnt = pop_range(s, SB, sp)
                 top[b] = first  # popping a task truncates its slot's ranges to the task's start
-                depth = bvh.depth[node]
-                par = visit % 2
+                depth, par, cbase = open_visit(rb, wp.static(traced), p, out, bvh.depth, node, wp.static(node_bytes), sp,
+                                               visit, cnt, nw)
                 visit += 1
-                cbase = p.count_off + par * COUNTER_BYTES
-                if wp.static(traced):
-                    record_pop_fetch(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), FETCH_NODE,
-                                     p.node_base + wp.uint64(node) * wp.uint64(wp.static(node_bytes)), depth)
-                count_visit(out, depth, cnt)
                 nd = bvh.nodes[node]
                 # every slot's new range may take all cnt rays
                 highest = top[0]

@@ -406,6 +406,45 @@ def count_visit(out: StreamOut, depth: int, entries: int):
 
 
 @wp.func
+def open_packet(rb: LaneRec, traced: bool, p: StreamParams, rays: Rays, pre: wp.array(dtype=RayPre),
+                best_t: wp.array(dtype=wp.float32), best_tri: wp.array(dtype=wp.int32), out: StreamOut,
+                arena: wp.array(dtype=wp.int32), tid: int, cursor: wp.int64):
+    """Start launch-local workgroup ``tid`` of a kernel of one ray per lane: its rays (start_rays, the
+    arena's root range) and, with ``traced``, its lanes' recording from ``cursor`` and their first events.
+
+    Returns:
+        ``(wg, r0, nl, lane0)`` of :func:`packet_lanes`.
+    """
+    wg, r0, nl, lane0 = packet_lanes(p, tid)
+    if traced:
+        begin(rb, lane0, cursor)
+    start_rays(rays, pre, best_t, best_tri, out.nodes, out.tris, arena, tid * p.list_cap, r0, nl)
+    if traced:
+        record_packet_start(rb, p, wg, lane0, nl)
+    return wg, r0, nl, lane0
+
+
+@wp.func
+def open_visit(rb: LaneRec, traced: bool, p: StreamParams, out: StreamOut, depths: wp.array(dtype=wp.int32),
+               node: int, node_bytes: int, sp: int, visit: int, cnt: int, n_waves: int):
+    """Start the workgroup's ``visit``-th node visit: ``node`` (``node_bytes`` a record), popped from stack
+    entry ``sp`` with ``cnt`` entries; counted, and with ``traced`` its pop and node fetch recorded.
+
+    Returns:
+        ``(depth, par, cbase)``: the node's depth, the visit's parity and its counter block's LDS offset
+        (visits alternate between two blocks, one read while the other is reset).
+    """
+    depth = depths[node]
+    par = visit % 2
+    cbase = p.count_off + par * COUNTER_BYTES
+    if traced:
+        record_pop_fetch(rb, n_waves, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), FETCH_NODE,
+                         p.node_base + wp.uint64(node) * wp.uint64(node_bytes), depth)
+    count_visit(out, depth, cnt)
+    return depth, par, cbase
+
+
+@wp.func
 def record_hit(rb: LaneRec, j: int, pc_hit: int, pc_tmax: int, hit_base: wp.uint64, ray_base: wp.uint64, slot: int,
                depth: int):
     """Record lane ``j``'s new hit for ray slot ``slot``: its hit record, then its ray's ``tmax`` (byte 28)."""
@@ -454,16 +493,19 @@ def begin_stride(rb: LaneRec, traced: bool, child: bool, clock: int, n_waves: in
 
 
 @wp.func
-def push_task(rb: LaneRec, traced: bool, pc: int, p: StreamParams, s: StreamScratch, sb: int, sp: int, depth: int,
-              node: int, off: int, cnt: int, free: int):
-    """Lane 0 pushes the task (node, list offset, count, free arena pointer) at stack entry ``sp``
-    of the stack at ``sb``; with ``traced`` it records the store at ``pc``. Returns the new ``sp``."""
+def push_task(rb: LaneRec, traced: bool, pc: int, p: StreamParams, sb: int, sp: int, depth: int,
+              f0: wp.array(dtype=wp.int32), f1: wp.array(dtype=wp.int32), f2: wp.array(dtype=wp.int32),
+              f3: wp.array(dtype=wp.int32), v0: int, v1: int, v2: int, v3: int):
+    """Lane 0 pushes a task of four words, ``v0 .. v3`` into the stack's word arrays ``f0 .. f3`` (a
+    stream task: node, list offset, count, free arena pointer; a range-stack task: kernels.range_stacks),
+    at stack entry ``sp`` of the stack at ``sb``; with ``traced`` it records the store (one 16-byte
+    entry) at ``pc``. Returns the new ``sp``."""
     if traced:
         record(rb, 0, pc, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), depth)
-    s.st_node[sb + sp] = node
-    s.st_off[sb + sp] = off
-    s.st_cnt[sb + sp] = cnt
-    s.st_free[sb + sp] = free
+    f0[sb + sp] = v0
+    f1[sb + sp] = v1
+    f2[sb + sp] = v2
+    f3[sb + sp] = v3
     return sp + 1
 
 
@@ -490,17 +532,14 @@ def _make_kernel(traced: bool):
         n_wg = (p.n_rays + p.group - 1) // p.group
         cursor = wp.int64(0)
         for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
-            wg, r0, nl, lane0 = packet_lanes(p, tid)
-            if wp.static(traced):
-                begin(rb, lane0, cursor)
+            wg, r0, nl, lane0 = open_packet(rb, wp.static(traced), p, rays, s.pre, s.best_t, s.best_tri, out, s.arena,
+                                            tid, cursor)
             A = tid * p.list_cap
             SB = tid * p.stack_cap
             PB = tid * 2 * MAX_GROUP
             child = p.family == FAMILY_CHILD
-            start_rays(rays, s.pre, s.best_t, s.best_tri, out.nodes, out.tris, s.arena, A, r0, nl)
-            if wp.static(traced):
-                record_packet_start(rb, p, wg, lane0, nl)
-            sp = push_task(rb, False, PUSH_ROOT, p, s, SB, 0, 0, 0, 0, nl, nl)  # the root (recorded with the start)
+            # the root (recorded with the packet's start)
+            sp = push_task(rb, False, PUSH_ROOT, p, SB, 0, 0, s.st_node, s.st_off, s.st_cnt, s.st_free, 0, 0, nl, nl)
             max_sp = int(1)
             max_arena = nl
             visit = int(0)
@@ -513,15 +552,10 @@ def _make_kernel(traced: bool):
                 off = s.st_off[SB + sp]
                 cnt = s.st_cnt[SB + sp]
                 free = s.st_free[SB + sp]
-                depth = bvh.depth[node]
-                par = visit % 2
+                depth, par, cbase = open_visit(rb, wp.static(traced), p, out, bvh.depth, node, NODE_BYTES, sp, visit, cnt,
+                                               nw)
                 visit += 1
                 clock += 1
-                cbase = p.count_off + par * COUNTER_BYTES
-                if wp.static(traced):
-                    record_pop_fetch(rb, nw, POP, wp.uint64(p.stack_off + sp * STACK_ENTRY_BYTES), FETCH_NODE,
-                                     p.node_base + wp.uint64(node) * wp.uint64(NODE_BYTES), depth)
-                count_visit(out, depth, cnt)
                 nd = bvh.nodes[node]
                 ref0 = nd.link[0]
                 ref1 = nd.link[1]
@@ -683,11 +717,11 @@ def _make_kernel(traced: bool):
                     ref_near = wp.where(near == 1, ref1, ref0)
                     ref_far = wp.where(near == 1, ref0, ref1)
                     if n_far > 0:
-                        sp = push_task(rb, wp.static(traced), PUSH_FAR, p, s, SB, sp, depth, ref_far, far_off, n_far,
-                                       far_free)
+                        sp = push_task(rb, wp.static(traced), PUSH_FAR, p, SB, sp, depth, s.st_node, s.st_off, s.st_cnt,
+                                       s.st_free, ref_far, far_off, n_far, far_free)
                     if n_near > 0:
-                        sp = push_task(rb, wp.static(traced), PUSH_NEAR, p, s, SB, sp, depth, ref_near, near_off,
-                                       n_near, near_free)
+                        sp = push_task(rb, wp.static(traced), PUSH_NEAR, p, SB, sp, depth, s.st_node, s.st_off,
+                                       s.st_cnt, s.st_free, ref_near, near_off, n_near, near_free)
                     max_sp = wp.max(max_sp, sp)
                 if wp.static(traced):
                     record_barrier(rb, p.barriers, nw, BAR_B, depth)
