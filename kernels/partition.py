@@ -68,7 +68,8 @@ from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, 
 from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
 from .intersect import RayPre, intersect_leaves, precompute, ray_box
 from . import resources
-from .ray_streaming import LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, record_leaf_triangles, store_hits
+from .ray_streaming import (LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, StreamParams, list_addr, list_op, list_pc,
+                            record_leaf_triangles, store_hits)
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
 from .stack_traversal import Bvh2Arrays, Rays
 
@@ -90,10 +91,6 @@ MAX_PACKET = 4096
  TMAX_WRITE, LEAF_RAY_READ, FETCH_TRI, HIT_WRITE, LREAD_L, LREAD_G, RAY_READ, CNT_ATOMIC, BAR_1,
  CNT_READ, SAVE_READ_L, SAVE_READ_G, BAR_2, PWRITE_L, PWRITE_G, SAVE_WRITE_L, SAVE_WRITE_G, CNT_RESET, BAR_3,
  PUSH, BAR_ITEM, BLOCK, LPREFIX, BPREFIX, CNT_INIT) = range(35)
-
-
-def _list_op(pc_lds: int, pc_global: int):
-    return If(Op(pc_lds), Op(pc_global))
 
 
 def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, strided: bool, *,
@@ -154,26 +151,26 @@ def program(name: str, inplace: bool, lds_bytes: int, waves_per_workgroup: int, 
     # recorded once per wave by its first lane (cachemodel.program: uniform instructions)
     uniform = {POP, FETCH_NODE, LSTRIDE, BLOCK, LPREFIX, BPREFIX, CNT_READ, BAR_1, BAR_2, BAR_3, BAR_ITEM}
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
-    leaf_work = Seq(_list_op(LEAF_LREAD_L, LEAF_LREAD_G), Op(LEAF_RAY_READ), Loop(Op(FETCH_TRI)),
+    leaf_work = Seq(list_op(LEAF_LREAD_L, LEAF_LREAD_G), Op(LEAF_RAY_READ), Loop(Op(FETCH_TRI)),
                     If(Seq(Op(HIT_WRITE), Op(TMAX_WRITE))))
     leaf = WaveLoop(Seq(Op(LSTRIDE), Prefix(LPREFIX, leaf_work))) if strided else Prefix(LPREFIX, leaf_work)
-    block = [Op(BLOCK), Prefix(BPREFIX, Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ))), If(Op(CNT_ATOMIC))]
+    block = [Op(BLOCK), Prefix(BPREFIX, Seq(list_op(LREAD_L, LREAD_G), Op(RAY_READ))), If(Op(CNT_ATOMIC))]
     if inplace:
-        block += [*bar_(BAR_1), Op(CNT_READ), If(_list_op(SAVE_READ_L, SAVE_READ_G)), *bar_(BAR_2),
+        block += [*bar_(BAR_1), Op(CNT_READ), If(list_op(SAVE_READ_L, SAVE_READ_G)), *bar_(BAR_2),
                   # no SYNC stamps needed after the block's reads: a lane that writes (or saves) in this
                   # block read in it, so its next write event is this block's (an If aligns it)
-                  If(Seq(_list_op(PWRITE_L, PWRITE_G), If(_list_op(SAVE_WRITE_L, SAVE_WRITE_G)))),
+                  If(Seq(list_op(PWRITE_L, PWRITE_G), If(list_op(SAVE_WRITE_L, SAVE_WRITE_G)))),
                   If(Op(CNT_RESET)), *bar_(BAR_3)]
         item = [Op(POP), Op(FETCH_NODE), leaf, WaveLoop(Seq(*block))]
     else:
         # the kept lanes write their entry to the next level's list in the block that read it
-        block.append(If(_list_op(PWRITE_L, PWRITE_G)))
+        block.append(If(list_op(PWRITE_L, PWRITE_G)))
         # an inner item's kept count after its last block: a wave loop that runs once for an
         # inner item and not at all for a leaf one (its head is the wave-uniform barrier or read)
         tail = WaveLoop(Seq(*bar_(BAR_1), Op(CNT_READ)))
         item = [Op(POP), Op(FETCH_NODE), If(Op(CNT_RESET)), leaf, WaveLoop(Seq(*block)), tail]
     item += [If(Op(PUSH)), *bar_(BAR_ITEM)]
-    body = Seq(Loop(Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G))), If(Seq(Op(PUSH_ROOT), Op(CNT_INIT))),
+    body = Seq(Loop(Seq(Op(INIT_HIT), list_op(LIST_INIT_L, LIST_INIT_G))), If(Seq(Op(PUSH_ROOT), Op(CNT_INIT))),
                *bar_(BAR_INIT),
                WaveLoop(Seq(*item)))
     lds_per_wave = -(-lds_bytes // waves_per_workgroup)
@@ -191,32 +188,6 @@ def capacity(inplace: bool, packet: int, max_depth: int) -> tuple[int, int]:
     their parents, levels 0 to ``max_depth``: ``P (max_depth + 1)``.
     """
     return 2 * max_depth + 2, packet if inplace else packet * (max(max_depth, 1) + 1)
-
-
-@wp.struct
-class PartParams:
-    ray_base: wp.uint64
-    hit_base: wp.uint64
-    node_base: wp.uint64
-    tri_base: wp.uint64
-    list_base: wp.uint64
-    stack_off: int
-    count_off: int
-    list_off: int
-    list_lds: int
-    list_cap: int
-    glob_stride: int
-    stack_cap: int
-    group: int  # lanes per workgroup
-    barriers: int  # record barriers (a workgroup of several waves)
-    packet: int  # rays per workgroup
-    inplace: int
-    any_hit: int
-    lane_base: int  # dispatch lane of the launch's first lane
-    ray_base_index: int  # dispatch ray slot of the launch's first ray
-    wg_base: int
-    n_rays: int
-    strided: int
 
 
 @wp.struct
@@ -245,21 +216,9 @@ class PartOut:
     depth_entries: wp.array(dtype=wp.int64)
 
 
-@wp.func
-def list_addr(p: PartParams, wg: int, i: int):
-    if i < p.list_lds:
-        return wp.uint64(p.list_off + i * 4)
-    return p.list_base + wp.uint64(wg) * wp.uint64(p.glob_stride * 4) + wp.uint64((i - p.list_lds) * 4)
-
-
-@wp.func
-def list_pc(p: PartParams, i: int, pc_lds: int):
-    return wp.where(i < p.list_lds, pc_lds, pc_lds + 1)
-
-
 def _make_kernel(traced: bool):
     @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
-    def partition_traverse(rays: Rays, bvh: Bvh2Arrays, p: PartParams, rb: LaneRec, s: PartScratch,
+    def partition_traverse(rays: Rays, bvh: Bvh2Arrays, p: StreamParams, rb: LaneRec, s: PartScratch,
                            out: PartOut, wg_per_thread: int):
         # traced: one thread runs every workgroup of the launch in order, so that their
         # lane-ordered events fill the destination with a running cursor (kernels.lane_record)

@@ -22,7 +22,7 @@ from .intersect import RayPre
 from .lane_record import LaneRec, record, record_barrier, record_guard, record_waves
 from .ray_streaming import (APPEND_VALU_OPS, BAR_INIT, COUNTER_BYTES, FETCH_NODE, INIT_HIT, LIST_ENTRY_BYTES, LIST_INIT_G,
                             LIST_INIT_L, MAX_GROUP, POP, PUSH_ROOT, RESET_INIT, STACK_ENTRY_BYTES, STATUS_OK,
-                            STATUS_OVERFLOW, StreamOut, StreamParams, finish_packet, list_addr, list_pc, open_packet,
+                            STATUS_OVERFLOW, StreamOut, StreamParams, finish_packet, list_addr, list_op, list_pc, open_packet,
                             open_visit, packet_start_rows, push_task, record_hit, write_entry)
 from .stack_traversal import HIT_BYTES, RAY_BYTES, TRI_BYTES, Rays
 
@@ -38,10 +38,6 @@ def own_pcs(slots: int) -> tuple[int, int, int, int, int, int]:
     w0 = bar_a + 2
     reset = w0 + 2 * slots
     return bar_a, bar_a + 1, w0, reset, reset + 1, reset + 2
-
-
-def _list_op(pc_lds: int, pc_global: int):
-    return If(Op(pc_lds), Op(pc_global))
 
 
 def program(name: str, lds_bytes: int, waves_per_workgroup: int, *, res: resources.KernelResources, slots: int,
@@ -83,13 +79,13 @@ def program(name: str, lds_bytes: int, waves_per_workgroup: int, *, res: resourc
     ]
     uniform = {POP, FETCH_NODE, PREFIX_A, count_read, bar_a, bar_b}
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
-    lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
+    lane_work = Seq(list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
                     If(Seq(Op(HIT_WRITE), Op(TMAX_WRITE))), *[If(Op(FIRST_ATOM + c)) for c in range(slots)])
     # a lane that writes read in this visit, so an If aligns its writes
-    writes = [If(_list_op(w0_l + 2 * c, w0_l + 2 * c + 1)) for c in range(slots)]
+    writes = [If(list_op(w0_l + 2 * c, w0_l + 2 * c + 1)) for c in range(slots)]
     visit = [Op(POP), Op(FETCH_NODE), Prefix(PREFIX_A, lane_work), *bar_(bar_a), Op(count_read), *writes,
              If(Seq(Op(reset), Loop(Op(push)))), *bar_(bar_b)]
-    body = Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
+    body = Seq(Op(INIT_HIT), list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
                *bar_(BAR_INIT), WaveLoop(Seq(*visit)))
     return Program(name, instrs, body, vgprs_per_lane=res.vgprs_per_lane, sgprs_per_wave=res.sgprs_per_wave,
                    lds_bytes_per_wave=-(-lds_bytes // waves_per_workgroup), waves_per_workgroup=waves_per_workgroup)

@@ -124,7 +124,8 @@ FAMILY_CHILD = 1
  COUNT_READ, STRIDE_B, BAR_W, RESET, PUSH_FAR, PUSH_NEAR, BAR_B, PREFIX_A, SYNC_B) = range(32)
 
 
-def _list_op(pc_lds: int, pc_global: int):
+def list_op(pc_lds: int, pc_global: int):
+    """A ray-list access of the declared program: its LDS pc for an entry in LDS, else its global one."""
     return If(Op(pc_lds), Op(pc_global))
 
 
@@ -207,20 +208,20 @@ def program(name: str, family: int, inplace: bool, lds_bytes: int, waves_per_wor
     # recorded once per wave by its first lane (cachemodel.program: uniform instructions)
     uniform = {POP, FETCH_NODE, STRIDE_A, STRIDE_B, PREFIX_A, COUNT_READ, BAR_A, BAR_W, BAR_B}
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
-    w0 = [_list_op(W0_L, W0_G)] if copy else []
-    w1 = [_list_op(W1_L, W1_G)] if copy else []
+    w0 = [list_op(W0_L, W0_G)] if copy else []
+    w1 = [list_op(W1_L, W1_G)] if copy else []
     appends = [If(Seq(Op(ATOM0), *w0))] if child else [If(Seq(Op(ATOM0), *w0)), If(Seq(Op(ATOM1), *w1))]
-    lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
+    lane_work = Seq(list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
                     If(Seq(Op(HIT_UPDATE), Op(TMAX_UPDATE))), If(Op(VOTE)), *appends)
     phase1 = WaveLoop(Seq(Op(STRIDE_A), Prefix(PREFIX_A, lane_work))) if child else Prefix(PREFIX_A, lane_work)
     visit = [Op(POP), Op(FETCH_NODE), phase1, *bar_(BAR_A), Op(COUNT_READ)]
     if inplace:
-        writes = If(_list_op(W0_L, W0_G)) if child else Seq(If(_list_op(W0_L, W0_G)), If(_list_op(W1_L, W1_G)))
+        writes = If(list_op(W0_L, W0_G)) if child else Seq(If(list_op(W0_L, W0_G)), If(list_op(W1_L, W1_G)))
         # thread per ray: a lane that writes read in this visit, so an If aligns it; per child
         # a lane may write in stride 1 and not 0, so the strides' writes carry stamps
         visit += [WaveLoop(Seq(Op(STRIDE_B), Sync(SYNC_B, writes))) if child else writes, *bar_(BAR_W)]
     visit += [If(Seq(Op(RESET), If(Op(PUSH_FAR)), If(Op(PUSH_NEAR)))), *bar_(BAR_B)]
-    body = Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
+    body = Seq(Op(INIT_HIT), list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
                *bar_(BAR_INIT), WaveLoop(Seq(*visit)))
     lds_per_wave = -(-lds_bytes // waves_per_workgroup)
     return Program(name, instrs, body, vgprs_per_lane=res.vgprs_per_lane, sgprs_per_wave=res.sgprs_per_wave, lds_bytes_per_wave=lds_per_wave,
@@ -244,7 +245,8 @@ def capacity(family: int, inplace: bool, group: int, max_depth: int) -> tuple[in
 
 @wp.struct
 class StreamParams:
-    """Addresses, memory split and mode of a ray-streaming launch."""
+    """Addresses, memory split and mode of a launch of a cooperative kernel (ray streaming, the range
+    stacks, partitioning: ``family`` is ray streaming's alone, ``packet`` .. ``strided`` partitioning's)."""
 
     ray_base: wp.uint64
     hit_base: wp.uint64
@@ -266,6 +268,9 @@ class StreamParams:
     lane_base: int  # dispatch lane (= ray slot) of the launch's first ray
     wg_base: int  # dispatch workgroup of the launch's first workgroup
     n_rays: int  # rays of this launch
+    packet: int  # rays per workgroup (partitioning: a multiple of group)
+    ray_base_index: int  # dispatch ray slot of the launch's first ray (partitioning)
+    strided: int  # packet > group: each lane holds several rays (partitioning)
 
 
 @wp.struct

@@ -303,7 +303,7 @@ class CooperativeFamily(Family):
 
         def launch_params(lo: int, hi: int):
             """The launch parameters of rays lo..hi (offsets within the run)."""
-            prm = kp.PartParams() if partition else ks.StreamParams()
+            prm = ks.StreamParams()
             prm.ray_base, prm.hit_base, prm.node_base = bases["rays"], bases["hits"], bases["nodes"]
             prm.tri_base, prm.list_base = bases["tris"], bases["lists"]
             prm.stack_off = 0
