@@ -68,8 +68,8 @@ from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, 
 from .lane_record import LaneRec, begin, flush, record, record_barrier, record_guard, record_waves
 from .intersect import RayPre, intersect_leaves, precompute, ray_box
 from . import resources
-from .ray_streaming import (LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, StreamParams, list_addr, list_op, list_pc,
-                            record_leaf_triangles, store_hits)
+from .ray_streaming import (LIST_ENTRY_BYTES, STATUS_OK, STATUS_OVERFLOW, StreamOut, StreamParams, list_addr,
+                            list_op, list_pc, record_leaf_triangles, store_hits)
 from .stack_traversal import HIT_BYTES, NODE_BYTES, RAY_BYTES, TRI_BYTES
 from .stack_traversal import Bvh2Arrays, Rays
 
@@ -203,23 +203,10 @@ class PartScratch:
     best_tri: wp.array(dtype=wp.int32)
 
 
-@wp.struct
-class PartOut:
-    tri: wp.array(dtype=wp.int32)
-    t: wp.array(dtype=wp.float32)
-    status: wp.array(dtype=wp.int32)
-    nodes: wp.array(dtype=wp.int32)  # per ray: box tests
-    tris: wp.array(dtype=wp.int32)
-    max_sp: wp.array(dtype=wp.int32)
-    wg_arena: wp.array(dtype=wp.int32)
-    depth_visits: wp.array(dtype=wp.int64)
-    depth_entries: wp.array(dtype=wp.int64)
-
-
 def _make_kernel(traced: bool):
     @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
     def partition_traverse(rays: Rays, bvh: Bvh2Arrays, p: StreamParams, rb: LaneRec, s: PartScratch,
-                           out: PartOut, wg_per_thread: int):
+                           out: StreamOut, wg_per_thread: int):
         # traced: one thread runs every workgroup of the launch in order, so that their
         # lane-ordered events fill the destination with a running cursor (kernels.lane_record)
         t_first = wp.tid() * wg_per_thread

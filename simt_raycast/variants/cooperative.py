@@ -220,10 +220,13 @@ class CooperativeFamily(Family):
     """
 
     cooperative = True
-    #: the kernel takes ``StreamParams`` and ``StreamOut`` (else partitioning's own)
-    streaming: bool = True
-    #: the kernel module
+    #: the kernel module (its kernels take ``kernels.ray_streaming.StreamParams`` and ``StreamOut``)
     module = ks
+
+    @property
+    def kernel_module(self) -> str:
+        """The file of :attr:`module` (for listings)."""
+        return f"kernels/{self.module.__name__.rsplit('.', 1)[-1]}.py"
 
     def capacity(self, variant: Variant, accel, group: int, packet: int) -> tuple[int, int, int, int, int]:
         """``(stack entries, list entries, stack entry bytes, counter bytes, fewest list entries)`` a packet needs."""
@@ -277,7 +280,6 @@ class CooperativeFamily(Family):
         and runs whole only.
         """
         name = variant.name
-        partition = not self.streaming
         plan = memory_plan(variant, accel, params)
         P, G = plan.packet, plan.group
         traced, keep_events, threads = options.traced, options.keep_events, options.threads
@@ -296,7 +298,7 @@ class CooperativeFamily(Family):
         dev = kernels.DEVICE
 
         inplace = int(variant.inplace)
-        family = 0 if partition else _PER.get(variant.per, 0)
+        family = _PER.get(variant.per, 0)  # ray streaming's lane per ray or per child (0 for the others)
         bases = {k: wp.uint64(amap.base(k)) for k in ("rays", "hits", "nodes", "tris", "lists")}
         lanes_of = (lambda r: r // P * G + min(G, r % P)) if P != G else (lambda r: r)  # lanes before ray r
         first_lane = lanes_of(lo_r)
@@ -317,11 +319,9 @@ class CooperativeFamily(Family):
             prm.wg_base = (lo_r + lo) // P
             prm.n_rays = hi - lo
             prm.lane_base = first_lane + lanes_of(lo)
-            if partition:
-                prm.packet, prm.strided = P, int(P > G)
-                prm.ray_base_index = lo_r + lo
-            else:
-                prm.family = family
+            prm.packet, prm.strided = P, int(P > G)
+            prm.ray_base_index = lo_r + lo
+            prm.family = family
             return prm
 
         r_o = wp.array(np.ascontiguousarray(rays.origins[lo_r:hi_r], np.float32), dtype=wp.vec3, device=dev)
@@ -361,7 +361,7 @@ class CooperativeFamily(Family):
             hi = min(lo + chunk, n)
             rs = st.Rays()
             rs.origin, rs.direction, rs.tmin, rs.tmax = r_o[lo:hi], r_d[lo:hi], r_tmin[lo:hi], r_tmax[lo:hi]
-            o = kp.PartOut() if partition else ks.StreamOut()
+            o = ks.StreamOut()
             o.tri, o.t, o.status = out_wp["tri"][lo:hi], out_wp["t"][lo:hi], out_wp["status"][lo:hi]
             o.nodes, o.tris, o.max_sp = out_wp["nodes"][lo:hi], out_wp["tris"][lo:hi], out_wp["max_sp"][lo:hi]
             o.wg_arena = wg_arena_wp[lo // P:]
@@ -445,8 +445,6 @@ class RayStreamFamily(CooperativeFamily):
 
     name = "stream"
     Params = WorkgroupParams
-    kernel_module = "kernels/ray_streaming.py"
-    streaming = True
     module = ks
 
     def capacity(self, variant, accel, group, packet):
@@ -476,8 +474,6 @@ class PartitionFamily(CooperativeFamily):
 
     name = "partition"
     Params = PartitionParams
-    kernel_module = "kernels/partition.py"
-    streaming = False
     module = kp
 
     def capacity(self, variant, accel, group, packet):
@@ -504,18 +500,39 @@ class PartitionFamily(CooperativeFamily):
 
 class RayStackFamily(CooperativeFamily):
     """The families whose kernels keep a packet's rays in stacks of ray ranges, :attr:`stacks` of them,
-    and a task stack of (node, ray stack, range): ``drst`` and ``mbvh-stream``. Their kernel
-    modules give ``capacity(group, depth)``, ``make_scratch`` and ``program`` alike; a family
-    gives the depth of its tree (:meth:`tree_depth`)."""
+    and a task stack of (node, ray stack, range), the one kernel of :mod:`kernels.range_stacks`:
+    ``drst`` (:mod:`kernels.drst`, dynamic ray stream traversal: a bucket per traversal order, on the
+    binary tree) and ``mbvh`` (:mod:`kernels.mbvh_stream`, MBVH ray streaming: a 4-wide tree, a ray
+    stack per child slot). Their kernel modules give ``capacity(group, depth)``, ``make_scratch`` and
+    ``program`` alike; the families differ in their module and in the tree its kernel reads.
+
+    Args:
+        name: the family's name.
+        module: its kernel module.
+        stacks: ray stacks a workgroup keeps.
+        wide: the kernel reads the 4-wide tree (``Accel.bvh4``), else the binary one.
+    """
 
     Params = WorkgroupParams
-    streaming = True
-    #: ray stacks a workgroup keeps
-    stacks: int
+
+    def __init__(self, name: str, module, stacks: int, *, wide: bool):
+        self.name = name
+        self.module = module
+        #: ray stacks a workgroup keeps
+        self.stacks = stacks
+        #: the kernel reads the 4-wide tree
+        self.wide = wide
 
     def tree_depth(self, accel) -> int:
-        """The depth the kernel's memory is bounded by (:func:`memory_plan`)."""
-        raise NotImplementedError
+        """The depth the kernel's memory is bounded by (:func:`memory_plan`): the 4-wide tree's levels
+        below its root, or the binary tree's deepest record."""
+        return accel.bvh4.max_depth4 if self.wide else int(accel.nodes.depth.max(initial=0))
+
+    def arrays(self, accel):
+        return accel.bvh4_warp_arrays() if self.wide else super().arrays(accel)
+
+    def node_bytes(self, accel) -> int:
+        return accel.bvh4.nbytes if self.wide else super().node_bytes(accel)
 
     def capacity(self, variant, accel, group, packet):
         stack, lists = self.module.capacity(group, self.tree_depth(accel))
@@ -530,40 +547,10 @@ class RayStackFamily(CooperativeFamily):
         return resources.costed(prog, variant)
 
 
-class DrstFamily(RayStackFamily):
-    """Dynamic ray stream traversal (:mod:`kernels.drst`): a bucket per traversal order, on the binary tree."""
-
-    name = "drst"
-    kernel_module = "kernels/drst.py"
-    module = kd
-    stacks = kd.BUCKETS
-
-    def tree_depth(self, accel) -> int:
-        return int(accel.nodes.depth.max(initial=0))
-
-
-class MbvhStreamFamily(RayStackFamily):
-    """MBVH ray streaming (:mod:`kernels.mbvh_stream`): a 4-wide tree, a ray stack per child slot."""
-
-    name = "mbvh"
-    kernel_module = "kernels/mbvh_stream.py"
-    module = km
-    stacks = km.SLOTS
-
-    def tree_depth(self, accel) -> int:
-        return accel.bvh4.max_depth4
-
-    def arrays(self, accel):
-        return accel.bvh4_warp_arrays()
-
-    def node_bytes(self, accel) -> int:
-        return accel.bvh4.nbytes
-
-
 STREAM = RayStreamFamily()
 PARTITION = PartitionFamily()
-DRST = DrstFamily()
-MBVH = MbvhStreamFamily()
+DRST = RayStackFamily("drst", kd, kd.BUCKETS, wide=False)
+MBVH = RayStackFamily("mbvh", km, km.SLOTS, wide=True)
 
 
 def _register(name: str, family: Family, description: str, alias: str, rendering: KernelSpec, *, inplace: bool,
