@@ -4,6 +4,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -150,3 +151,11 @@ def test_ctrl_c_stops_the_workers_and_says_so_in_one_line(tmp_path):
     for w in workers:
         with pytest.raises(ProcessLookupError):
             os.kill(w, 0)
+
+
+def test_every_variant_reaches_a_worker_by_pickle():
+    # a worker receives its cell's variant by pickle (CellPool.map): every family must survive it whole
+    for name, v in VARIANTS.items():
+        w = pickle.loads(pickle.dumps(v))
+        assert (w.name, w.family.name, w.family.kernel_module) == (name, v.family.name, v.family.kernel_module)
+        assert getattr(w.family, "module", None) is getattr(v.family, "module", None)

@@ -28,6 +28,7 @@ never a clipped list.
 
 from __future__ import annotations
 
+import importlib
 import time
 from dataclasses import dataclass
 
@@ -522,6 +523,14 @@ class RayStackFamily(CooperativeFamily):
         self.stacks = stacks
         #: the kernel reads the 4-wide tree
         self.wide = wide
+
+    def __getstate__(self) -> dict:
+        # a variant goes to the worker processes by pickle (simt_raycast.cells), which takes no
+        # module: the kernel module goes by its name
+        return dict(self.__dict__, module=self.module.__name__)
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, module=importlib.import_module(state["module"]))
 
     def tree_depth(self, accel) -> int:
         """The depth the kernel's memory is bounded by (:func:`memory_plan`): the 4-wide tree's levels
