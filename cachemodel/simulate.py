@@ -228,28 +228,17 @@ class SimulationResult:
         return "\n".join(out)
 
 
-_DepthCounts = wp.types.vector(length=N_DEPTHS, dtype=wp.int64)
-
-
 @wp.kernel(enable_backward=False, module="cachemodel_simulate_stats")
 def _stats_kernel(winstr_pc: wp.array(dtype=wp.uint16), winstr_active: wp.array(dtype=wp.uint8),
-                  winstr_wave: wp.array(dtype=wp.int32), evstart: wp.array(dtype=wp.int64),
-                  lane_event: wp.array(dtype=wp.int64), depth: wp.array(dtype=wp.uint8),
-                  uniform_pc: wp.array(dtype=wp.uint8), by_pc_n: wp.array(dtype=wp.int64),
-                  by_pc_l: wp.array(dtype=wp.int64), depth_lanes: wp.array(dtype=wp.int64),
-                  depth_instr: wp.array(dtype=wp.int64), wave_lane_instr: wp.array(dtype=wp.int64),
-                  wave_active: wp.array(dtype=wp.int64), totals: wp.array(dtype=wp.int64)):
-    # One pass over a piece's wave instructions, in order, for every count the simulation keeps of
+                  winstr_wave: wp.array(dtype=wp.int32), uniform_pc: wp.array(dtype=wp.uint8),
+                  by_pc_n: wp.array(dtype=wp.int64), by_pc_l: wp.array(dtype=wp.int64),
+                  wave_lane_instr: wp.array(dtype=wp.int64), wave_active: wp.array(dtype=wp.int64),
+                  totals: wp.array(dtype=wp.int64)):
+    # One pass over a piece's wave instructions, in order, for the counts the simulation keeps of
     # them: per pc its instructions and active lanes; per wave its lane (not wave-uniform)
-    # instructions and their active lanes; the lane instructions' events per BVH depth and the
-    # lane instructions touching each depth (a depth's stamp is the last instruction that counted
-    # it, as in cachemodel.replay's depth counts); totals [uniform instructions, active lanes of
-    # the lane instructions]. The by-pc and by-depth counts add to what they hold.
-    lanes = _DepthCounts()
-    instrs = _DepthCounts()
-    stamp = _DepthCounts()
-    for d in range(N_DEPTHS):
-        stamp[d] = wp.int64(-1)
+    # instructions and their active lanes; totals [uniform instructions, active lanes of the lane
+    # instructions]. The by-pc counts add to what they hold. (The counts by BVH depth are the
+    # replay's, ReplayResult.depth_counts.)
     n_uniform = wp.int64(0)
     active = wp.int64(0)
     n_k = wp.int64(winstr_pc.shape[0])
@@ -266,18 +255,7 @@ def _stats_kernel(winstr_pc: wp.array(dtype=wp.uint16), winstr_active: wp.array(
             wave_lane_instr[w] = wave_lane_instr[w] + wp.int64(1)
             wave_active[w] = wave_active[w] + a
             active = active + a
-            p = evstart[k]
-            end = evstart[k + wp.int64(1)]
-            while p < end:
-                d = int(depth[lane_event[p]])
-                lanes[d] = lanes[d] + wp.int64(1)
-                instrs[d] = instrs[d] + wp.where(stamp[d] != k, wp.int64(1), wp.int64(0))
-                stamp[d] = k
-                p = p + wp.int64(1)
         k = k + wp.int64(1)
-    for d in range(N_DEPTHS):
-        depth_lanes[d] = depth_lanes[d] + lanes[d]
-        depth_instr[d] = depth_instr[d] + instrs[d]
     totals[0] = n_uniform
     totals[1] = active
 
@@ -424,17 +402,19 @@ class Simulator:
             self._wave_l1req.append(np.zeros(rep.n_waves, np.int64))
 
     def _count(self, rep, ev: Events, wave_lane_instr: np.ndarray, wave_active: np.ndarray) -> None:
-        """Add a piece's counts by pc, by depth and by wave, in one native pass (:func:`_stats_kernel`)."""
+        """Add a piece's counts by pc and by wave (one native pass, :func:`_stats_kernel`) and by depth
+        (the replay's, :meth:`ReplayResult.depth_counts`)."""
         totals = np.zeros(2, np.int64)
         wp.launch(_stats_kernel, dim=1, device="cpu", inputs=[
             cpu_array(rep.winstr_pc, wp.uint16), cpu_array(rep.winstr_active, wp.uint8),
-            cpu_array(rep.winstr_wave, wp.int32), cpu_array(rep.winstr_event_start, wp.int64),
-            cpu_array(rep.lane_event, wp.int64), cpu_array(ev.depth, wp.uint8),
-            cpu_array(self._uniform_u8, wp.uint8), cpu_array(self._by_pc_n, wp.int64),
-            cpu_array(self._by_pc_l, wp.int64), cpu_array(self._d_lanes, wp.int64), cpu_array(self._d_instr, wp.int64),
+            cpu_array(rep.winstr_wave, wp.int32), cpu_array(self._uniform_u8, wp.uint8),
+            cpu_array(self._by_pc_n, wp.int64), cpu_array(self._by_pc_l, wp.int64),
             cpu_array(wave_lane_instr, wp.int64), cpu_array(wave_active, wp.int64), cpu_array(totals, wp.int64)])
         self._n_uniform += int(totals[0])
         self._active += int(totals[1])
+        lanes, instr = rep.depth_counts(ev)
+        self._d_lanes += lanes
+        self._d_instr += instr
 
     def result(self) -> SimulationResult:
         """Close the run (the event model runs to its end; dirty L2 lines written back) and report it."""
