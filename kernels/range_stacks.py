@@ -6,10 +6,12 @@ binary node, or four ray stacks of a 4-wide node), pop a task (node, slot, first
 read its range, test each lane's ray against the node's children, append the ray to the
 ranges of the children it enters and push one task per non-empty range. They differ in the
 node and in the order of the pushes; this module holds their common program counters, the
-program they declare and the Warp functions of their shared steps.
+program they declare and their one kernel (:func:`make_kernel`), to which each module gives
+its node layout, the lane's tests of a node's children and the order of the pushes.
 """
 
-from __future__ import annotations
+# No ``from __future__ import annotations``: make_kernel's kernel takes its family's node
+# arrays (a closure variable) as an argument type, which Warp needs as the type itself.
 
 import warp as wp
 
@@ -17,10 +19,11 @@ from cachemodel.program import If, Instr, Kind, Loop, Op, Prefix, Program, Seq, 
 
 from . import resources
 from .intersect import RayPre
-from .lane_record import LaneRec, record
+from .lane_record import LaneRec, record, record_barrier, record_guard, record_waves
 from .ray_streaming import (APPEND_VALU_OPS, BAR_INIT, COUNTER_BYTES, FETCH_NODE, INIT_HIT, LIST_ENTRY_BYTES, LIST_INIT_G,
-                            LIST_INIT_L, MAX_GROUP, POP, PUSH_ROOT, RESET_INIT, STACK_ENTRY_BYTES, StreamParams, list_addr,
-                            list_pc, packet_start_rows, record_hit, write_entry)
+                            LIST_INIT_L, MAX_GROUP, POP, PUSH_ROOT, RESET_INIT, STACK_ENTRY_BYTES, STATUS_OK,
+                            STATUS_OVERFLOW, StreamOut, StreamParams, finish_packet, list_addr, list_op, list_pc, open_packet,
+                            open_visit, packet_start_rows, push_task, record_hit, write_entry)
 from .stack_traversal import HIT_BYTES, RAY_BYTES, TRI_BYTES, Rays
 
 # Program counters shared by both kernels; INIT_HIT .. FETCH_NODE are those of kernels.ray_streaming.
@@ -35,10 +38,6 @@ def own_pcs(slots: int) -> tuple[int, int, int, int, int, int]:
     w0 = bar_a + 2
     reset = w0 + 2 * slots
     return bar_a, bar_a + 1, w0, reset, reset + 1, reset + 2
-
-
-def _list_op(pc_lds: int, pc_global: int):
-    return If(Op(pc_lds), Op(pc_global))
 
 
 def program(name: str, lds_bytes: int, waves_per_workgroup: int, *, res: resources.KernelResources, slots: int,
@@ -80,13 +79,13 @@ def program(name: str, lds_bytes: int, waves_per_workgroup: int, *, res: resourc
     ]
     uniform = {POP, FETCH_NODE, PREFIX_A, count_read, bar_a, bar_b}
     instrs = tuple(Instr(*r, uniform=r[0] in uniform) for r in rows)
-    lane_work = Seq(_list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
+    lane_work = Seq(list_op(LREAD_L, LREAD_G), Op(RAY_READ), Loop(Op(FETCH_TRI)),
                     If(Seq(Op(HIT_WRITE), Op(TMAX_WRITE))), *[If(Op(FIRST_ATOM + c)) for c in range(slots)])
     # a lane that writes read in this visit, so an If aligns its writes
-    writes = [If(_list_op(w0_l + 2 * c, w0_l + 2 * c + 1)) for c in range(slots)]
+    writes = [If(list_op(w0_l + 2 * c, w0_l + 2 * c + 1)) for c in range(slots)]
     visit = [Op(POP), Op(FETCH_NODE), Prefix(PREFIX_A, lane_work), *bar_(bar_a), Op(count_read), *writes,
              If(Seq(Op(reset), Loop(Op(push)))), *bar_(bar_b)]
-    body = Seq(Op(INIT_HIT), _list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
+    body = Seq(Op(INIT_HIT), list_op(LIST_INIT_L, LIST_INIT_G), If(Seq(Op(RESET_INIT), Op(PUSH_ROOT))),
                *bar_(BAR_INIT), WaveLoop(Seq(*visit)))
     return Program(name, instrs, body, vgprs_per_lane=res.vgprs_per_lane, sgprs_per_wave=res.sgprs_per_wave,
                    lds_bytes_per_wave=-(-lds_bytes // waves_per_workgroup), waves_per_workgroup=waves_per_workgroup)
@@ -204,3 +203,130 @@ def count_nonempty(n: wp.vec4i, slots: int):
         if n[c] > 0:
             pushes += 1
     return pushes
+
+
+@wp.func
+def push_range(rb: LaneRec, traced: bool, pc: int, p: StreamParams, s: RangeScratch, sb: int, sp: int, node: int,
+               slot: int, first: int, cnt: int, depth: int):
+    """Lane 0 pushes the task (``node``, range ``first .. first + cnt - 1`` of slot ``slot``) at stack entry
+    ``sp`` of the stack at ``sb``; with ``traced`` it records the store at ``pc``. Returns the new ``sp``."""
+    return push_task(rb, traced, pc, p, sb, sp, depth, s.st_node, s.st_slot, s.st_first, s.st_cnt, node, slot, first,
+                     cnt)
+
+
+@wp.func
+def pop_range(s: RangeScratch, sb: int, sp: int):
+    """The task on top of the stack at ``sb`` of ``sp`` entries.
+
+    Returns:
+        ``(sp - 1, node, slot, first, count)``: the stack without it, and the task.
+    """
+    t = sp - 1
+    return t, s.st_node[sb + t], s.st_slot[sb + t], s.st_first[sb + t], s.st_cnt[sb + t]
+
+
+def make_kernel(traced: bool, arrays, slots: int, node_bytes: int, lane_joins, push_children):
+    """The range-stack kernel of one family, with (``traced``) or without recording.
+
+    Each workgroup of the launch runs one packet (a thread runs ``wg_per_thread`` of them in
+    order when traced, kernels.lane_record): it pops a task, reads its range, lets each lane's
+    ray join the ranges of the children it enters, writes the new ranges and pushes a task
+    for each non-empty one, until the stack is empty or memory runs out (``STATUS_OVERFLOW``).
+
+    Args:
+        traced: record every lane's events.
+        arrays: the node layout's Warp struct (``nodes``, ``depth``, ``tri_xyz``, ``tri_ids``).
+        slots: ranges of a workgroup (buckets or ray stacks), at most 4.
+        node_bytes: bytes of one node record (its fetch's address).
+        lane_joins: ``@wp.func (rb, traced, p, bvh, s, out, nd, pre, tmin, best, j, r, slot, depth)``: lane
+            ``j`` tests ray ``r`` (ray slot ``slot``) against node ``nd``'s children, runs its hit leaves
+            and keeps a closer hit; returns the ranges it joins (a ``wp.vec4i`` of 0 and 1, all 0
+            once the ray is done).
+        push_children: ``@wp.func (rb, traced, pc, p, rays, s, nd, sb, sp, lb, r0, top, n, depth)``:
+            lane 0 pushes the non-empty ranges (``n[k]`` rays from ``top[k]`` of slot ``k``) in the
+            family's order, at pc ``pc`` (:func:`push_range`); returns the new stack pointer.
+    """
+    bar_a, count_read, w0_l, reset, push, bar_b = own_pcs(slots)
+
+    @wp.kernel(module="unique", enable_backward=False, module_options={"optimization_level": 3})
+    def range_stack_traverse(rays: Rays, bvh: arrays, p: StreamParams, rb: LaneRec, s: RangeScratch, out: StreamOut,
+                             wg_per_thread: int):
+        # traced: one thread runs every workgroup of the launch in order (kernels.lane_record)
+        t_first = wp.tid() * wg_per_thread
+        n_wg = (p.n_rays + p.group - 1) // p.group
+        cursor = wp.int64(0)
+        cap = p.list_cap // wp.static(slots)  # entries of one slot's ranges
+        for tid in range(t_first, wp.min(t_first + wg_per_thread, n_wg)):
+            wg, r0, nl, lane0 = open_packet(rb, wp.static(traced), p, rays, s.pre, s.best_t, s.best_tri, out, s.arena,
+                                            tid, cursor)
+            A = tid * p.list_cap
+            SB = tid * p.stack_cap
+            LB = tid * MAX_GROUP
+            # the root's task: slot 0, entries 0 .. nl - 1 (recorded with the packet's start)
+            sp = push_range(rb, False, PUSH_ROOT, p, s, SB, 0, 0, 0, 0, nl, 0)
+            max_sp = int(1)
+            top = wp.vec4i(nl, 0, 0, 0)  # each slot's top (the last unused): every lane keeps them alike
+            max_used = nl
+            visit = int(0)
+            nw = (nl + 63) // 64
+            status = int(STATUS_OK)
+            while sp > 0 and status == STATUS_OK:
+                sp, node, b, first, cnt = pop_range(s, SB, sp)
+                top[b] = first  # popping a task truncates its slot's ranges to the task's start
+                depth, par, cbase = open_visit(rb, wp.static(traced), p, out, bvh.depth, node, wp.static(node_bytes), sp,
+                                               visit, cnt, nw)
+                visit += 1
+                nd = bvh.nodes[node]
+                # every slot's new range may take all cnt rays
+                highest = top[0]
+                for k in range(1, wp.static(slots)):
+                    highest = wp.max(highest, top[k])
+                fits = highest + cnt <= cap
+                m = wp.where(fits, cnt, 0)
+                if wp.static(traced):
+                    record_guard(rb, nw, PREFIX_A, m, depth)  # lanes 0 .. m-1 have an entry
+                read_range(rb, wp.static(traced), p, s.arena, s.l_rid, A, LB, b * cap + first, m, wg, lane0, depth)
+                n = wp.vec4i(0, 0, 0, 0)  # the rays joining each slot's new range
+                for j in range(m):
+                    rid = s.l_rid[LB + j]
+                    r = r0 + rid
+                    live, pre, tmin, best = open_lane(rays, s.pre, s.best_t, s.best_tri, out.nodes, s.l_pos,
+                                                      wp.static(slots), LB + j, r, p.any_hit)
+                    if not live:
+                        continue  # the ray is done: it joins no range
+                    joins = lane_joins(rb, wp.static(traced), p, bvh, s, out, nd, pre, tmin, best, j, r, lane0 + rid,
+                                       depth)
+                    for k in range(wp.static(slots)):
+                        if joins[k] != 0:
+                            s.l_pos[wp.static(slots) * (LB + j) + k] = n[k]
+                            n[k] = n[k] + 1
+                            if wp.static(traced):
+                                record(rb, j, FIRST_ATOM + k, wp.uint64(cbase + 4 * k), depth)
+                if wp.static(traced):
+                    record_barrier(rb, p.barriers, nw, wp.static(bar_a), depth)
+                    record_waves(rb, nw, wp.static(count_read), wp.uint64(cbase), depth)
+                # the new ranges at their slots' tops (over the range just read, if it is its slot's)
+                write_ranges(rb, wp.static(traced), p, s.arena, s.l_rid, s.l_pos, A, LB, m, wp.static(slots), cap, top,
+                             wp.static(w0_l), wg, depth)
+                pushes = count_nonempty(n, wp.static(slots))
+                if not fits or sp + pushes > p.stack_cap:
+                    status = STATUS_OVERFLOW
+                    pushes = 0
+                if wp.static(traced):
+                    record(rb, 0, wp.static(reset), wp.uint64(p.count_off + (1 - par) * COUNTER_BYTES), depth)
+                if pushes > 0:
+                    sp = push_children(rb, wp.static(traced), wp.static(push), p, rays, s, nd, SB, sp, LB, r0, top, n,
+                                       depth)
+                    max_sp = wp.max(max_sp, sp)
+                    top = top + n
+                    used = int(0)
+                    for k in range(wp.static(slots)):
+                        used += top[k]
+                    max_used = wp.max(max_used, used)
+                if wp.static(traced):
+                    record_barrier(rb, p.barriers, nw, wp.static(bar_b), depth)
+            cursor = finish_packet(rb, wp.static(traced), out, tid, max_used, s.best_tri, s.best_t, bvh.tri_ids, r0, nl,
+                                   status, max_sp, nl, lane0, cursor)
+
+    return range_stack_traverse
+

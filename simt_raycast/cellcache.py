@@ -8,8 +8,8 @@ hardware description and calibration, the timing model and the code version
 where it ran. The record holds what each command prints from it:
 
 * ``metrics``: the sweep's columns (:data:`RESULT_COLUMNS`);
-* ``row``: the line of ``simt-raycast run`` (:meth:`~simt_raycast.experiment.Run.row`);
-* ``cell``, ``label``, ``fill``: the sums of a table cell (:class:`~simt_raycast.table.Cell`), its row's
+* ``row``: the line of ``simt-raycast run`` (:meth:`~simt_raycast.cellrun.Run.row`);
+* ``cell``, ``label``, ``fill``: the sums of a table cell (:class:`~simt_raycast.tablecell.Cell`), its row's
   label and how the dispatch fills the GPU model (:func:`~simt_raycast.experiment.dispatch_fill`);
 * ``sim``, ``embree``, ``variant_stats``: what ``run --json`` writes of the run;
 * ``inputs``, ``key``, ``worker``, ``elapsed_s``.
@@ -35,6 +35,11 @@ import math
 import os
 import time
 from pathlib import Path
+
+from cachemodel.simulate import json_safe
+
+from .daskclient import ClusterError, connect
+from .tablecell import Cell
 
 #: Metrics of a cell's result (the sweep's columns), in column order.
 RESULT_COLUMNS = ("n_rays", "mrays_per_s", "simd_efficiency", "uniform_instruction_share", "lines_per_request",
@@ -144,33 +149,18 @@ def spec_inputs(spec) -> dict:
 # --------------------------------------------------------------------------- records
 
 
-def jsonable(x):
-    """``x`` with every float NaN or infinity as None and numpy scalars as Python numbers (JSON as written)."""
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def metrics_of(run, elapsed_s: float = 0.0) -> dict:
     """The sweep's columns (:data:`RESULT_COLUMNS`) of a run."""
     row = run.row()
     d = run.sim.to_dict()
-    return jsonable({"n_rays": int(row["count"]), "mrays_per_s": row["mrays_per_s"],
-                     "simd_efficiency": row["simd_efficiency"],
-                     "uniform_instruction_share": row["uniform_instruction_share"],
-                     "lines_per_request": row["lines_per_request"],
-                     "l1_hit_rate": row["l1_hit_rate"], "l2_hit_rate": row["l2_hit_rate"],
-                     "bank_conflict_rate": row["bank_conflict_rate"], "waves_per_cu": int(row["waves_per_cu"]),
-                     "bound": row["bound"], "dram_read_bytes": int(d["dram"]["read_bytes"]),
-                     "embree_unexplained": int(row["embree_unexplained"]), "elapsed_s": float(elapsed_s)})
+    return json_safe({"n_rays": int(row["count"]), "mrays_per_s": row["mrays_per_s"],
+                      "simd_efficiency": row["simd_efficiency"],
+                      "uniform_instruction_share": row["uniform_instruction_share"],
+                      "lines_per_request": row["lines_per_request"],
+                      "l1_hit_rate": row["l1_hit_rate"], "l2_hit_rate": row["l2_hit_rate"],
+                      "bank_conflict_rate": row["bank_conflict_rate"], "waves_per_cu": int(row["waves_per_cu"]),
+                      "bound": row["bound"], "dram_read_bytes": int(d["dram"]["read_bytes"]),
+                      "embree_unexplained": int(row["embree_unexplained"]), "elapsed_s": float(elapsed_s)})
 
 
 def record_of(run, spec, *, elapsed_s: float = 0.0, key: str | None = None, inputs: dict | None = None) -> dict:
@@ -178,17 +168,16 @@ def record_of(run, spec, *, elapsed_s: float = 0.0, key: str | None = None, inpu
     import socket
 
     from .experiment import dispatch_fill
-    from .table import Cell
     from .variants import variant_stats
 
     cell = dataclasses.asdict(Cell.of_run(run))
-    return jsonable({"key": key or cell_key(spec_ident(spec)), "inputs": inputs or spec_inputs(spec),
-                     "kind": run.kind, "variant": run.variant, "setting": run.setting, "label": run.label,
-                     "metrics": metrics_of(run, elapsed_s), "row": run.row(), "cell": cell,
-                     "fill": dispatch_fill(run.sim),
-                     "sim": run.sim.to_dict(), "embree": run.check.summary(),
-                     "variant_stats": dict(run.stats, **variant_stats(run.sim.program, run.sim)),
-                     "worker": socket.gethostname(), "elapsed_s": float(elapsed_s)})
+    return json_safe({"key": key or cell_key(spec_ident(spec)), "inputs": inputs or spec_inputs(spec),
+                      "kind": run.kind, "variant": run.variant, "setting": run.setting, "label": run.label,
+                      "metrics": metrics_of(run, elapsed_s), "row": run.row(), "cell": cell,
+                      "fill": dispatch_fill(run.sim),
+                      "sim": run.sim.to_dict(), "embree": run.check.summary(),
+                      "variant_stats": dict(run.stats, **variant_stats(run.sim.program, run.sim)),
+                      "worker": socket.gethostname(), "elapsed_s": float(elapsed_s)}, str_keys=True)
 
 
 def check_metrics(rec: dict):
@@ -222,8 +211,6 @@ def check_full(rec: dict):
     for part, kind in FULL_PARTS.items():
         if not isinstance(rec.get(part), kind):
             return f"no {part} (a result written for a sweep only)"
-    from .table import Cell
-
     try:
         Cell.from_dict(rec["cell"])
     except (TypeError, ValueError) as exc:
@@ -425,11 +412,9 @@ def run_records(specs, *, cache: CellCache | None = None, workers: int | None = 
 def _run_on_dask(specs, todo, keys, keep, *, scheduler, workers, on_ray_set, progress, say) -> None:
     from distributed import as_completed
 
-    from .sweep import SweepError, _connect
-
     try:
-        client, cluster = _connect(None if scheduler == "local" else scheduler, workers, False)
-    except SweepError as exc:
+        client, cluster = connect(None if scheduler == "local" else scheduler, workers, False)
+    except ClusterError as exc:
         raise ValueError(str(exc)) from None
     seen: set = set()
     try:
