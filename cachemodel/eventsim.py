@@ -113,6 +113,7 @@ import warp as wp
 
 from ._warp import cpu_array
 from .hardware import IssueConfig
+from .host import HugeArena, huge_zeros
 from .program import MAX_PCS, Kind, Space
 
 #: Width of the time buckets in which L2 slices and DRAM count the lines they serve.
@@ -1208,29 +1209,25 @@ class _InstructionStore:
         self.k_req[0] = 0
 
     def _alloc(self, cap_k: int, cap_q: int, cap_w: int) -> None:
-        old = getattr(self, "k_pc", None)
+        first = getattr(self, "k_pc", None) is None
         fields = {"k_pc": (cap_k, np.int32), "k_lds": (cap_k, np.float64), "k_req": (cap_k + 1, np.int64),
                   "q_line": (cap_q, np.uint64), "q_full": (cap_q, np.uint64), "w_kstart": (cap_w, np.int64),
                   "w_kend": (cap_w, np.int64), "w_gid": (cap_w, np.int64)}
         used = {"k_pc": self.nk, "k_lds": self.nk, "k_req": self.nk + 1, "q_line": self.nq, "q_full": self.nq,
                 "w_kstart": self.nw, "w_kend": self.nw, "w_gid": self.nw}
         for name, (cap, dt) in fields.items():
-            if old is None:
-                setattr(self, name, np.empty(cap, dt))
+            # on huge pages: the event loop reads each resident wave's stream at its own place
+            if first:
+                setattr(self, name, huge_zeros(cap, dt))
                 continue
             a = getattr(self, name)
             if cap == len(a):
                 continue
             setattr(self, name, None)
-            try:
-                # in place where nothing else holds it (a large block is remapped, not copied, so the
-                # old and the new never sit in memory together)
-                a.resize(cap, refcheck=True)
-            except ValueError:
-                b = np.empty(cap, dt)
-                b[:used[name]] = a[:used[name]]
-                a = b
-            setattr(self, name, a)
+            b = huge_zeros(cap, dt)
+            b[:used[name]] = a[:used[name]]
+            del a  # the old block goes before the next array's is taken
+            setattr(self, name, b)
 
     def compact(self, s_wave: np.ndarray, s_k: np.ndarray) -> None:
         """Keep only the remaining instructions of the waves still running (renumbering their slots)."""
@@ -1385,65 +1382,66 @@ class EventSimulator:
         waited = np.bitwise_or.reduce(wait[wait != WAIT_DEFAULT], initial=np.uint64(0))
         self.cfi[CI_WAITED] = np.array([waited], np.uint64).view(np.int64)[0]
         self.is_cached = np.isin(space, [Space.GLOBAL, Space.SCRATCH, Space.SCALAR])
-        # state
+        # state: packed on huge pages, as the loop reads it at random (cachemodel.host.HugeArena)
+        mem = HugeArena()
         S = cus * occupancy
         n_blocks = cus * (occupancy // wpw)
         self.S = S
-        self.ist = np.zeros(N_IST, np.int64)
-        self.fac = np.zeros(N_FAC, np.float64)
+        self.ist = mem.zeros(N_IST, np.int64)
+        self.fac = mem.zeros(N_FAC, np.float64)
         # the wave-slot queue (see _QUEUE_SET): every slot's time +inf (none queued), each node's
         # earliest slot then the lowest of its subtree
         p2 = 1 << max(S - 1, 1).bit_length()
-        self.heap_t = np.full(p2, np.inf, np.float64)
-        self.heap_s = np.zeros(2 * p2, np.int32)
+        self.heap_t = mem.full(p2, np.inf, np.float64)
+        self.heap_s = mem.zeros(2 * p2, np.int32)
         self.heap_s[p2:] = np.arange(p2, dtype=np.int32)
         for n in range(p2 - 1, 0, -1):
             self.heap_s[n] = self.heap_s[2 * n]
         # each node's time as the kernel orders it (+inf: 0x7FF0... with the sign bit set)
-        self.heap_k = np.full(2 * p2, 0xFFF0000000000000, np.uint64)
-        self.fifo_blk = np.zeros(n_blocks, np.int32)
-        self.fifo_t = np.zeros(n_blocks, np.float64)
-        self.blk_alive = np.zeros(n_blocks, np.int32)
-        self.blk_arrived = np.zeros(n_blocks, np.int32)
-        self.s_wave = np.full(S, -1, np.int64)
-        self.s_k = np.zeros(S, np.int64)
-        self.s_phase = np.zeros(S, np.int32)
-        f = lambda n=S: np.zeros(n, np.float64)  # noqa: E731
+        self.heap_k = mem.full(2 * p2, 0xFFF0000000000000, np.uint64)
+        self.fifo_blk = mem.zeros(n_blocks, np.int32)
+        self.fifo_t = mem.zeros(n_blocks, np.float64)
+        self.blk_alive = mem.zeros(n_blocks, np.int32)
+        self.blk_arrived = mem.zeros(n_blocks, np.int32)
+        self.s_wave = mem.full(S, -1, np.int64)
+        self.s_k = mem.zeros(S, np.int64)
+        self.s_phase = mem.zeros(S, np.int32)
+        f = lambda n=S: mem.zeros(n, np.float64)  # noqa: E731
         self.s_wait_t, self.s_start, self.s_vm, self.s_vml, self.s_lg, self.s_lgl = (f() for _ in range(6))
-        self.s_upc = np.zeros(S, np.int32)
+        self.s_upc = mem.zeros(S, np.int32)
         self.s_pc_ready = f(S * MAX_PCS)
         self.s_parts = f(S * N_VM)
-        self.s_l1req = np.zeros(S, np.int64)
-        self.s_l1miss = np.zeros(S, np.int64)
+        self.s_l1req = mem.zeros(S, np.int64)
+        self.s_l1miss = mem.zeros(S, np.int64)
         self.simd_free = f(cus * gpu.simds_per_cu)
         self.salu_free = f(cus * gpu.simds_per_cu)
-        self.simd_waves = np.zeros(cus * gpu.simds_per_cu, np.int32)
+        self.simd_waves = mem.zeros(cus * gpu.simds_per_cu, np.int32)
         self.ta_free, self.l1_free, self.lds_free, self.sc_free, self.cu_last = (f(cus) for _ in range(5))
         self.miss_ring = f(cus * pl.l1_miss_limit)
-        self.miss_ptr = np.zeros(cus, np.int32)
+        self.miss_ptr = mem.zeros(cus, np.int32)
         NO = np.uint64(0xFFFFFFFFFFFFFFFF)
-        self.l1_tags = np.full(cus * gpu.l1.sets * gpu.l1.ways, NO, np.uint64)
-        self.l1_stamps = np.zeros(len(self.l1_tags), np.int64)
-        self.l1_clock = np.zeros(cus, np.int64)
+        self.l1_tags = mem.full(cus * gpu.l1.sets * gpu.l1.ways, NO, np.uint64)
+        self.l1_stamps = mem.zeros(len(self.l1_tags), np.int64)
+        self.l1_clock = mem.zeros(cus, np.int64)
         n_sc = gpu.n_scalar_caches
-        self.sc_tags = np.full(n_sc * gpu.scalar.sets * gpu.scalar.ways, NO, np.uint64)
-        self.sc_stamps = np.zeros(len(self.sc_tags), np.int64)
-        self.sc_clock = np.zeros(n_sc, np.int64)
-        self.l2_tags = np.full(gpu.l2.sets * gpu.l2.ways, NO, np.uint64)
-        self.l2_stamps = np.zeros(len(self.l2_tags), np.int64)
-        self.l2_dirty = np.zeros(len(self.l2_tags), np.uint8)
-        self.l2_full = np.zeros(len(self.l2_tags), np.uint64)  # per line: the bytes it holds
-        self.l2_clock = np.zeros(1, np.int64)
-        self.l2_ready = np.zeros(len(self.l2_tags), np.float64)
-        self.l1_ready = np.zeros(len(self.l1_tags), np.float64)
-        self.sc_ready = np.zeros(len(self.sc_tags), np.float64)
+        self.sc_tags = mem.full(n_sc * gpu.scalar.sets * gpu.scalar.ways, NO, np.uint64)
+        self.sc_stamps = mem.zeros(len(self.sc_tags), np.int64)
+        self.sc_clock = mem.zeros(n_sc, np.int64)
+        self.l2_tags = mem.full(gpu.l2.sets * gpu.l2.ways, NO, np.uint64)
+        self.l2_stamps = mem.zeros(len(self.l2_tags), np.int64)
+        self.l2_dirty = mem.zeros(len(self.l2_tags), np.uint8)
+        self.l2_full = mem.zeros(len(self.l2_tags), np.uint64)  # per line: the bytes it holds
+        self.l2_clock = mem.zeros(1, np.int64)
+        self.l2_ready = mem.zeros(len(self.l2_tags), np.float64)
+        self.l1_ready = mem.zeros(len(self.l1_tags), np.float64)
+        self.sc_ready = mem.zeros(len(self.sc_tags), np.float64)
         # bucket rings of the L2 slices and DRAM: (bucket << 16) | lines served in it
-        self.sl_tag = np.full(gpu.l2.slices * BUCKET_RING, -1 << 16, np.int64)
-        self.dr_tag = np.full(BUCKET_RING, -1 << 16, np.int64)
-        self.sl_front = np.zeros(gpu.l2.slices, np.int64)
-        self.dr_front = np.zeros(1, np.int64)
-        self.cnt = np.zeros(N_CNT, np.int64)
-        self.slice_lines = np.zeros(gpu.l2.slices, np.int64)
+        self.sl_tag = mem.full(gpu.l2.slices * BUCKET_RING, -1 << 16, np.int64)
+        self.dr_tag = mem.full(BUCKET_RING, -1 << 16, np.int64)
+        self.sl_front = mem.zeros(gpu.l2.slices, np.int64)
+        self.dr_front = mem.zeros(1, np.int64)
+        self.cnt = mem.zeros(N_CNT, np.int64)
+        self.slice_lines = mem.zeros(gpu.l2.slices, np.int64)
         self.acc = f(N_CAUSES)
         self.vmc = f(N_VM)
         self.busy = f(cus * N_BUSY)
