@@ -59,7 +59,6 @@ class Run:
                 "embree_unexplained": self.check.n_unexplained}
 
 
-
 def run_one(variant, kind: str, accel, rays, ref_hits: Hits, *, gpu: GpuConfig = FURY_X,
             calibration: Calibration | None = None, timing: str = "event", chunk_lanes: int = DEFAULT_CHUNK_LANES,
             keep_per_ray: bool = True, progress=None, threads: int = 2, **params) -> Run:
