@@ -678,6 +678,13 @@ _EVENT_LOOP = """
                 }
             } else {
                 int pc = k_pc_[k];
+                // Each resident wave reads its own stream of the store, some 1,000 streams interleaved: more
+                // than the host's prefetcher follows, and the store is far larger than its caches, so each
+                // new line was a DRAM miss on the loop's critical path. Ask for this wave's next lines now;
+                // a prefetch never faults, past the end included, and changes no result.
+                __builtin_prefetch(k_pc_ + k + 32);
+                __builtin_prefetch(k_req_ + k + 16);
+                __builtin_prefetch(k_lds_ + k + 16);
                 int kind = pc_kind_[pc];
                 int space = pc_space_[pc];
                 double dep = now;
@@ -766,6 +773,9 @@ _EVENT_LOOP = """
                             double* mring = miss_ring.data;
                             int* mptr = miss_ptr.data;
                             while (q < q_end) {
+                                // the same for the instruction's line requests (64 for a scattered access)
+                                __builtin_prefetch(q_line.data + q + 16);
+                                __builtin_prefetch(q_full.data + q + 16);
                                 unsigned long long ln = q_line.data[q];
                                 double tq = fmax_(base_t, l1f[cu]);
                                 l1f[cu] = tq + 1.0;
