@@ -222,7 +222,6 @@ assert (C_L1_WRITES, C_L1_READ_MISSES, C_L1_WRITE_MISSES, C_L1_FILLS, C_L1_EVICT
 # L2 (done; its slice queue, DRAM queue and whether DRAM served it), l2_full holding each line's
 # byte mask (the bytes written or read from DRAM).
 _NATIVE_MEMORY = """
-#pragma clang fp contract(off)
     auto fmax_ = [](double a, double b) -> double { return (a >= b) ? a : ((b == b) ? b : a); };
     const unsigned long long NO = 0xFFFFFFFFFFFFFFFFull;
     long long* cn = cnt.data;
@@ -366,14 +365,6 @@ _NATIVE_MEMORY = """
     };
 """
 
-_L2_ARGS = """cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
-               l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64),
-               l2_dirty: wp.array(dtype=wp.uint8), l2_full: wp.array(dtype=wp.uint64),
-               l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
-               sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
-               dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
-               cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64)"""
-
 
 def _native_memory() -> str:
     g = globals()
@@ -381,12 +372,15 @@ def _native_memory() -> str:
     return _NATIVE_MEMORY % dict(names, ring=BUCKET_RING)
 
 
-
 def _event_loop_source() -> str:
     g = globals()
     names = {k: g[k] for k in g if k.startswith(("CI_", "CF_", "C_", "A_", "V_", "B_", "PCC_", "K_", "SP_", "IS_",
                                                    "F_", "N_"))}
-    return _native_memory() + _EVENT_LOOP % dict(names, MAX_PCS=MAX_PCS)
+    # the structs' fields under their own names, so the C++ reads as if each array were an argument
+    aliases = "".join(f"    auto& {name} = {arg}.{name};\n"
+                      for arg, struct in (("state", _EventState), ("call", _EventCall)) for name in struct.vars)
+    loop = _EVENT_LOOP % dict(names, MAX_PCS=MAX_PCS)
+    return "\n#pragma clang fp contract(off)\n" + aliases + _native_memory() + loop  # the pragma opens the body
 
 
 _EVENT_LOOP = """
@@ -953,95 +947,113 @@ _EVENT_LOOP = """
 """
 
 
-@wp.func_native(_event_loop_source())
-def _event_loop(
-    cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
+@wp.struct
+class _EventState:
+    """What the event loop reads and keeps from call to call: the run's constants, the program's per-pc
+    tables and the simulated GPU's state. Each field is the :class:`EventSimulator` attribute of its name
+    (see its ``__init__``), and the loop's C++ knows it by that name too (:func:`_event_loop_source`)."""
+
+    cfi: wp.array(dtype=wp.int64)
+    cff: wp.array(dtype=wp.float64)
     # pc tables
-    pc_kind: wp.array(dtype=wp.int32), pc_space: wp.array(dtype=wp.int32), pc_cost: wp.array(dtype=wp.float64),
-    pc_ta: wp.array(dtype=wp.float64), pc_wait: wp.array(dtype=wp.uint64),
+    pc_kind: wp.array(dtype=wp.int32)
+    pc_space: wp.array(dtype=wp.int32)
+    pc_cost: wp.array(dtype=wp.float64)
+    pc_ta: wp.array(dtype=wp.float64)
+    pc_wait: wp.array(dtype=wp.uint64)
+    # the simulated GPU (see the module docstring)
+    ist: wp.array(dtype=wp.int64)
+    fac: wp.array(dtype=wp.float64)
+    heap_t: wp.array(dtype=wp.float64)
+    heap_s: wp.array(dtype=wp.int32)
+    heap_k: wp.array(dtype=wp.uint64)
+    fifo_blk: wp.array(dtype=wp.int32)
+    fifo_t: wp.array(dtype=wp.float64)
+    blk_alive: wp.array(dtype=wp.int32)
+    blk_arrived: wp.array(dtype=wp.int32)
+    s_wave: wp.array(dtype=wp.int64)
+    s_k: wp.array(dtype=wp.int64)
+    s_phase: wp.array(dtype=wp.int32)
+    s_upc: wp.array(dtype=wp.int32)
+    s_wait_t: wp.array(dtype=wp.float64)
+    s_start: wp.array(dtype=wp.float64)
+    s_vm: wp.array(dtype=wp.float64)
+    s_vml: wp.array(dtype=wp.float64)
+    s_lg: wp.array(dtype=wp.float64)
+    s_lgl: wp.array(dtype=wp.float64)
+    s_pc_ready: wp.array(dtype=wp.float64)
+    s_parts: wp.array(dtype=wp.float64)
+    s_l1req: wp.array(dtype=wp.int64)
+    s_l1miss: wp.array(dtype=wp.int64)
+    simd_free: wp.array(dtype=wp.float64)
+    salu_free: wp.array(dtype=wp.float64)
+    simd_waves: wp.array(dtype=wp.int32)
+    ta_free: wp.array(dtype=wp.float64)
+    l1_free: wp.array(dtype=wp.float64)
+    lds_free: wp.array(dtype=wp.float64)
+    sc_free: wp.array(dtype=wp.float64)
+    miss_ring: wp.array(dtype=wp.float64)
+    miss_ptr: wp.array(dtype=wp.int32)
+    cu_last: wp.array(dtype=wp.float64)
+    l1_tags: wp.array(dtype=wp.uint64)
+    l1_stamps: wp.array(dtype=wp.int64)
+    l1_clock: wp.array(dtype=wp.int64)
+    sc_tags: wp.array(dtype=wp.uint64)
+    sc_stamps: wp.array(dtype=wp.int64)
+    sc_clock: wp.array(dtype=wp.int64)
+    l2_tags: wp.array(dtype=wp.uint64)
+    l2_stamps: wp.array(dtype=wp.int64)
+    l2_dirty: wp.array(dtype=wp.uint8)
+    l2_full: wp.array(dtype=wp.uint64)
+    l2_clock: wp.array(dtype=wp.int64)
+    l2_ready: wp.array(dtype=wp.float64)
+    l1_ready: wp.array(dtype=wp.float64)
+    sc_ready: wp.array(dtype=wp.float64)
+    sl_tag: wp.array(dtype=wp.int64)
+    sl_front: wp.array(dtype=wp.int64)
+    dr_tag: wp.array(dtype=wp.int64)
+    dr_front: wp.array(dtype=wp.int64)
+    cnt: wp.array(dtype=wp.int64)
+    slice_lines: wp.array(dtype=wp.int64)
+    acc: wp.array(dtype=wp.float64)
+    vmc: wp.array(dtype=wp.float64)
+    busy: wp.array(dtype=wp.float64)
+
+
+@wp.struct
+class _EventCall:
+    """One call's instruction store (:class:`_InstructionStore`) and the records of the waves that end in it."""
+
     # the instruction store of this call
-    k_pc: wp.array(dtype=wp.int32), k_req: wp.array(dtype=wp.int64), k_lds: wp.array(dtype=wp.float64),
-    q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint64),
-    w_kstart: wp.array(dtype=wp.int64), w_kend: wp.array(dtype=wp.int64), w_gid: wp.array(dtype=wp.int64),
-    first_new: int, first_new_gid: wp.int64, n_waves_avail: wp.int64, final_: int,
-    # persistent state
-    ist: wp.array(dtype=wp.int64), fac: wp.array(dtype=wp.float64),
-    heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), heap_k: wp.array(dtype=wp.uint64),
-    fifo_blk: wp.array(dtype=wp.int32), fifo_t: wp.array(dtype=wp.float64),
-    blk_alive: wp.array(dtype=wp.int32), blk_arrived: wp.array(dtype=wp.int32),
-    s_wave: wp.array(dtype=wp.int64), s_k: wp.array(dtype=wp.int64), s_phase: wp.array(dtype=wp.int32),
-    s_upc: wp.array(dtype=wp.int32), s_wait_t: wp.array(dtype=wp.float64), s_start: wp.array(dtype=wp.float64),
-    s_vm: wp.array(dtype=wp.float64), s_vml: wp.array(dtype=wp.float64), s_lg: wp.array(dtype=wp.float64),
-    s_lgl: wp.array(dtype=wp.float64), s_pc_ready: wp.array(dtype=wp.float64), s_parts: wp.array(dtype=wp.float64),
-    s_l1req: wp.array(dtype=wp.int64), s_l1miss: wp.array(dtype=wp.int64),
-    simd_free: wp.array(dtype=wp.float64), salu_free: wp.array(dtype=wp.float64), simd_waves: wp.array(dtype=wp.int32),
-    ta_free: wp.array(dtype=wp.float64), l1_free: wp.array(dtype=wp.float64),
-    lds_free: wp.array(dtype=wp.float64), sc_free: wp.array(dtype=wp.float64),
-    miss_ring: wp.array(dtype=wp.float64), miss_ptr: wp.array(dtype=wp.int32), cu_last: wp.array(dtype=wp.float64),
-    l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64), l1_clock: wp.array(dtype=wp.int64),
-    sc_tags: wp.array(dtype=wp.uint64), sc_stamps: wp.array(dtype=wp.int64), sc_clock: wp.array(dtype=wp.int64),
-    l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64), l2_dirty: wp.array(dtype=wp.uint8),
-    l2_full: wp.array(dtype=wp.uint64), l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
-    l1_ready: wp.array(dtype=wp.float64), sc_ready: wp.array(dtype=wp.float64),
-    sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
-    dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
-    cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64), acc: wp.array(dtype=wp.float64),
-    vmc: wp.array(dtype=wp.float64), busy: wp.array(dtype=wp.float64),
+    k_pc: wp.array(dtype=wp.int32)
+    k_req: wp.array(dtype=wp.int64)
+    k_lds: wp.array(dtype=wp.float64)
+    q_line: wp.array(dtype=wp.uint64)
+    q_full: wp.array(dtype=wp.uint64)
+    w_kstart: wp.array(dtype=wp.int64)
+    w_kend: wp.array(dtype=wp.int64)
+    w_gid: wp.array(dtype=wp.int64)
     # per-wave records of the waves that ended in this call
-    r_gid: wp.array(dtype=wp.int64), r_start: wp.array(dtype=wp.float64), r_end: wp.array(dtype=wp.float64),
-    r_l1req: wp.array(dtype=wp.int64), r_l1miss: wp.array(dtype=wp.int64), r_n: wp.array(dtype=wp.int64),
-):
+    r_gid: wp.array(dtype=wp.int64)
+    r_start: wp.array(dtype=wp.float64)
+    r_end: wp.array(dtype=wp.float64)
+    r_l1req: wp.array(dtype=wp.int64)
+    r_l1miss: wp.array(dtype=wp.int64)
+    r_n: wp.array(dtype=wp.int64)
+
+
+@wp.func_native(_event_loop_source())
+def _event_loop(state: _EventState, call: _EventCall, first_new: int, first_new_gid: wp.int64,
+                n_waves_avail: wp.int64, final_: int):
     """The event loop (see the module's docstring): pops and simulates events until the queue is empty or a free
     block needs a workgroup not fed yet."""
     ...
 
 
 @wp.kernel(enable_backward=False, module="cachemodel_eventsim")
-def _event_kernel(
-    cfi: wp.array(dtype=wp.int64), cff: wp.array(dtype=wp.float64),
-    # pc tables
-    pc_kind: wp.array(dtype=wp.int32), pc_space: wp.array(dtype=wp.int32), pc_cost: wp.array(dtype=wp.float64),
-    pc_ta: wp.array(dtype=wp.float64), pc_wait: wp.array(dtype=wp.uint64),
-    # the instruction store of this call
-    k_pc: wp.array(dtype=wp.int32), k_req: wp.array(dtype=wp.int64), k_lds: wp.array(dtype=wp.float64),
-    q_line: wp.array(dtype=wp.uint64), q_full: wp.array(dtype=wp.uint64),
-    w_kstart: wp.array(dtype=wp.int64), w_kend: wp.array(dtype=wp.int64), w_gid: wp.array(dtype=wp.int64),
-    first_new: int, first_new_gid: wp.int64, n_waves_avail: wp.int64, final: int,
-    # persistent state
-    ist: wp.array(dtype=wp.int64), fac: wp.array(dtype=wp.float64),
-    heap_t: wp.array(dtype=wp.float64), heap_s: wp.array(dtype=wp.int32), heap_k: wp.array(dtype=wp.uint64),
-    fifo_blk: wp.array(dtype=wp.int32), fifo_t: wp.array(dtype=wp.float64),
-    blk_alive: wp.array(dtype=wp.int32), blk_arrived: wp.array(dtype=wp.int32),
-    s_wave: wp.array(dtype=wp.int64), s_k: wp.array(dtype=wp.int64), s_phase: wp.array(dtype=wp.int32),
-    s_upc: wp.array(dtype=wp.int32), s_wait_t: wp.array(dtype=wp.float64), s_start: wp.array(dtype=wp.float64),
-    s_vm: wp.array(dtype=wp.float64), s_vml: wp.array(dtype=wp.float64), s_lg: wp.array(dtype=wp.float64),
-    s_lgl: wp.array(dtype=wp.float64), s_pc_ready: wp.array(dtype=wp.float64), s_parts: wp.array(dtype=wp.float64),
-    s_l1req: wp.array(dtype=wp.int64), s_l1miss: wp.array(dtype=wp.int64),
-    simd_free: wp.array(dtype=wp.float64), salu_free: wp.array(dtype=wp.float64), simd_waves: wp.array(dtype=wp.int32),
-    ta_free: wp.array(dtype=wp.float64), l1_free: wp.array(dtype=wp.float64),
-    lds_free: wp.array(dtype=wp.float64), sc_free: wp.array(dtype=wp.float64),
-    miss_ring: wp.array(dtype=wp.float64), miss_ptr: wp.array(dtype=wp.int32), cu_last: wp.array(dtype=wp.float64),
-    l1_tags: wp.array(dtype=wp.uint64), l1_stamps: wp.array(dtype=wp.int64), l1_clock: wp.array(dtype=wp.int64),
-    sc_tags: wp.array(dtype=wp.uint64), sc_stamps: wp.array(dtype=wp.int64), sc_clock: wp.array(dtype=wp.int64),
-    l2_tags: wp.array(dtype=wp.uint64), l2_stamps: wp.array(dtype=wp.int64), l2_dirty: wp.array(dtype=wp.uint8),
-    l2_full: wp.array(dtype=wp.uint64), l2_clock: wp.array(dtype=wp.int64), l2_ready: wp.array(dtype=wp.float64),
-    l1_ready: wp.array(dtype=wp.float64), sc_ready: wp.array(dtype=wp.float64),
-    sl_tag: wp.array(dtype=wp.int64), sl_front: wp.array(dtype=wp.int64),
-    dr_tag: wp.array(dtype=wp.int64), dr_front: wp.array(dtype=wp.int64),
-    cnt: wp.array(dtype=wp.int64), slice_lines: wp.array(dtype=wp.int64), acc: wp.array(dtype=wp.float64),
-    vmc: wp.array(dtype=wp.float64), busy: wp.array(dtype=wp.float64),
-    # per-wave records of the waves that ended in this call
-    r_gid: wp.array(dtype=wp.int64), r_start: wp.array(dtype=wp.float64), r_end: wp.array(dtype=wp.float64),
-    r_l1req: wp.array(dtype=wp.int64), r_l1miss: wp.array(dtype=wp.int64), r_n: wp.array(dtype=wp.int64),
-):
-    _event_loop(cfi, cff, pc_kind, pc_space, pc_cost, pc_ta, pc_wait, k_pc, k_req, k_lds, q_line, q_full, w_kstart,
-                w_kend, w_gid, first_new, first_new_gid, n_waves_avail, final, ist, fac, heap_t, heap_s, heap_k,
-                fifo_blk, fifo_t, blk_alive, blk_arrived, s_wave, s_k, s_phase, s_upc, s_wait_t, s_start, s_vm,
-                s_vml, s_lg, s_lgl, s_pc_ready, s_parts, s_l1req, s_l1miss, simd_free, salu_free, simd_waves,
-                ta_free, l1_free, lds_free, sc_free, miss_ring, miss_ptr, cu_last, l1_tags, l1_stamps, l1_clock,
-                sc_tags, sc_stamps, sc_clock, l2_tags, l2_stamps, l2_dirty, l2_full, l2_clock, l2_ready, l1_ready,
-                sc_ready, sl_tag, sl_front, dr_tag, dr_front, cnt, slice_lines, acc, vmc, busy, r_gid, r_start,
-                r_end, r_l1req, r_l1miss, r_n)
+def _event_kernel(state: _EventState, call: _EventCall, first_new: int, first_new_gid: wp.int64,
+                  n_waves_avail: wp.int64, final: int):
+    _event_loop(state, call, first_new, first_new_gid, n_waves_avail, final)
 
 
 @wp.kernel(enable_backward=False, module="cachemodel_eventsim_cov")
@@ -1461,6 +1473,10 @@ class EventSimulator:
         self.n_waves_fed = 0
         # per-wave records, in the order waves end
         self._rec = {k: [] for k in ("gid", "start", "end", "l1req", "l1miss")}
+        # the loop's view of all of the above (no array is replaced after this, only written in place)
+        self._state = _EventState()
+        for name, var in _EventState.vars.items():
+            setattr(self._state, name, cpu_array(getattr(self, name), var.type.dtype))
 
     def feed(self, rep, req, lds, events, final: bool = False) -> None:
         """Add a chunk (its events, replay, requests and LDS cycles) and simulate as far as it allows."""
@@ -1511,42 +1527,12 @@ class EventSimulator:
         out = {"gid": np.zeros(n_w, np.int64), "start": np.zeros(n_w), "end": np.zeros(n_w),
                "l1req": np.zeros(n_w, np.int64), "l1miss": np.zeros(n_w, np.int64), "n": np.zeros(1, np.int64)}
         first_new_gid = int(st["w_gid"][first_new]) if first_new < self._store.nw else self.n_waves_fed
+        call = _EventCall()
+        arrays = dict(st, **{"r_" + key: a for key, a in out.items()})
+        for name, var in _EventCall.vars.items():
+            setattr(call, name, cpu_array(arrays[name], var.type.dtype))
         wp.launch(_event_kernel, dim=1, device="cpu", inputs=[
-            cpu_array(self.cfi, wp.int64), cpu_array(self.cff, wp.float64),
-            cpu_array(self.pc_kind, wp.int32), cpu_array(self.pc_space, wp.int32), cpu_array(self.pc_cost, wp.float64),
-            cpu_array(self.pc_ta, wp.float64), cpu_array(self.pc_wait, wp.uint64),
-            cpu_array(st["k_pc"], wp.int32), cpu_array(st["k_req"], wp.int64), cpu_array(st["k_lds"], wp.float64),
-            cpu_array(st["q_line"], wp.uint64), cpu_array(st["q_full"], wp.uint64),
-            cpu_array(st["w_kstart"], wp.int64), cpu_array(st["w_kend"], wp.int64), cpu_array(st["w_gid"], wp.int64),
-            int(first_new), wp.int64(first_new_gid), wp.int64(self.n_waves_fed), int(bool(final)),
-            cpu_array(self.ist, wp.int64), cpu_array(self.fac, wp.float64), cpu_array(self.heap_t, wp.float64),
-            cpu_array(self.heap_s, wp.int32), cpu_array(self.heap_k, wp.uint64), cpu_array(self.fifo_blk, wp.int32), cpu_array(self.fifo_t, wp.float64),
-            cpu_array(self.blk_alive, wp.int32), cpu_array(self.blk_arrived, wp.int32),
-            cpu_array(self.s_wave, wp.int64), cpu_array(self.s_k, wp.int64), cpu_array(self.s_phase, wp.int32),
-            cpu_array(self.s_upc, wp.int32), cpu_array(self.s_wait_t, wp.float64),
-            cpu_array(self.s_start, wp.float64),
-            cpu_array(self.s_vm, wp.float64), cpu_array(self.s_vml, wp.float64), cpu_array(self.s_lg, wp.float64),
-            cpu_array(self.s_lgl, wp.float64), cpu_array(self.s_pc_ready, wp.float64),
-            cpu_array(self.s_parts, wp.float64),
-            cpu_array(self.s_l1req, wp.int64), cpu_array(self.s_l1miss, wp.int64),
-            cpu_array(self.simd_free, wp.float64), cpu_array(self.salu_free, wp.float64),
-            cpu_array(self.simd_waves, wp.int32), cpu_array(self.ta_free, wp.float64),
-            cpu_array(self.l1_free, wp.float64),
-            cpu_array(self.lds_free, wp.float64), cpu_array(self.sc_free, wp.float64),
-            cpu_array(self.miss_ring, wp.float64), cpu_array(self.miss_ptr, wp.int32),
-            cpu_array(self.cu_last, wp.float64),
-            cpu_array(self.l1_tags, wp.uint64), cpu_array(self.l1_stamps, wp.int64), cpu_array(self.l1_clock, wp.int64),
-            cpu_array(self.sc_tags, wp.uint64), cpu_array(self.sc_stamps, wp.int64), cpu_array(self.sc_clock, wp.int64),
-            cpu_array(self.l2_tags, wp.uint64), cpu_array(self.l2_stamps, wp.int64), cpu_array(self.l2_dirty, wp.uint8),
-            cpu_array(self.l2_full, wp.uint64), cpu_array(self.l2_clock, wp.int64),
-            cpu_array(self.l2_ready, wp.float64),
-            cpu_array(self.l1_ready, wp.float64), cpu_array(self.sc_ready, wp.float64),
-            cpu_array(self.sl_tag, wp.int64), cpu_array(self.sl_front, wp.int64),
-            cpu_array(self.dr_tag, wp.int64), cpu_array(self.dr_front, wp.int64),
-            cpu_array(self.cnt, wp.int64), cpu_array(self.slice_lines, wp.int64), cpu_array(self.acc, wp.float64),
-            cpu_array(self.vmc, wp.float64), cpu_array(self.busy, wp.float64),
-            cpu_array(out["gid"], wp.int64), cpu_array(out["start"], wp.float64), cpu_array(out["end"], wp.float64),
-            cpu_array(out["l1req"], wp.int64), cpu_array(out["l1miss"], wp.int64), cpu_array(out["n"], wp.int64)])
+            self._state, call, int(first_new), wp.int64(first_new_gid), wp.int64(self.n_waves_fed), int(bool(final))])
         n = int(out["n"][0])
         for key in self._rec:
             self._rec[key].append(out[key][:n].copy())
