@@ -116,6 +116,8 @@ from .hardware import IssueConfig
 from .host import HugeArena, huge_zeros
 from .program import MAX_PCS, Kind, Space
 
+assert MAX_PCS <= 256  # the instruction store keeps a pc in a byte
+
 #: Width of the time buckets in which L2 slices and DRAM count the lines they serve.
 BUCKET_CYCLES = 16
 #: Buckets kept per resource (a ring, indexed by a mask: a power of two; the horizon must exceed any
@@ -416,9 +418,9 @@ _EVENT_LOOP = """
     const double* pc_cost_ = pc_cost.data;
     const double* pc_ta_ = pc_ta.data;
     const unsigned long long* pc_wait_ = pc_wait.data;
-    const int* k_pc_ = k_pc.data;
-    const long long* k_req_ = k_req.data;
-    const double* k_lds_ = k_lds.data;
+    const unsigned char* k_pc_ = k_pc.data;
+    const int* k_req_ = k_req.data;
+    const int* k_lds_ = k_lds.data;
     const long long* w_kstart_ = w_kstart.data;
     const long long* w_kend_ = w_kend.data;
     const long long* w_gid_ = w_gid.data;
@@ -676,9 +678,9 @@ _EVENT_LOOP = """
                 // than the host's prefetcher follows, and the store is far larger than its caches, so each
                 // new line was a DRAM miss on the loop's critical path. Ask for this wave's next lines now;
                 // a prefetch never faults, past the end included, and changes no result.
-                __builtin_prefetch(k_pc_ + k + 32);
-                __builtin_prefetch(k_req_ + k + 16);
-                __builtin_prefetch(k_lds_ + k + 16);
+                __builtin_prefetch(k_pc_ + k + 128);
+                __builtin_prefetch(k_req_ + k + 32);
+                __builtin_prefetch(k_lds_ + k + 32);
                 int kind = pc_kind_[pc];
                 int space = pc_space_[pc];
                 double dep = now;
@@ -854,7 +856,7 @@ _EVENT_LOOP = """
                             double* lds_free_ = lds_free.data;
                             double l0 = fmax_(t, lds_free_[cu]);
                             acc_[%(A_LDS_QUEUE)d] = acc_[%(A_LDS_QUEUE)d] + (l0 - t);
-                            double lc = k_lds_[k];
+                            double lc = (double)k_lds_[k];
                             lds_free_[cu] = l0 + lc;
                             busy_[cu * %(N_BUSY)d + %(B_LDS)d] = busy_[cu * %(N_BUSY)d + %(B_LDS)d] + lc;
                             accept = l0;
@@ -1025,9 +1027,9 @@ class _EventCall:
     """One call's instruction store (:class:`_InstructionStore`) and the records of the waves that end in it."""
 
     # the instruction store of this call
-    k_pc: wp.array(dtype=wp.int32)
-    k_req: wp.array(dtype=wp.int64)
-    k_lds: wp.array(dtype=wp.float64)
+    k_pc: wp.array(dtype=wp.uint8)
+    k_req: wp.array(dtype=wp.int32)
+    k_lds: wp.array(dtype=wp.int32)
     q_line: wp.array(dtype=wp.uint64)
     q_full: wp.array(dtype=wp.uint64)
     w_kstart: wp.array(dtype=wp.int64)
@@ -1171,8 +1173,8 @@ WAIT_DEFAULT = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 @wp.kernel(enable_backward=False, module="cachemodel_eventsim_store")
 def _compact_kernel(seg_k: wp.array(dtype=wp.int64), seg_wave: wp.array(dtype=wp.int64),
-                    k_pc: wp.array(dtype=wp.int32), k_lds: wp.array(dtype=wp.float64),
-                    k_req: wp.array(dtype=wp.int64), q_line: wp.array(dtype=wp.uint64),
+                    k_pc: wp.array(dtype=wp.uint8), k_lds: wp.array(dtype=wp.int32),
+                    k_req: wp.array(dtype=wp.int32), q_line: wp.array(dtype=wp.uint64),
                     q_full: wp.array(dtype=wp.uint64), w_kstart: wp.array(dtype=wp.int64),
                     w_kend: wp.array(dtype=wp.int64), w_gid: wp.array(dtype=wp.int64),
                     new_k: wp.array(dtype=wp.int64), totals: wp.array(dtype=wp.int64)):
@@ -1187,8 +1189,8 @@ def _compact_kernel(seg_k: wp.array(dtype=wp.int64), seg_wave: wp.array(dtype=wp
         ks = seg_k[i]
         wi = int(seg_wave[i])
         ke = w_kend[wi]
-        q0 = k_req[ks]
-        q1 = k_req[ke]
+        q0 = wp.int64(k_req[ks])
+        q1 = wp.int64(k_req[ke])
         j = wp.int64(0)
         while j < q1 - q0:
             q_line[dq + j] = q_line[q0 + j]
@@ -1198,7 +1200,7 @@ def _compact_kernel(seg_k: wp.array(dtype=wp.int64), seg_wave: wp.array(dtype=wp
         while j < ke - ks:
             k_pc[dk + j] = k_pc[ks + j]
             k_lds[dk + j] = k_lds[ks + j]
-            k_req[dk + j] = k_req[ks + j] - q0 + dq
+            k_req[dk + j] = wp.int32(wp.int64(k_req[ks + j]) - q0 + dq)
             j += wp.int64(1)
         new_k[i] = dk
         w_kstart[i] = dk
@@ -1207,14 +1209,23 @@ def _compact_kernel(seg_k: wp.array(dtype=wp.int64), seg_wave: wp.array(dtype=wp
         dk = dk + (ke - ks)
         dq = dq + (q1 - q0)
         i += 1
-    k_req[dk] = dq
+    k_req[dk] = wp.int32(dq)
     totals[0] = dk
     totals[1] = dq
+
+
+#: The most line requests the store holds: the kernel indexes them with int32.
+_MAX_REQUESTS = int(np.iinfo(np.int32).max)
 
 
 class _InstructionStore:
     """The wave instructions the event kernel reads: per instruction its pc, LDS cycles and first
     request, per request its line and write mask, per wave its instructions and global id.
+
+    An instruction takes 9 bytes (pc: uint8, as a program has at most MAX_PCS pcs; LDS cycles and
+    first request: int32), a request 16: the loop streams each resident wave's part from memory,
+    and a cooperative kernel's waves hold hundreds of kilobytes each (see
+    ``simt_raycast.footprint.STORE_BYTES_PER_WAVE``).
 
     Chunks are appended; when one does not fit, the remaining instructions of the waves still
     running are moved to the front (:func:`_compact_kernel`, in place), and the store grows to
@@ -1232,7 +1243,7 @@ class _InstructionStore:
 
     def _alloc(self, cap_k: int, cap_q: int, cap_w: int) -> None:
         first = getattr(self, "k_pc", None) is None
-        fields = {"k_pc": (cap_k, np.int32), "k_lds": (cap_k, np.float64), "k_req": (cap_k + 1, np.int64),
+        fields = {"k_pc": (cap_k, np.uint8), "k_lds": (cap_k, np.int32), "k_req": (cap_k + 1, np.int32),
                   "q_line": (cap_q, np.uint64), "q_full": (cap_q, np.uint64), "w_kstart": (cap_w, np.int64),
                   "w_kend": (cap_w, np.int64), "w_gid": (cap_w, np.int64)}
         used = {"k_pc": self.nk, "k_lds": self.nk, "k_req": self.nk + 1, "q_line": self.nq, "q_full": self.nq,
@@ -1260,7 +1271,7 @@ class _InstructionStore:
         totals = np.zeros(2, np.int64)
         wp.launch(_compact_kernel, dim=1, device="cpu", inputs=[
             cpu_array(s_k[live].astype(np.int64), wp.int64), cpu_array(s_wave[live].astype(np.int64), wp.int64),
-            cpu_array(self.k_pc, wp.int32), cpu_array(self.k_lds, wp.float64), cpu_array(self.k_req, wp.int64),
+            cpu_array(self.k_pc, wp.uint8), cpu_array(self.k_lds, wp.int32), cpu_array(self.k_req, wp.int32),
             cpu_array(self.q_line, wp.uint64), cpu_array(self.q_full, wp.uint64),
             cpu_array(self.w_kstart, wp.int64), cpu_array(self.w_kend, wp.int64), cpu_array(self.w_gid, wp.int64),
             cpu_array(new_k, wp.int64), cpu_array(totals, wp.int64)])
@@ -1288,6 +1299,9 @@ class _InstructionStore:
                 self._alloc(max(len(self.k_pc), int(1.5 * need_k)), max(len(self.q_line), int(1.5 * need_q)),
                             max(len(self.w_gid), int(1.5 * need_w)))
         k0, q0, w0 = self.nk, self.nq, self.nw
+        if q0 + nq > _MAX_REQUESTS:
+            raise MemoryError(f"the event simulation's store would hold {q0 + nq:,} line requests, more than its "
+                              "32-bit indices reach; use a smaller --chunk-lanes")
         self.k_pc[k0:k0 + nk] = k_pc
         self.k_lds[k0:k0 + nk] = k_lds
         self.k_req[k0:k0 + nk + 1] = k_req + q0
@@ -1482,7 +1496,7 @@ class EventSimulator:
         """Add a chunk (its events, replay, requests and LDS cycles) and simulate as far as it allows."""
         if self.n_waves_fed and int(self.ist[IS_NEXT_WG]) * self.wpw < self.n_waves_fed:
             raise RuntimeError("a chunk follows one that ended in a partial workgroup; only the last chunk may")
-        k_lds = np.zeros(rep.n_winstr, np.float64)
+        k_lds = np.zeros(rep.n_winstr, np.int32)
         if len(lds.lds_winstr):
             k_lds[lds.lds_winstr] = lds.cycles
         w = rep.wave_winstr_start

@@ -29,13 +29,15 @@ BASE_BYTES = 400 << 20
 #: Embree's, a slice of 65,536 lanes' events and the simulator's temporaries. Measured on Sponza at
 #: 512x384 (bounce 1, every variant): 430 to 470 MiB a worker beyond the store, ray set included.
 WORKER_BYTES = 430 << 20
-#: Bytes the event simulation's instruction store holds a resident wave (its remaining wave
-#: instructions, 20 B each, and their line requests, 16 B each), by family: the most measured over
-#: the variants of the family on Sponza bounce-1 rays at 512x384 (the store's peak over the
-#: resident waves and the piece being fed), times 1.25 for the deeper second and third bounces
-#: (partition-inplace on bounce 2 peaked at 1.25 GB a worker, 1.0 GB on bounce 1). Deeper trees give more.
-STORE_BYTES_PER_WAVE = {"stack": 33_000, "stackless": 116_000, "stream": 229_000, "partition": 476_000,
-                        "mbvh": 128_000, "drst": 209_000}
+#: Bytes the event simulation's instruction store holds a wave (its remaining wave instructions, 9 B
+#: each, and their line requests, 16 B each), by family: the most over the variants of the family of
+#: the store's peak bytes over the waves it then holds, on Sponza bounce-1 rays at 512x384
+#: (``python bench/store_footprint.py``, 2026-12-17: stack-global 52,262, stackless 101,120,
+#: stream-child-inplace 119,996, partition-copy 248,823, mbvh-stream 62,057, drst 111,966), times 1.25
+#: for the deeper second and third bounces (partition-inplace on bounce 2 peaked at 1.25 GB a worker,
+#: 1.0 GB on bounce 1, with the earlier 20-byte instructions). Deeper trees give more.
+STORE_BYTES_PER_WAVE = {"stack": 66_000, "stackless": 127_000, "stream": 150_000, "partition": 312_000,
+                        "mbvh": 78_000, "drst": 140_000}
 #: The store holds the resident waves and the piece being fed: measured 1.5 to 1.7 times the resident ones.
 STORE_WAVES_PER_RESIDENT = 1.7
 

@@ -701,3 +701,18 @@ def test_the_instruction_store_compacts_under_one_workgroup_chunks_with_the_same
     assert a.to_dict() == b.to_dict()
     for k, v in a.per_wave.items():
         assert np.array_equal(b.per_wave[k], v), k
+
+
+def test_a_store_past_its_32_bit_request_indices_is_refused_by_name(monkeypatch):
+    # the instruction store indexes line requests with int32: a chunk that would take it past them is
+    # refused with a MemoryError that says what to do, not wrapped round into wrong addresses
+    import cachemodel.eventsim as eventsim
+
+    # one wave, two loads of a line each scattered over lanes: 2 x 64 / 16 = 8 line requests
+    p = prog([LD, Instr(1, "LD1", Kind.LOAD, Space.GLOBAL, 4)], Seq(Op(0), Op(1)))
+    ev = events([[(0, lambda i: LINE + 64 * (i // 16)), (1, lambda i: 2 * LINE + 64 * (i // 16))]])
+    sim = Simulator(p, tiny(), calibration=CAL0)
+    run(p, ev, tiny())  # within the limit, the same trace runs
+    monkeypatch.setattr(eventsim, "_MAX_REQUESTS", 3)
+    with pytest.raises(MemoryError, match="32-bit indices.*--chunk-lanes"):
+        sim.feed(ev)
