@@ -200,9 +200,12 @@ def main(argv=None) -> int:
         streamed(v, acc, small, gpu, clock)
     print(f"{scene.name}, {w}x{h} tile8, {gpu.name}, event model, one core (CPU time)\n")
     stage_names = list(STAGES)
-    print("| rays | variant | family | lane-events | traversal CPU s | simulation CPU s | M lane-events/s per core | "
+    # Every stage's work follows the wave instructions more than the lane-events: a cooperative kernel
+    # issues many with a few lanes active, so both rates are shown.
+    print("| rays | variant | family | lane-events | wave instructions | traversal CPU s | simulation CPU s | "
+          "M lane-events/s per core | M wave instructions/s per core | "
           + " | ".join(f"{s} s" for s in stage_names) + " | other s | Mrays/s (model) |")
-    print("|---|---|---|---:|---:|---:|---:|" + "---:|" * (len(stage_names) + 2))
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|" + "---:|" * (len(stage_names) + 2))
     from simt_raycast.variants import get_variant
 
     totals: dict = {}
@@ -217,8 +220,10 @@ def main(argv=None) -> int:
                 t = totals.setdefault(key, [0, 0.0])
                 t[0] += out.n_events
                 t[1] += sim_s
-                print(f"| {kind} | {v} | {fam.name} | {out.n_events / 1e6:.1f} M | {trav:.2f} | {sim_s:.2f} | "
-                      f"{out.n_events / sim_s / 1e6:.1f} | " + " | ".join(f"{stages[s]:.2f}" for s in stage_names)
+                n_wi = out.wave_instructions
+                print(f"| {kind} | {v} | {fam.name} | {out.n_events / 1e6:.1f} M | {n_wi / 1e6:.1f} M | {trav:.2f} | "
+                      f"{sim_s:.2f} | {out.n_events / sim_s / 1e6:.1f} | {n_wi / sim_s / 1e6:.1f} | "
+                      + " | ".join(f"{stages[s]:.2f}" for s in stage_names)
                       + f" | {other:.2f} | {out.timing.mrays_per_s:.2f} |", flush=True)
             del rays
     print()
