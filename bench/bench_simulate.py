@@ -174,6 +174,15 @@ def streamed(variant, acc, rays, gpu, clock: _StageClock) -> tuple:
     return out, time.process_time() - c0 - spent[0], spent[0], clock.by_stage()
 
 
+def scene_and_accel(name: str):
+    """The scene ``name`` and its Embree scene; the built-in ``interior`` when the scene folder is absent."""
+    if scene_dir() is None and name not in ("bumpy", "interior"):
+        print(f"scene folder absent: using the built-in 'interior' scene instead of {name!r}")
+        name = "interior"
+    scene = load_scene(name)
+    return scene, build_accel(scene)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="sponza")
@@ -184,12 +193,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-caches", action="store_true", help="skip the comparison with pycachesim")
     args = ap.parse_args(argv)
     w, h = (int(x) for x in args.resolution.split("x"))
-    name = args.scene
-    if scene_dir() is None and name not in ("bumpy", "interior"):
-        print(f"scene folder absent: using the built-in 'interior' scene instead of {name!r}")
-        name = "interior"
-    scene = load_scene(name)
-    acc = build_accel(scene)
+    scene, acc = scene_and_accel(args.scene)
     gpu = FURY_X
     variants = args.variants.split(",")
     kinds = args.kinds.split(",")

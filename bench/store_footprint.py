@@ -16,10 +16,8 @@ import argparse
 import sys
 
 import cachemodel.eventsim as eventsim
-from bench_simulate import _StageClock, streamed
+from bench_simulate import _StageClock, scene_and_accel, streamed
 from cachemodel.hardware import FURY_X
-from simt_raycast.accel import build_accel
-from simt_raycast.catalogue import load_scene, scene_dir
 from simt_raycast.rays import make_rays
 from simt_raycast.variants import VARIANTS, get_variant
 
@@ -57,17 +55,12 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="all")
     args = ap.parse_args(argv)
     w, h = (int(x) for x in args.resolution.split("x"))
-    name = args.scene
-    if scene_dir() is None and name not in ("bumpy", "interior"):
-        print(f"scene folder absent: using the built-in 'interior' scene instead of {name!r}")
-        name = "interior"
-    scene = load_scene(name)
-    acc = build_accel(scene)
+    scene, acc = scene_and_accel(args.scene)
     variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
     peak = _StorePeak()
     clock = _StageClock()
     most: dict[str, int] = {}
-    print(f"{name}, {args.resolution} tile8, fury-x: the instruction store at its peak\n")
+    print(f"{scene.name}, {args.resolution} tile8, fury-x: the instruction store at its peak\n")
     print("| rays | variant | family | store peak MB | waves held | bytes a wave |")
     print("|---|---|---|---:|---:|---:|")
     for kind in args.kinds.split(","):
